@@ -1342,7 +1342,9 @@ components:
           additionalProperties: true
           type: object
           title: Params
-          description: The kind's parameters (defaults filled in).
+          description: 'The kind''s parameters (GET /v1/kinds; defaults filled in). Types are strict: an integer parameter
+            takes a JSON integer (not true, "3", 3.5 or 3.0), a number a JSON number (2 is one; true and "2" are not), a boolean
+            true or false; unknown names are refused (422).'
       additionalProperties: false
       type: object
       required:

@@ -198,6 +198,11 @@ REFUSED = {
     "no input": ({"inputs": []}, ["exactly 1 inputs"]),
     "unknown param": ({"params": {"max_order": 3, "order": 2}}, ["order", "extra"]),
     "bad param type": ({"params": {"max_order": "ten"}}, ["max_order"]),
+    "boolean or whole float for an integer param": (
+        {"params": {"max_order": True, "min_order": 1.0}},
+        ["max_order", "min_order", "valid integer"],
+    ),
+    "numeric string for a number param": ({"params": {"alpha": "0.05"}}, ["alpha", "valid number"]),
     "min above max": ({"params": {"min_order": 5, "max_order": 3}}, ["must not exceed"]),
     "bad method": ({"params": {"method": "magic"}}, ["method"]),
     "order too large for the record": ({"params": {"max_order": 90}}, ["needs at least", "samples"]),

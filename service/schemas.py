@@ -61,7 +61,10 @@ class JobSpec(BaseModel):
     outputs: list[str] = Field(default_factory=list, description="Output channel names.")
     references: list[str] = Field(default_factory=list, description="Reference channel names (closed loop).")
     params: dict[str, Any] = Field(
-        default_factory=dict, description="The kind's parameters (defaults filled in)."
+        default_factory=dict,
+        description="The kind's parameters (GET /v1/kinds; defaults filled in). Types are strict: an "
+        "integer parameter takes a JSON integer (not true, \"3\", 3.5 or 3.0), a number a JSON number "
+        "(2 is one; true and \"2\" are not), a boolean true or false; unknown names are refused (422).",
     )
 
 

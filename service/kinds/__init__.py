@@ -4,7 +4,15 @@ from __future__ import annotations
 
 from importlib import import_module
 
-from service.kinds.base import Curve, JobCanceled, JobContext, JobKind, RecordInfo, SubmissionError
+from service.kinds.base import (
+    Curve,
+    JobCanceled,
+    JobContext,
+    JobKind,
+    KindParams,
+    RecordInfo,
+    SubmissionError,
+)
 
 # name -> module defining KIND. Registering a kind = adding its line here.
 KIND_MODULES: dict[str, str] = {
@@ -49,6 +57,7 @@ __all__ = [
     "JobCanceled",
     "JobContext",
     "JobKind",
+    "KindParams",
     "RecordInfo",
     "SubmissionError",
     "get_kind",

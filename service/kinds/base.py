@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel
+from pydantic import BaseModel, ConfigDict
 
 
 class SubmissionError(ValueError):
@@ -23,6 +23,19 @@ class SubmissionError(ValueError):
         super().__init__(detail)
         self.detail = detail
         self.errors = errors or []
+
+
+class KindParams(BaseModel):
+    """Base of every kind's params model: strict types, unknown names refused (422 at submission).
+
+    A coercion would hide a client's mistake, so values must have the JSON type the field declares:
+    an integer field takes a JSON integer only (``true``, ``"3"``, ``3.5`` and also ``3.0`` are refused,
+    as pydantic's strict mode does), a number field takes a JSON number (an integer such as ``2`` is a
+    number; ``true`` and ``"2"`` are not), a boolean field takes ``true``/``false`` only, a string
+    field a string. Names and defaults are the library function's arguments.
+    """
+
+    model_config = ConfigDict(strict=True, extra="forbid")
 
 
 class JobCanceled(Exception):  # noqa: N818 - a signal, not an error
@@ -151,7 +164,8 @@ class JobKind:
     ----------
     name : the value of ``kind`` in a job spec.
     summary : one line for ``GET /v1/kinds``.
-    params_model : pydantic model of ``params`` (defaults filled in, ``extra="forbid"``).
+    params_model : the ``KindParams`` subclass of ``params`` (defaults filled in, strict types, unknown
+        names refused).
     inputs, outputs, references : (min, max) number of channels of each role; max ``None`` = any.
     check : submission-time validator ``(record, inputs, outputs, references, params)``; raise
         ``SubmissionError`` for what the record cannot support (length vs orders, ...).
@@ -164,7 +178,7 @@ class JobKind:
 
     name: str
     summary: str
-    params_model: type[BaseModel]
+    params_model: type[KindParams]
     compute: Callable[[JobContext], Any]
     curves: Callable[[Any, JobContext], list[Curve]]
     inputs: tuple[int, int | None] = (1, None)

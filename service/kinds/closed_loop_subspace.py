@@ -14,15 +14,13 @@ import math
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
-from service.kinds.base import Curve, JobContext, JobKind, RecordInfo, SubmissionError
+from service.kinds.base import Curve, JobContext, JobKind, KindParams, RecordInfo, SubmissionError
 
 
-class ClosedLoopSubspaceParams(BaseModel):
+class ClosedLoopSubspaceParams(KindParams):
     """Parameters of ``sysid.closed_loop_subspace`` (its keyword arguments but ``dt``; same defaults)."""
-
-    model_config = ConfigDict(extra="forbid")
 
     order: int = Field(..., ge=1, le=64, description="State dimension n (twice the number of modes).")
     hankel_rows: int = Field(..., ge=2, le=500, description="Block rows M of the Hankel columns.")

@@ -11,17 +11,15 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
-from service.kinds.base import Curve, JobContext, JobKind, RecordInfo, SubmissionError
+from service.kinds.base import Curve, JobContext, JobKind, KindParams, RecordInfo, SubmissionError
 
 _MAX_ORDER = 12  # = sysid.lp_check.MAX_ORDER (a test checks it); the params model needs no sysid import
 
 
-class LpCheckParams(BaseModel):
+class LpCheckParams(KindParams):
     """Parameters of ``sysid.lp_check`` (the library's arguments and defaults, without ``dt``)."""
-
-    model_config = ConfigDict(extra="forbid")
 
     p: int = Field(..., ge=1, le=_MAX_ORDER, description="Assumed denominator order (highest y derivative).")
     q: int = Field(..., ge=0, le=_MAX_ORDER, description="Assumed numerator order (highest u derivative).")

@@ -5,15 +5,13 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
-from service.kinds.base import Curve, JobContext, JobKind, RecordInfo, SubmissionError
+from service.kinds.base import Curve, JobContext, JobKind, KindParams, RecordInfo, SubmissionError
 
 
-class OrderSweepParams(BaseModel):
+class OrderSweepParams(KindParams):
     """Parameters of ``sysid.order_sweep`` (the library's arguments and defaults)."""
-
-    model_config = ConfigDict(extra="forbid")
 
     min_order: int = Field(1, ge=1, description="Smallest ARX order n tried.")
     max_order: int = Field(10, ge=1, description="Largest ARX order n tried.")

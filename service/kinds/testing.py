@@ -10,14 +10,12 @@ import time
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from service.kinds.base import Curve, JobContext, JobKind
+from service.kinds.base import Curve, JobContext, JobKind, KindParams
 
 
-class SleepParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
+class SleepParams(KindParams):
     seconds: float = Field(1.0, ge=0, le=600, description="Total time to sleep.")
     steps: int = Field(10, ge=1, le=10_000, description="Progress reports (and cancel checks).")
     fail_at: float | None = Field(None, ge=0, le=1, description="Raise a numerical error at this fraction.")
