@@ -19,9 +19,11 @@ Errors are RFC 9457 problem details (`application/problem+json`)."""
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
-    """Build the app (routers, problem handlers, OpenAPI patch) on the data directory of ``settings``.
+    """Build the app (routers, problem handlers, OpenAPI patch) configured by ``settings``.
 
-    Limits and queue settings are read from the process settings (``get_settings()``) where used.
+    ``settings`` (default: the process settings from the environment) is the app's only configuration:
+    it is kept in ``app.state.settings``, and routes take it as ``SettingsDep`` (data directory, limits,
+    broker and queue, test kinds), so two apps in one process with different settings are independent.
     """
     settings = settings or get_settings()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -36,6 +38,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             {"name": "health", "description": "Liveness and readiness."},
         ],
     )
+    app.state.settings = settings
     app.state.storage = Storage(settings.data_dir)
     install_problem_handlers(app)
     for r in routers():

@@ -113,10 +113,11 @@ def stop(rid: str, conn: redis.Redis | None = None) -> str:
     return status.value if status is not None else "unknown"
 
 
-def cancel(job_id: str, attempt: int) -> None:
+def cancel(job_id: str, attempt: int, settings: Settings | None = None) -> None:
     """Stop the attempt of a canceled job (dequeue it or kill its work horse); drop it from the worklist."""
-    stop(rq_id(job_id, attempt))
-    deactivate(job_id)
+    conn = connection(settings)
+    stop(rq_id(job_id, attempt), conn)
+    deactivate(job_id, conn)
 
 
 def ping(settings: Settings | None = None) -> bool:

@@ -20,7 +20,7 @@ from service.jobs import new_job_doc
 from service.kinds import RecordInfo, SubmissionError, get_kind, registry
 from service.problems import TYPE_BASE, ProblemError, clean_errors
 from service.schemas import JobSpec
-from service.settings import get_settings
+from service.settings import Settings
 from service.storage import NotFound, Storage
 
 
@@ -28,14 +28,14 @@ def _invalid(detail: str, errors: list[dict[str, Any]]) -> ProblemError:
     return ProblemError(422, "Invalid job", detail, type_=TYPE_BASE + "invalid-job", errors=errors)
 
 
-def validate_spec(storage: Storage, spec: JobSpec, loc: list[Any]) -> dict[str, Any]:
-    """Check a job spec against the kind and the record; returns the effective params.
+def validate_spec(storage: Storage, settings: Settings, spec: JobSpec, loc: list[Any]) -> dict[str, Any]:
+    """Check a job spec against the kind (as ``settings`` enable and limit it) and the record.
 
-    Raises ``ProblemError(422)`` with field-level ``errors`` located under ``loc``.
+    Returns the effective params; raises ``ProblemError(422)`` with field-level ``errors`` under ``loc``.
     """
-    kind = get_kind(spec.kind)
+    kind = get_kind(spec.kind, settings)
     if kind is None:
-        known = sorted(registry())
+        known = sorted(registry(settings))
         raise _invalid(
             f"unknown job kind {spec.kind[:100]!r}; known kinds: {known}",
             [{"loc": [*loc, "kind"], "msg": f"unknown kind; expected one of {known}", "type": "enum"}],
@@ -98,7 +98,7 @@ def validate_spec(storage: Storage, spec: JobSpec, loc: list[Any]) -> dict[str, 
     if errors:
         raise _invalid("; ".join(e["msg"] for e in errors), errors)
     try:
-        params = kind.params_model(**spec.params)
+        params = kind.params_model.model_validate(spec.params, context={"settings": settings})
     except ValidationError as exc:
         errs = clean_errors(exc.errors())
         for e in errs:
@@ -193,24 +193,26 @@ def _job_doc(job_id: str, spec: JobSpec, params: dict[str, Any]) -> dict[str, An
     )
 
 
-def _queue_or_withdraw(storage: Storage, docs: list[dict[str, Any]]) -> None:
+def _queue_or_withdraw(storage: Storage, settings: Settings, docs: list[dict[str, Any]]) -> None:
     """Queue the first attempt of every job; if the broker fails, delete them all (503)."""
     try:
         for doc in docs:
-            q.enqueue(doc["id"], 1)
+            q.enqueue(doc["id"], 1, settings)
     except redis.RedisError as exc:
         for doc in docs:  # attempts already queued find no document and do nothing
             storage.delete_job(doc["id"])
         raise _broker_down(exc) from None
 
 
-def submit(storage: Storage, spec: JobSpec, idempotency_key: str | None = None) -> dict[str, Any]:
-    """Validate, store and queue one job; returns its document.
+def submit(
+    storage: Storage, settings: Settings, spec: JobSpec, idempotency_key: str | None = None
+) -> dict[str, Any]:
+    """Validate, store and queue one job (on the broker and queue of ``settings``); returns its document.
 
     With an ``idempotency_key`` already used for the same spec, the first job's document is returned
     and nothing new is queued; used for a different spec, ``422``.
     """
-    params = validate_spec(storage, spec, ["body"])
+    params = validate_spec(storage, settings, spec, ["body"])
     job_id = _new_id() if idempotency_key is None else _idempotent_id(idempotency_key)
     doc = _job_doc(job_id, spec, params)
     if not storage.create_job(doc):
@@ -225,13 +227,13 @@ def submit(storage: Storage, spec: JobSpec, idempotency_key: str | None = None) 
                 job_id=job_id,
             )
         return first
-    _queue_or_withdraw(storage, [doc])
+    _queue_or_withdraw(storage, settings, [doc])
     return doc
 
 
-def submit_batch(storage: Storage, specs: list[JobSpec]) -> list[dict[str, Any]]:
+def submit_batch(storage: Storage, settings: Settings, specs: list[JobSpec]) -> list[dict[str, Any]]:
     """All or nothing: every spec is validated first; if one is refused, none is stored or queued."""
-    limit = get_settings().max_batch
+    limit = settings.max_batch
     if len(specs) > limit:
         raise ProblemError(
             413,
@@ -239,9 +241,9 @@ def submit_batch(storage: Storage, specs: list[JobSpec]) -> list[dict[str, Any]]
             f"{len(specs)} jobs in one batch; the limit is {limit} (SYSID_MAX_BATCH)",
             type_=TYPE_BASE + "batch-too-large",
         )
-    all_params = [validate_spec(storage, spec, ["body", "jobs", i]) for i, spec in enumerate(specs)]
+    all_params = [validate_spec(storage, settings, spec, ["body", "jobs", i]) for i, spec in enumerate(specs)]
     docs = [_job_doc(_new_id(), spec, params) for spec, params in zip(specs, all_params, strict=True)]
     for doc in docs:
         storage.create_job(doc)
-    _queue_or_withdraw(storage, docs)
+    _queue_or_withdraw(storage, settings, docs)
     return docs

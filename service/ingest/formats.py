@@ -8,7 +8,6 @@ from service.ingest import Limits, RawRecord, Record, finalize
 from service.ingest.csv_format import parse_csv
 from service.ingest.json_format import parse_json
 from service.ingest.mcap_format import parse_mcap
-from service.settings import get_settings
 
 RecordFormat = Literal["json", "csv", "mcap"]
 
@@ -53,9 +52,12 @@ def parse_record(
     resample: str | None,
     time_column: str | None,
     charset: str | None = None,
+    limits: Limits | None = None,
 ) -> Record:
-    """Parse ``data`` in format ``fmt`` and apply the checks all formats share (``IngestError`` if bad)."""
-    s = get_settings()
+    """Parse ``data`` in format ``fmt`` and apply the checks all formats share (``IngestError`` if bad).
+
+    ``limits``: samples, channels and the uniformity tolerance (the app's settings); default ``Limits()``.
+    """
     raw: RawRecord
     if fmt == "json":
         raw = parse_json(data)
@@ -65,4 +67,4 @@ def parse_record(
         raw = parse_csv(data, dt=dt, t0=t0, time_column=time_column, name=name, encoding=charset)
     else:
         raw = parse_mcap(data, resample=resample, name=name)
-    return finalize(raw, resample=resample, limits=Limits(s.max_samples, s.max_channels, s.time_tolerance))
+    return finalize(raw, resample=resample, limits=limits)

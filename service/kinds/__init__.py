@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from importlib import import_module
+from typing import TYPE_CHECKING
 
 from service.kinds.base import (
     Curve,
@@ -13,6 +14,9 @@ from service.kinds.base import (
     RecordInfo,
     SubmissionError,
 )
+
+if TYPE_CHECKING:
+    from service.settings import Settings
 
 # name -> module defining KIND. Registering a kind = adding its line here.
 KIND_MODULES: dict[str, str] = {
@@ -29,12 +33,12 @@ TEST_KIND_MODULES: dict[str, str] = {
 _cache: dict[str, JobKind] = {}
 
 
-def registry() -> dict[str, JobKind]:
-    """All enabled kinds by name (modules imported on first use)."""
+def registry(settings: Settings | None = None) -> dict[str, JobKind]:
+    """All kinds enabled by ``settings`` (default: the process settings) by name; imported on first use."""
     from service.settings import get_settings
 
     modules = dict(KIND_MODULES)
-    if get_settings().test_kinds:
+    if (settings or get_settings()).test_kinds:
         modules.update(TEST_KIND_MODULES)
     out = {}
     for name, module in modules.items():
@@ -47,9 +51,9 @@ def registry() -> dict[str, JobKind]:
     return out
 
 
-def get_kind(name: str) -> JobKind | None:
-    """The kind called ``name``, or None."""
-    return registry().get(name)
+def get_kind(name: str, settings: Settings | None = None) -> JobKind | None:
+    """The kind called ``name`` if ``settings`` enable it, or None."""
+    return registry(settings).get(name)
 
 
 __all__ = [

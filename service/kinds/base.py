@@ -33,6 +33,10 @@ class KindParams(BaseModel):
     as pydantic's strict mode does), a number field takes a JSON number (an integer such as ``2`` is a
     number; ``true`` and ``"2"`` are not), a boolean field takes ``true``/``false`` only, a string
     field a string. Names and defaults are the library function's arguments.
+
+    At submission the model is validated with ``context={"settings": <the app's Settings>}``, so a
+    validator can apply a service limit (``order_sweep``: ``SYSID_MAX_ORDER``); elsewhere (the worker,
+    a notebook) there is no context.
     """
 
     model_config = ConfigDict(strict=True, extra="forbid")

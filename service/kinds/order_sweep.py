@@ -5,7 +5,8 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field, ValidationInfo, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from service.kinds.base import Curve, JobContext, JobKind, KindParams, RecordInfo, SubmissionError
 
@@ -40,6 +41,24 @@ class OrderSweepParams(KindParams):
         1, ge=0, le=50, description="Order m of the AR noise model C under estimator=fmls (ignored for ls)."
     )
 
+    @field_validator("max_order")
+    @classmethod
+    def _service_limit(cls, max_order: int, info: ValidationInfo) -> int:
+        """At submission (validation context ``settings``): at most SYSID_MAX_ORDER and the library limit."""
+        settings = (info.context or {}).get("settings")
+        if settings is None:  # the worker, a notebook: the library checks its own limit
+            return max_order
+        from sysid.order_sweep import MAX_ORDER_LIMIT
+
+        limit = min(settings.max_order, MAX_ORDER_LIMIT)
+        if max_order > limit:
+            raise PydanticCustomError(
+                "less_than_equal",
+                "max_order {max_order} exceeds this service's limit of {le} (SYSID_MAX_ORDER)",
+                {"max_order": max_order, "le": limit},
+            )
+        return max_order
+
     @model_validator(mode="after")
     def _orders(self) -> OrderSweepParams:
         if self.min_order > self.max_order:
@@ -50,15 +69,8 @@ class OrderSweepParams(KindParams):
 def check(
     record: RecordInfo, inputs: list[str], outputs: list[str], references: list[str], params: OrderSweepParams
 ) -> None:
-    from service.settings import get_settings
-    from sysid.order_sweep import MAX_ORDER_LIMIT, required_samples
+    from sysid.order_sweep import required_samples
 
-    limit = min(get_settings().max_order, MAX_ORDER_LIMIT)
-    if params.max_order > limit:
-        raise SubmissionError(
-            f"max_order {params.max_order} exceeds this service's limit of {limit} (SYSID_MAX_ORDER)",
-            [{"loc": ["params", "max_order"], "msg": f"must be <= {limit}", "type": "less_than_equal"}],
-        )
     m = params.noise_order if params.estimator == "fmls" else 0
     need = required_samples(params.max_order, params.delay, m)
     if record.n_samples < need:

@@ -6,7 +6,7 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
 from service import queue as q
-from service.dependencies import StorageDep
+from service.dependencies import SettingsDep, StorageDep
 from service.problems import TYPE_BASE, problem_response
 from service.schemas import Health
 
@@ -19,10 +19,10 @@ def healthz() -> dict[str, str]:
 
 
 @router.get("/readyz", response_model=Health, summary="Broker and storage are reachable", responses={503: {}})
-def readyz(storage: StorageDep) -> JSONResponse:
+def readyz(storage: StorageDep, settings: SettingsDep) -> JSONResponse:
     checks: dict[str, str] = {}
     try:
-        q.ping()
+        q.ping(settings)
         checks["broker"] = "ok"
     except Exception as exc:  # any failure means "not ready"
         checks["broker"] = f"unreachable: {type(exc).__name__}: {exc}"

@@ -12,7 +12,7 @@ from fastapi.responses import FileResponse, JSONResponse
 
 from service import curves, pagination, submission
 from service import queue as q
-from service.dependencies import StorageDep
+from service.dependencies import SettingsDep, StorageDep
 from service.jobs import is_terminal, now_iso, public_view
 from service.kinds import Curve
 from service.problems import TYPE_BASE, ProblemError
@@ -27,6 +27,7 @@ from service.schemas import (
     JobStatus,
     JobView,
 )
+from service.settings import Settings
 from service.storage import NotFound, Storage
 
 log = logging.getLogger("sysid.jobs")
@@ -65,6 +66,7 @@ def _accepted(doc: dict[str, Any]) -> JSONResponse:
 )
 def submit_job(
     storage: StorageDep,
+    settings: SettingsDep,
     spec: JobSpec,
     idempotency_key: Annotated[
         str | None,
@@ -76,7 +78,7 @@ def submit_job(
     ] = None,
 ) -> JSONResponse:
     """Validate and queue a job: ``202`` with the job and ``Location: /v1/jobs/{id}``."""
-    return _accepted(submission.submit(storage, spec, idempotency_key))
+    return _accepted(submission.submit(storage, settings, spec, idempotency_key))
 
 
 @router.post(
@@ -86,9 +88,9 @@ def submit_job(
     summary="Submit several jobs",
     responses={413: {}, 422: {}, 503: {}},
 )
-def submit_batch(storage: StorageDep, batch: BatchSpec) -> JSONResponse:
+def submit_batch(storage: StorageDep, settings: SettingsDep, batch: BatchSpec) -> JSONResponse:
     """All-or-nothing: every spec is validated first; if one is refused, none is queued."""
-    docs = submission.submit_batch(storage, batch.jobs)
+    docs = submission.submit_batch(storage, settings, batch.jobs)
     return JSONResponse({"jobs": [public_view(d) for d in docs]}, status_code=202)
 
 
@@ -120,13 +122,13 @@ def get_job(doc: JobDoc) -> dict[str, Any]:
     summary="Cancel a job",
     responses={404: {}, 409: {}},
 )
-def cancel_job(storage: StorageDep, doc: JobDoc) -> JSONResponse:
+def cancel_job(storage: StorageDep, settings: SettingsDep, doc: JobDoc) -> JSONResponse:
     """Cancel a queued job, or stop a running one (its work horse is killed); the job ends ``canceled``."""
-    doc = _cancel(storage, doc["id"])
+    doc = _cancel(storage, settings, doc["id"])
     return JSONResponse(public_view(doc), status_code=202, headers={"Location": f"/v1/jobs/{doc['id']}"})
 
 
-def _cancel(storage: Storage, job_id: str) -> dict[str, Any]:
+def _cancel(storage: Storage, settings: Settings, job_id: str) -> dict[str, Any]:
     """Mark the job ``canceled`` and stop its attempt; ``409`` if it had already finished."""
 
     def change(doc: dict[str, Any]) -> dict[str, Any]:
@@ -150,19 +152,19 @@ def _cancel(storage: Storage, job_id: str) -> dict[str, Any]:
 
     doc = storage.update_job(job_id, change)
     try:
-        q.cancel(job_id, doc["attempt"])
+        q.cancel(job_id, doc["attempt"], settings)
     except redis.RedisError as exc:  # the worker notices the canceled document at its next progress step
         log.warning("cancel of %s: broker unreachable (%s); relying on the job's own check", job_id, exc)
     return doc
 
 
 @router.delete("/{job_id}", status_code=204, summary="Delete a job and its results", responses={404: {}})
-def delete_job(storage: StorageDep, doc: JobDoc) -> Response:
+def delete_job(storage: StorageDep, settings: SettingsDep, doc: JobDoc) -> Response:
     """Delete a job with its result, curves and artifacts (a queued or running job is canceled first)."""
     job_id = doc["id"]
     if not is_terminal(doc):
         with contextlib.suppress(ProblemError):  # it finished meanwhile
-            _cancel(storage, job_id)
+            _cancel(storage, settings, job_id)
     try:
         storage.delete_job(job_id)
     except NotFound:

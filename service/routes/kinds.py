@@ -6,6 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter
 
+from service.dependencies import SettingsDep
 from service.kinds import registry
 from service.schemas import KindInfo
 
@@ -13,7 +14,7 @@ router = APIRouter(prefix="/v1/kinds", tags=["kinds"])
 
 
 @router.get("", response_model=list[KindInfo], summary="Job kinds and their params")
-def list_kinds() -> list[dict[str, Any]]:
+def list_kinds(settings: SettingsDep) -> list[dict[str, Any]]:
     return [
         {
             "name": k.name,
@@ -23,5 +24,5 @@ def list_kinds() -> list[dict[str, Any]]:
             "references": list(k.references),
             "params_schema": k.params_model.model_json_schema(),
         }
-        for k in registry().values()
+        for k in registry(settings).values()
     ]

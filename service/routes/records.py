@@ -12,13 +12,12 @@ from fastapi.responses import JSONResponse, StreamingResponse
 
 from service import pagination
 from service.csv_export import csv_chunks, csv_header
-from service.dependencies import StorageDep
-from service.ingest import IngestError
+from service.dependencies import SettingsDep, StorageDep
+from service.ingest import IngestError, Limits
 from service.ingest.formats import RecordFormat, detect_format, parse_record
 from service.problems import TYPE_BASE, ProblemError
 from service.records import public_summary, save_new_record
 from service.schemas import RecordPage, RecordSummary
-from service.settings import get_settings
 from service.storage import NotFound
 
 router = APIRouter(prefix="/v1/records", tags=["records"])
@@ -160,6 +159,7 @@ async def _read_upload(request: Request, limit: int) -> _Upload:
 async def upload_record(
     request: Request,
     storage: StorageDep,
+    settings: SettingsDep,
     dt: Annotated[
         float | None,
         Query(gt=0, allow_inf_nan=False, description="Sample time (s) for CSV without a time column."),
@@ -178,10 +178,11 @@ async def upload_record(
     ] = None,
 ) -> JSONResponse:
     """Upload a record as JSON, CSV, MCAP or a multipart form with a ``file`` part."""
-    up = await _read_upload(request, get_settings().max_upload_bytes)
+    up = await _read_upload(request, settings.max_upload_bytes)
+    limits = Limits(settings.max_samples, settings.max_channels, settings.time_tolerance)
     try:
         rec = await run_in_threadpool(
-            parse_record, up.format, up.data, dt, t0, name, resample, time_column, up.charset
+            parse_record, up.format, up.data, dt, t0, name, resample, time_column, up.charset, limits
         )
     except IngestError as exc:
         raise ProblemError(

@@ -16,11 +16,10 @@ from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 
 from service.csv_export import csv_chunks
-from service.dependencies import StorageDep
+from service.dependencies import SettingsDep, StorageDep
 from service.ingest import Record
 from service.problems import TYPE_BASE, ProblemError
 from service.records import public_summary, save_new_record
-from service.settings import get_settings
 
 router = APIRouter(prefix="/v1/signals", tags=["signals"])
 
@@ -74,6 +73,7 @@ def _check_finite(amplitude: float, offset: float, dt: float, n: int) -> None:
 )
 def get_prbs(
     storage: StorageDep,
+    settings: SettingsDep,
     bits: Annotated[
         int, Query(ge=3, le=24, description="Shift-register length; period 2^bits - 1 chips.")
     ] = 10,
@@ -94,7 +94,7 @@ def get_prbs(
     """Generate ``sysid.signals.prbs(bits, amplitude=, clock=, periods=, offset=)`` sampled at ``dt``."""
     from sysid.signals import prbs
 
-    limit = get_settings().max_samples
+    limit = settings.max_samples
     n = (2**bits - 1) * clock * periods
     if n > limit:
         raise _too_long(n, limit)
