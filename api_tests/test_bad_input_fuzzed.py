@@ -299,6 +299,23 @@ def test_job_body_of_another_media_type_is_415(api: httpx.Client, good_record: d
     assert_problem(r, 415, "application/json")
 
 
+def test_job_body_over_the_json_limit_is_413(api: httpx.Client, good_record: dict) -> None:
+    limit = 1024 * 1024  # SYSID_MAX_JSON_BODY_BYTES' default (the stack does not set it)
+    pad = " " * limit  # whitespace: still valid JSON, only too long
+    spec = '{"kind": "order_sweep", "record_id": "%s", "inputs": ["u"], "outputs": ["y"]}' % good_record["id"]
+    n_before = _n_jobs(api)
+    r = api.post("/v1/jobs", content=(spec + pad).encode(), headers={"content-type": J})
+    p = assert_problem(r, 413, "SYSID_MAX_JSON_BODY_BYTES", str(limit), f"the body is {len(spec) + limit}")
+    assert p["limit_bytes"] == limit
+    chunks = (c.encode() for c in ['{"jobs": [', spec, *[" " * 65536] * 32, "]}"])  # no Content-Length
+    r = api.post("/v1/jobs/batch", content=chunks, headers={"content-type": J})
+    assert_problem(r, 413, "exceeds the limit", "SYSID_MAX_JSON_BODY_BYTES")
+    assert _n_jobs(api) == n_before
+    r = api.post("/v1/jobs", content=(spec + " " * 1000).encode(), headers={"content-type": J})
+    assert r.status_code == 202, r.text  # padding under the limit is just JSON whitespace
+    wait_for(api, r.json()["id"])
+
+
 def test_output_that_is_also_an_input_is_refused(api: httpx.Client, good_record: dict) -> None:
     spec = {"kind": "order_sweep", "record_id": good_record["id"], "inputs": ["u"], "outputs": ["u"]}
     assert_problem(api.post("/v1/jobs", json=spec), 422, "'u'", "outputs and as inputs")

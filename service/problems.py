@@ -301,8 +301,8 @@ def patch_openapi(app: FastAPI, extra_models: tuple[type[BaseModel], ...] = ()) 
                     continue
                 responses = op["responses"]
                 codes = set(responses) | {"422", "500"}
-                if "requestBody" in op:  # unparseable body (400), body of another media type (415)
-                    codes |= {"400", "415"}
+                if "requestBody" in op:  # unparseable (400), too large (413), another media type (415)
+                    codes |= {"400", "413", "415"}
                 for code in sorted(codes):
                     if code.startswith(("4", "5")):
                         entry = responses.setdefault(code, {"description": _TITLES.get(int(code), "Error")})

@@ -23,6 +23,7 @@ class Settings(BaseSettings):
 
     # limits
     max_upload_bytes: int = Field(512 * 1024 * 1024, validation_alias="SYSID_MAX_UPLOAD_BYTES")
+    max_json_body_bytes: int = Field(1024 * 1024, ge=0, validation_alias="SYSID_MAX_JSON_BODY_BYTES")
     max_samples: int = Field(10_000_000, validation_alias="SYSID_MAX_SAMPLES")
     max_channels: int = Field(256, validation_alias="SYSID_MAX_CHANNELS")
     max_order: int = Field(100, validation_alias="SYSID_MAX_ORDER")

@@ -8,9 +8,10 @@ from fastapi.responses import JSONResponse
 from service import queue as q
 from service.dependencies import SettingsDep, StorageDep
 from service.problems import TYPE_BASE, problem_response
+from service.routes.body import JSONBodyRoute
 from service.schemas import Health
 
-router = APIRouter(tags=["health"])
+router = APIRouter(tags=["health"], route_class=JSONBodyRoute)
 
 
 @router.get("/healthz", response_model=Health, summary="The API process is up")

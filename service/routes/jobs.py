@@ -16,6 +16,7 @@ from service.dependencies import SettingsDep, StorageDep
 from service.jobs import is_terminal, now_iso, public_view
 from service.kinds import Curve
 from service.problems import TYPE_BASE, ProblemError
+from service.routes.body import JSONBodyRoute
 from service.schemas import (
     ArtifactList,
     BatchResult,
@@ -31,7 +32,7 @@ from service.settings import Settings
 from service.storage import NotFound, Storage
 
 log = logging.getLogger("sysid.jobs")
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], route_class=JSONBodyRoute)
 
 
 def _job_not_found(job_id: str) -> ProblemError:

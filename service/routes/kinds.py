@@ -8,9 +8,10 @@ from fastapi import APIRouter
 
 from service.dependencies import SettingsDep
 from service.kinds import registry
+from service.routes.body import JSONBodyRoute
 from service.schemas import KindInfo
 
-router = APIRouter(prefix="/v1/kinds", tags=["kinds"])
+router = APIRouter(prefix="/v1/kinds", tags=["kinds"], route_class=JSONBodyRoute)
 
 
 @router.get("", response_model=list[KindInfo], summary="Job kinds and their params")

@@ -17,10 +17,11 @@ from service.ingest import IngestError, Limits
 from service.ingest.formats import RecordFormat, detect_format, parse_record
 from service.problems import TYPE_BASE, ProblemError
 from service.records import public_summary, save_new_record
+from service.routes.body import JSONBodyRoute, read_body, replayed
 from service.schemas import RecordPage, RecordSummary
 from service.storage import NotFound
 
-router = APIRouter(prefix="/v1/records", tags=["records"])
+router = APIRouter(prefix="/v1/records", tags=["records"], route_class=JSONBodyRoute)
 
 _UPLOAD_BODY = {
     "required": True,
@@ -45,29 +46,6 @@ def _not_found(record_id: str) -> ProblemError:
     )
 
 
-async def _read_body(request: Request, limit: int) -> bytes:
-    declared = request.headers.get("content-length")
-    if declared and declared.isdigit() and int(declared) > limit:
-        raise ProblemError(
-            413,
-            "Content too large",
-            f"the body is {declared} bytes; the limit is {limit} (SYSID_MAX_UPLOAD_BYTES)",
-            type_=TYPE_BASE + "too-large",
-        )
-    chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise ProblemError(
-                413,
-                "Content too large",
-                f"the body exceeds the limit of {limit} bytes (SYSID_MAX_UPLOAD_BYTES)",
-                type_=TYPE_BASE + "too-large",
-            )
-        chunks.append(chunk)
-    return b"".join(chunks)
-
-
 def _charset(content_type: str) -> str | None:
     """The ``charset`` parameter of a content-type header value, if any."""
     for param in content_type.split(";")[1:]:
@@ -79,20 +57,8 @@ def _charset(content_type: str) -> str | None:
 
 async def _multipart_file(request: Request, body: bytes) -> tuple[str, bytes, str | None, str | None]:
     """The ``file`` part of a multipart body: (content type, bytes, filename, charset)."""
-    from starlette.requests import Request as StarletteRequest
-
-    sent = False
-
-    async def receive() -> dict[str, Any]:
-        nonlocal sent
-        if sent:
-            return {"type": "http.request", "body": b"", "more_body": False}
-        sent = True
-        return {"type": "http.request", "body": body, "more_body": False}
-
-    replay = StarletteRequest(request.scope, receive)
     try:
-        form = await replay.form(max_files=1, max_fields=20)
+        form = await replayed(request, body).form(max_files=1, max_fields=20)
     except Exception as exc:  # malformed multipart
         raise ProblemError(400, "Bad request", f"the multipart body could not be parsed: {exc}") from None
     part = form.get("file")
@@ -123,7 +89,7 @@ async def _read_upload(request: Request, limit: int) -> _Upload:
     full_ctype = request.headers.get("content-type", "")
     ctype = full_ctype.split(";")[0].strip().lower()
     charset = _charset(full_ctype)
-    body = await _read_body(request, limit)
+    body = await read_body(request, limit, "SYSID_MAX_UPLOAD_BYTES")
     filename = None
     multipart = ctype == "multipart/form-data"
     if multipart:

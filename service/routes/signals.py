@@ -20,8 +20,9 @@ from service.dependencies import SettingsDep, StorageDep
 from service.ingest import Record
 from service.problems import TYPE_BASE, ProblemError
 from service.records import public_summary, save_new_record
+from service.routes.body import JSONBodyRoute
 
-router = APIRouter(prefix="/v1/signals", tags=["signals"])
+router = APIRouter(prefix="/v1/signals", tags=["signals"], route_class=JSONBodyRoute)
 
 
 def _too_long(n: int, limit: int) -> ProblemError:

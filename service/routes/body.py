@@ -1,0 +1,73 @@
+"""Request bodies: reading one within a size limit (413 beyond it), and the route class for JSON bodies.
+
+FastAPI reads a JSON body whole before any dependency runs, so the limit on JSON bodies sits in the
+route: ``JSONBodyRoute`` reads the body within ``SYSID_MAX_JSON_BODY_BYTES`` (``read_body``, as record
+uploads do within ``SYSID_MAX_UPLOAD_BYTES``) and hands FastAPI a request that replays it. Routes that
+read their own body (the record upload) are left alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Coroutine
+from typing import Any
+
+from fastapi import Request, Response
+from fastapi.routing import APIRoute
+from starlette.types import Message
+
+from service.problems import TYPE_BASE, ProblemError
+
+
+def _too_large(detail: str, limit: int) -> ProblemError:
+    return ProblemError(413, "Content too large", detail, type_=TYPE_BASE + "too-large", limit_bytes=limit)
+
+
+async def read_body(request: Request, limit: int, setting: str) -> bytes:
+    """The request body if it is at most ``limit`` bytes, else a 413 problem naming ``setting``.
+
+    A declared ``Content-Length`` over the limit is refused before reading; otherwise at most ``limit``
+    bytes (plus one chunk) are read before refusing.
+    """
+    declared = request.headers.get("content-length")
+    if declared and declared.isdigit() and int(declared) > limit:
+        raise _too_large(f"the body is {declared} bytes; the limit is {limit} ({setting})", limit)
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise _too_large(f"the body exceeds the limit of {limit} bytes ({setting})", limit)
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def replayed(request: Request, body: bytes) -> Request:
+    """A request on the same scope whose body is ``body`` (already read); later receives go to the client."""
+    sent = False
+
+    async def receive() -> Message:
+        nonlocal sent
+        if sent:
+            return await request.receive()  # e.g. http.disconnect
+        sent = True
+        return {"type": "http.request", "body": body, "more_body": False}
+
+    return Request(request.scope, receive)
+
+
+class JSONBodyRoute(APIRoute):
+    """A route whose JSON body FastAPI parses reads it within the app's ``max_json_body_bytes`` first.
+
+    Use it as the ``route_class`` of every router; a route without a body field is unchanged.
+    """
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+        if self.body_field is None:
+            return handler
+
+        async def bounded(request: Request) -> Response:
+            limit = request.app.state.settings.max_json_body_bytes
+            body = await read_body(request, limit, "SYSID_MAX_JSON_BODY_BYTES")
+            return await handler(replayed(request, body))
+
+        return bounded
