@@ -205,7 +205,7 @@ def closed_loop_subspace(
     tracker: str = "api", u: ArrayLike | None = None, feedback: ArrayLike | None = None,
     projection_forgetting: float | None = None, b_route: str = "auto",
     validation_start: float | None = None, shift: int = 1, jump_detection: float | None = None,
-    fast_forgetting: float | None = None,
+    fast_forgetting: float | None = None, horizon: float = 0.0,
 ) -> SubspaceResult:
     """Track the state-space model and pseudo-modes of a time-varying closed loop, sample by sample.
 
@@ -233,6 +233,12 @@ def closed_loop_subspace(
         :mod:`~sysid.subspace.trackers`) removes the window-centre part of the lag (on the arm: lag
         ~95 -> ~30 samples, w_d1 MAPE 1.7 -> 0.65 % noise-free) at the price of noise (the end point of
         a linear fit: damping MAPE about 1.5 times API's at SNR 30) and about twice the time a sample.
+    horizon : float
+        With ``tracker="trend"`` only: samples ahead the tracked basis is extrapolated along its fitted
+        drift before the realisation (``W0 + horizon W1``), to compensate the lag that comes after the
+        tracker (Hankel column centre ``(M - 1)/2`` and the projection, ~30 samples on the arm at
+        M = 20). Default 0 (the basis at sample k). On the arm ``horizon`` about ``M`` removes most of
+        what is left of the lag (docs/subspace.md).
     u : array_like, shape (N, references), optional
         Measured plant input; with it ``F`` is estimated from ``u = r - F y`` (least squares) and the
         open-loop modes are reported.
@@ -301,6 +307,11 @@ def closed_loop_subspace(
         raise ValueError(f"fast_forgetting must be in (0, 1]; got {fast_forgetting!r}")
     if tracker not in TRACKERS:
         raise ValueError(f"tracker must be one of {sorted(TRACKERS)}; got {tracker!r}")
+    if isinstance(horizon, bool) or not (isinstance(horizon, (int, float)) and 0 <= horizon <= N):
+        raise ValueError(f"horizon must be a number of samples between 0 and {N}; got {horizon!r}")
+    if horizon and tracker != "trend":
+        raise ValueError(f"horizon needs tracker='trend' (the only tracker that fits a drift); got "
+                         f"tracker={tracker!r}")
     if b_route not in ("auto", "markov", "direct"):
         raise ValueError(f"b_route must be 'auto', 'markov' or 'direct'; got {b_route!r}")
     direct = (m >= order) if b_route == "auto" else (b_route == "direct")
@@ -343,7 +354,7 @@ def closed_loop_subspace(
     T = np.zeros((N, order, order))
     T[:] = np.eye(order)
     run_loop(Rs.ravel(), Ys.ravel(), N, nr, m, M, order, float(forgetting), lam, TRACKERS[tracker],
-             bool(direct), 1e-3, int(shift), float(bf), float(kappa), settle, A, Bs, Cs, T)
+             bool(direct), 1e-3, int(shift), float(bf), float(kappa), settle, float(horizon), A, Bs, Cs, T)
     if shift > 1:
         A[M - 1:] = matrix_root(A[M - 1:], int(shift))
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(Bs)) and np.all(np.isfinite(Cs))):
@@ -383,7 +394,8 @@ def closed_loop_subspace(
     params = {"order": order, "hankel_rows": M, "forgetting": float(forgetting), "tracker": tracker,
               "projection_forgetting": lam, "b_route": "direct" if direct else "markov",
               "validation_start": v0 * float(dt), "shift": int(shift),
-              "jump_detection": jump_detection, "fast_forgetting": bf if jump_detection is not None else None}
+              "jump_detection": jump_detection, "fast_forgetting": bf if jump_detection is not None else None,
+              "horizon": float(horizon)}
     return SubspaceResult(
         dt=float(dt), params=params, time=np.arange(N) * float(dt), frequency_hz=fd,
         natural_frequency_hz=fn, damping_ratio=zeta, A=A, B=B, C=C, settled_index=settle,

@@ -17,10 +17,11 @@ _FM = {"reassoc", "contract", "arcp"}  # SIMD reductions; no nnan/ninf assumptio
 @njit(cache=True, fastmath=_FM)
 def run_loop(rflat: np.ndarray, yflat: np.ndarray, N: int, r: int, m: int, M: int, n: int, beta: float,
              lam: float, code: int, direct_b: bool, prior: float, shift: int,
-             beta_fast: float, kappa: float, settle: int,
+             beta_fast: float, kappa: float, settle: int, horizon: float,
              A_out: np.ndarray, B_out: np.ndarray, C_out: np.ndarray, T_out: np.ndarray) -> None:
     """Fill ``A_out[t], B_out[t], C_out[t]`` (basis of ``W(t)``) and ``T_out[t] = pinv(W(t)) W(t-1)``
-    for ``t = M-1 .. N-1`` from the Hankel column that ends at sample ``t``."""
+    for ``t = M-1 .. N-1`` from the Hankel column that ends at sample ``t``. With the trend tracker the
+    realisation uses its basis extrapolated ``horizon`` samples ahead (``trackers.trend_step``)."""
     p = r * M + 1  # + a constant regressor: offsets in r and y are projected out exactly
     q = m * M
     P = np.eye(p) / prior
@@ -36,6 +37,7 @@ def run_loop(rflat: np.ndarray, yflat: np.ndarray, N: int, r: int, m: int, M: in
         Phi[i, i] = 1e-3
     for i in range(n):
         Cz[i, i] = 1e-3
+    Wh = W.copy()  # the basis the realisation uses (W itself except for the trend tracker's horizon)
     Wprev = W.copy()
     w = np.empty(p)
     z = np.empty(q)
@@ -83,23 +85,24 @@ def run_loop(rflat: np.ndarray, yflat: np.ndarray, N: int, r: int, m: int, M: in
                 e_base = beta * e_base + (1.0 - beta) * out
             if t > settle and hold == 0 and e_fast > kappa * e_base:
                 hold = hold_len
-        Wprev[:, :] = W
+        Wprev[:, :] = Wh
         if code == TREND:
-            trend_step(W, Cz, Phi, z, b_t)
+            trend_step(W, Cz, Phi, z, b_t, Wh, horizon)
         else:
             tracker_step(code, W, Z, z, b_t)
-        shift_a(W, m, A_out[t], shift)
+            Wh[:, :] = W
+        shift_a(Wh, m, A_out[t], shift)
         for i in range(m):
             for j in range(n):
-                C_out[t, i, j] = W[i, j]
+                C_out[t, i, j] = Wh[i, j]
         # basis change from W(t-1) to W(t)
         gram[:, :] = 0.0
         cross[:, :] = 0.0
         for i in range(q):
             for a in range(n):
-                wa = W[i, a]
+                wa = Wh[i, a]
                 for b in range(n):
-                    gram[a, b] += wa * W[i, b]
+                    gram[a, b] += wa * Wh[i, b]
                     cross[a, b] += wa * Wprev[i, b]
         solve_small(gram, cross, T_out[t])
         if direct_b:
@@ -127,21 +130,21 @@ def run_loop(rflat: np.ndarray, yflat: np.ndarray, N: int, r: int, m: int, M: in
                     v = (Pb[i, j] - hb[i] * hb[j] / den) / lam
                     Pb[i, j] = v
                     Pb[j, i] = v
-            # B = C^+ Psi, Psi = Th[:, m:m+r]  (normal equations with C = the first m rows of W)
+            # B = C^+ Psi, Psi = Th[:, m:m+r]  (normal equations with C = the first m rows of Wh)
             for a in range(n):
                 for b in range(n):
                     acc = 0.0
                     for i in range(m):
-                        acc += W[i, a] * W[i, b]
+                        acc += Wh[i, a] * Wh[i, b]
                     gram[a, b] = acc
                 for c in range(r):
                     acc = 0.0
                     for i in range(m):
-                        acc += W[i, a] * Th[i, m + c]
+                        acc += Wh[i, a] * Th[i, m + c]
                     ctp[a, c] = acc
             solve_small(gram, ctp, B_out[t])
         else:
-            markov_b(W, G, m, r, M, B_out[t])
+            markov_b(Wh, G, m, r, M, B_out[t])
 
 
 @njit(cache=True, fastmath=_FM)

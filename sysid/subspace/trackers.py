@@ -30,7 +30,10 @@ lagged slope.) As the time index of every past regressor moves by one each sampl
 and the cross-term ``Cz = sum beta^(k-j) z phi^T`` update exactly as
 ``Phi <- beta T Phi T^T + phi phi^T`` and ``Cz <- beta Cz T^T + z phi^T``, and ``[W0 W1] = Cz Phi^-1``
 (a ``2n x 2n`` solve), ``O(mM n^2)`` a step. The price is noise: the end point of a linear fit has
-about 2.5 times the variance of the window's mean.
+about 2.5 times the variance of the window's mean. With a ``horizon`` h the tracker also hands on
+``W0 + h W1``, the basis extrapolated h samples ahead, to compensate the part of the lag that comes after
+the tracker (the Hankel column's centre and the finite-memory projection, ~30 samples on the arm at
+M = 20); the next step still projects on ``W0``.
 
 All steps are numba kernels that work in place; :class:`SubspaceTracker` is the Python interface.
 """
@@ -225,8 +228,13 @@ def trend_init(W: np.ndarray, prior: float = 1e-3) -> tuple[np.ndarray, np.ndarr
 
 
 @njit(cache=True, fastmath=_FM)
-def trend_step(W: np.ndarray, Cz: np.ndarray, Phi: np.ndarray, x: np.ndarray, beta: float) -> None:
-    """One step of the ``trend`` tracker (module doc), in place on ``W`` (= ``W0``), ``Cz``, ``Phi``."""
+def trend_step(W: np.ndarray, Cz: np.ndarray, Phi: np.ndarray, x: np.ndarray, beta: float,
+               Wh: np.ndarray, horizon: float) -> None:
+    """One step of the ``trend`` tracker (module doc), in place on ``W`` (= ``W0``), ``Cz``, ``Phi``.
+
+    ``Wh`` receives the basis extrapolated ``horizon`` samples ahead, ``W0 + horizon W1`` (``W0`` itself
+    when ``horizon`` is 0); ``W`` stays ``W0``, the basis the next step projects on.
+    """
     q, n = W.shape
     n2 = 2 * n
     s = np.zeros(n)
@@ -254,8 +262,8 @@ def trend_step(W: np.ndarray, Cz: np.ndarray, Phi: np.ndarray, x: np.ndarray, be
             Phi[n + a, b] = beta * (p10 - p00)
             Phi[n + a, n + b] = beta * (p11 - p01 - p10 + p00)
     _symmetrise(Phi)
-    # W0 = Cz (Phi^-1)[:, :n]: Cholesky of Phi (symmetric positive definite), solve for the first n
-    # columns of the inverse (2n x n), then one mM x 2n x n product
+    # W0 = Cz (Phi^-1)[:, :n], W1 = Cz (Phi^-1)[:, n:]: Cholesky of Phi (symmetric positive definite),
+    # solve for the columns of the inverse that are needed (2n x n each), then mM x 2n x n products
     L = np.zeros((n2, n2))
     for j in range(n2):
         d = Phi[j, j]
@@ -268,8 +276,9 @@ def trend_step(W: np.ndarray, Cz: np.ndarray, Phi: np.ndarray, x: np.ndarray, be
             for l in range(j):
                 acc -= L[i, l] * L[j, l]
             L[i, j] = acc / d
-    X = np.zeros((n2, n))
-    for c in range(n):
+    n_cols = n2 if horizon != 0.0 else n
+    X = np.zeros((n2, n_cols))
+    for c in range(n_cols):
         for j in range(n2):  # forward: L y = e_c
             acc = 1.0 if j == c else 0.0
             for l in range(j):
@@ -286,6 +295,15 @@ def trend_step(W: np.ndarray, Cz: np.ndarray, Phi: np.ndarray, x: np.ndarray, be
             for l in range(n2):
                 acc += Cz[i, l] * X[l, j]
             W[i, j] = acc
+    if horizon == 0.0:
+        Wh[:, :] = W
+        return
+    for i in range(q):
+        for j in range(n):
+            acc = 0.0
+            for l in range(n2):
+                acc += Cz[i, l] * X[l, n + j]
+            Wh[i, j] = W[i, j] + horizon * acc
 
 
 @njit(cache=True, fastmath=_FM)
@@ -336,7 +354,7 @@ class SubspaceTracker:
         """Feed one vector z(k); return the updated basis ``W(k)``."""
         x = np.ascontiguousarray(z, dtype=float)
         if self.code == TREND:
-            trend_step(self.W, self.Cz, self.Phi, x, self.forgetting)
+            trend_step(self.W, self.Cz, self.Phi, x, self.forgetting, self.W.copy(), 0.0)
         else:
             tracker_step(self.code, self.W, self.Z, x, self.forgetting)
         return self.W

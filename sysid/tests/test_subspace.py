@@ -144,10 +144,20 @@ def _mape(est, true, start):
     return 100 * np.mean(np.abs(est[start:] - true[start:]) / np.abs(true[start:]), axis=0)
 
 
-def _arm_trial(seed, snr, tracker="api"):
+# Settings of the arm acceptance: the paper's (API, M = 20, beta = 0.98), the trend tracker at the same
+# forgetting, and the best trend setting measured (docs/subspace.md): a longer tracker memory (0.9875),
+# a shorter projection memory (0.97) and a horizon of 21 samples for the lag after the tracker
+ARM_SETTINGS = {
+    "api": {"tracker": "api"},
+    "trend": {"tracker": "trend"},
+    "trend_tuned": {"tracker": "trend", "forgetting": 0.9875, "projection_forgetting": 0.97, "horizon": 21},
+}
+
+
+def _arm_trial(seed, snr, setting="api"):
     rec = ex.two_link_arm(seed, snr=snr)
-    res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=20, forgetting=0.98,
-                               tracker=tracker)
+    kw = {"forgetting": 0.98} | ARM_SETTINGS[setting]
+    res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=20, **kw)
     fd, z = rec.true_modes()
     s = len(rec.r) // 20  # after the first 5 % of samples
     assert not np.isnan(res.frequency_hz[s:]).any()
@@ -155,19 +165,21 @@ def _arm_trial(seed, snr, tracker="api"):
     return np.array([f_err[0], z_err[0], f_err[1], z_err[1]])
 
 
-def _arm_errors(snr, trials, tracker="api"):
-    return np.array([_arm_trial(seed, snr, tracker) for seed in range(trials)])
+def _arm_errors(snr, trials, setting="api"):
+    return np.array([_arm_trial(seed, snr, setting) for seed in range(trials)])
 
 
-def _check_arm(snr, trials, tracker="api"):
-    errs = _arm_errors(snr, trials, tracker)
+def _check_arm(snr, trials, setting="api"):
+    errs = _arm_errors(snr, trials, setting)
     paper = np.array(TABLE2[snr])
     assert np.all(errs <= paper), (snr, errs)  # no single trial worse than the paper
     mean = errs.mean(axis=0)
-    # 5x below the paper: met for w_d2 and zeta2 at every SNR (both trackers) and for zeta1 at SNR 50/30
+    # 5x below the paper: met for w_d2 and zeta2 at every SNR (all settings) and for zeta1 at SNR 50/30
     # (API); w_d1 carries the tracking lag (see test_arm_w_d1_five_times_below_paper, docs/subspace.md)
     assert mean[2] <= paper[2] / 5 and mean[3] <= paper[3] / 5, (snr, mean)
-    if tracker == "trend":  # lag removed: w_d1 3.8-4.1x, zeta1 3.9-5.3x below the paper
+    if setting == "trend_tuned":  # 4.7-5.3x below the paper on every figure (5x missed by up to 7 %)
+        assert np.all(mean <= paper / 4.5), (snr, mean)
+    elif setting == "trend":  # lag removed: w_d1 3.8-4.1x, zeta1 3.9-5.3x below the paper
         assert mean[0] <= paper[0] / 3.5 and mean[1] <= paper[1] / 3.5, (snr, mean)
     else:
         assert mean[1] <= paper[1] / 4, (snr, mean)  # 5x at SNR 50 and 30, 4.3-4.5x noise-free and SNR 100
@@ -177,7 +189,7 @@ def _check_arm(snr, trials, tracker="api"):
 
 @pytest.mark.xfail(strict=True, reason="w_d1 MAPE ~1.7 % (paper 2.84 %): tracking lag (~95 samples: 49 of "
                    "the beta = 0.98 window, ~45 of the pipeline, docs/subspace.md); 5x (0.57 %) not reached "
-                   "(tracker='trend': 0.74 %)")
+                   "(tracker='trend': 0.74 %; the tuned trend setting 0.58 %, ARM_SETTINGS)")
 def test_arm_w_d1_five_times_below_paper():
     errs = _arm_errors(None, 2)
     assert errs[:, 0].mean() <= TABLE2[None][0] / 5
@@ -205,15 +217,19 @@ def _arm_ramp(n=5000, seed=0):
 def test_trend_tracker_removes_the_window_lag():
     # on a constant-rate drift the lag of an estimate is (truth - estimate) / (d truth / dk) samples; API's
     # is beta/(1-beta) = 49 plus ~45 of the pipeline (docs/subspace.md), the trend tracker's basis is
-    # the one at sample k, so only the pipeline's part remains
+    # the one at sample k, so only the pipeline's part remains (~37), and a horizon of h samples takes
+    # about h off that
     dt, r, y, fd = _arm_ramp()
     slope = np.gradient(fd[:, 0])
     lags = {}
-    for tracker in ("api", "trend"):
-        res = closed_loop_subspace(r, y, dt=dt, order=4, hankel_rows=20, forgetting=0.98, tracker=tracker)
-        lags[tracker] = np.mean((fd[2000:3500, 0] - res.frequency_hz[2000:3500, 0]) / slope[2000:3500])
-    assert 85 < lags["api"] < 105, lags
-    assert lags["trend"] < 40, lags
+    for tracker, horizon in (("api", 0), ("trend", 0), ("trend", 20)):
+        res = closed_loop_subspace(r, y, dt=dt, order=4, hankel_rows=20, forgetting=0.98, tracker=tracker,
+                                   horizon=horizon)
+        lags[tracker, horizon] = np.mean((fd[2000:3500, 0] - res.frequency_hz[2000:3500, 0])
+                                         / slope[2000:3500])
+    assert 85 < lags["api", 0] < 105, lags
+    assert lags["trend", 0] < 40, lags
+    assert 15 < lags["trend", 0] - lags["trend", 20] < 25, lags
 
 
 def test_trend_tracker_on_the_arm():
@@ -240,11 +256,11 @@ def test_two_link_arm_reduced(snr):
 
 
 @pytest.mark.skipif(bool(os.environ.get("SYSID_QUICK")), reason="full 20-trial acceptance run (SYSID_QUICK)")
-@pytest.mark.parametrize("tracker", ["api", "trend"])
+@pytest.mark.parametrize("setting", list(ARM_SETTINGS))
 @pytest.mark.parametrize("snr", [None, 100, 50, 30])
-def test_two_link_arm_acceptance(snr, tracker):
-    mean, worst = _check_arm(snr, 20, tracker)
-    print(tracker, "SNR", snr, "mean", np.round(mean, 3), "worst trial", np.round(worst, 3))
+def test_two_link_arm_acceptance(snr, setting):
+    mean, worst = _check_arm(snr, 20, setting)
+    print(setting, "SNR", snr, "mean", np.round(mean, 3), "worst trial", np.round(worst, 3))
 
 
 def test_track_modes_no_swap_no_nyquist_pick():
@@ -294,6 +310,9 @@ def test_result_document_is_json_and_small():
         ({"u": np.zeros((10, 2))}, "samples"),
         ({"feedback": np.zeros((3, 3))}, "feedback"),
         ({"b_route": "direct", "order": 6, "hankel_rows": 5}, "outputs >= order"),
+        ({"horizon": 10}, "horizon needs tracker='trend'"),
+        ({"tracker": "trend", "horizon": -1.0}, "horizon must be"),
+        ({"tracker": "trend", "horizon": float("nan")}, "horizon must be"),
     ],
 )
 def test_bad_input(kwargs, message):
