@@ -35,6 +35,11 @@ class ClosedLoopSubspaceParams(KindParams):
         None, gt=0, le=1, description="Forgetting of the recursive projection; default = forgetting."
     )
     b_route: Literal["auto", "markov", "direct"] = Field("auto", description="How B(k) is found.")
+    horizon: float = Field(
+        0.0, ge=0, le=1_000_000,
+        description="trend tracker only: samples ahead its basis is extrapolated along the fitted drift, to "
+                    "compensate the lag after the tracker (about hankel_rows on the arm; sysid docs).",
+    )
 
     @model_validator(mode="after")
     def _feedback_finite(self) -> ClosedLoopSubspaceParams:
@@ -62,6 +67,10 @@ def check(record: RecordInfo, inputs: list[str], outputs: list[str], references:
         raise SubmissionError(
             f"feedback must be {len(references)} x {m} (references x outputs)",
             [{"loc": ["params", "feedback"], "msg": "wrong shape", "type": "value_error"}])
+    if params.horizon and params.tracker != "trend":
+        raise SubmissionError(
+            f"horizon needs tracker 'trend' (the only tracker that fits a drift); got {params.tracker!r}",
+            [{"loc": ["params", "horizon"], "msg": "only with tracker 'trend'", "type": "value_error"}])
     lam = params.forgetting if params.projection_forgetting is None else params.projection_forgetting
     memory = max(1 / (1 - params.forgetting) if params.forgetting < 1 else record.n_samples / 10,
                  1 / (1 - lam) if lam < 1 else record.n_samples / 10)

@@ -27,7 +27,8 @@ def _ctx(params, with_u=True, n=3000):
 def test_params_defaults_are_the_library_defaults():
     p = ClosedLoopSubspaceParams(order=4, hankel_rows=20)
     assert p.model_dump() == {"order": 4, "hankel_rows": 20, "forgetting": 0.98, "tracker": "api",
-                              "feedback": None, "projection_forgetting": None, "b_route": "auto"}
+                              "feedback": None, "projection_forgetting": None, "b_route": "auto",
+                              "horizon": 0.0}
     with pytest.raises(ValidationError):
         ClosedLoopSubspaceParams(order=4, hankel_rows=20, dt=0.1)
     with pytest.raises(ValidationError):
@@ -46,7 +47,11 @@ def test_check_refuses_what_the_record_cannot_support():
     with pytest.raises(SubmissionError, match="feedback"):
         KIND.check(rec, [], ["y"], ["r"], ClosedLoopSubspaceParams(order=4, hankel_rows=20,
                                                                    feedback=[[1.0, 2.0]]))
+    with pytest.raises(SubmissionError, match="horizon needs tracker 'trend'"):
+        KIND.check(rec, [], ["y"], ["r"], ClosedLoopSubspaceParams(order=4, hankel_rows=20, horizon=20))
     KIND.check(rec, [], ["y"], ["r"], ClosedLoopSubspaceParams(order=4, hankel_rows=20))
+    KIND.check(rec, [], ["y"], ["r"], ClosedLoopSubspaceParams(order=4, hankel_rows=20, tracker="trend",
+                                                               horizon=20))
 
 
 def test_compute_document_curves_artifacts():
