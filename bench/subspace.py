@@ -45,7 +45,8 @@ def main() -> None:
         closed_loop_subspace(rec.r[:2000], rec.y[:2000], dt=rec.dt, order=4, hankel_rows=10, tracker=tr)
     print(f"two-link arm, N = {N} samples, 4 outputs, 2 references, order 4, OPENBLAS_NUM_THREADS="
           f"{os.environ.get('OPENBLAS_NUM_THREADS')}")
-    print(f"{'M':>3} {'API s':>8} {'PAST s':>8} {'FAPI s':>8} {'TREND s':>8} {'TV-ERA s':>9} {'ERA/API':>8} "
+    print(f"{'M':>3} {'API s':>8} {'PAST s':>8} {'FAPI s':>8} {'TREND s':>8} {'TREND+h s':>9} {'TV-ERA s':>9} "
+          f"{'ERA/API':>8} "
           f"{'paper rec':>10} {'paper ERA':>10} {'paper/API':>10}")
     rows = []
     for M in (10, 15, 20):
@@ -53,13 +54,15 @@ def main() -> None:
         for tr in ("api", "past", "fapi", "trend"):
             t[tr] = best_of(lambda tr=tr, M=M: closed_loop_subspace(
                 rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=M, forgetting=0.98, tracker=tr), 5)
+        t["trend_h"] = best_of(lambda M=M: closed_loop_subspace(  # with a horizon (W0 + h W1 as well)
+            rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=M, forgetting=0.98, tracker="trend", horizon=M), 5)
         p = M + 20 - 1
         r_ens, y_ens = ex.two_link_arm_ensemble(2 * 2 * p, 1, snr=50, n_samples=N)
         t["era"] = best_of(lambda M=M, r_ens=r_ens, y_ens=y_ens: tv_era(
             r_ens, y_ens, dt=rec.dt, order=4, hankel_rows=M, hankel_cols=20), 1)
         rows.append((M, t))
         print(f"{M:>3} {t['api']:>8.3f} {t['past']:>8.3f} {t['fapi']:>8.3f} {t['trend']:>8.3f} "
-              f"{t['era']:>9.2f} "
+              f"{t['trend_h']:>9.3f} {t['era']:>9.2f} "
               f"{t['era'] / t['api']:>8.1f} {PAPER_REC[M]:>10.2f} {PAPER_ERA[M]:>10.2f} "
               f"{PAPER_REC[M] / t['api']:>10.0f}")
     api20 = rows[-1][1]["api"]
