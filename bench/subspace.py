@@ -45,9 +45,8 @@ def main() -> None:
         closed_loop_subspace(rec.r[:2000], rec.y[:2000], dt=rec.dt, order=4, hankel_rows=10, tracker=tr)
     print(f"two-link arm, N = {N} samples, 4 outputs, 2 references, order 4, OPENBLAS_NUM_THREADS="
           f"{os.environ.get('OPENBLAS_NUM_THREADS')}")
-    print(f"{'M':>3} {'API s':>8} {'PAST s':>8} {'FAPI s':>8} {'TREND s':>8} {'TREND+h s':>9} {'TV-ERA s':>9} "
-          f"{'ERA/API':>8} "
-          f"{'paper rec':>10} {'paper ERA':>10} {'paper/API':>10}")
+    print(f"{'M':>3} {'API s':>8} {'PAST s':>8} {'FAPI s':>8} {'TREND s':>8} {'TREND+h s':>9} "
+          f"{'TV-ERA s':>9} {'ERA/API':>8} {'paper rec':>10} {'paper ERA':>10} {'paper/API':>10}")
     rows = []
     for M in (10, 15, 20):
         t = {}
