@@ -349,12 +349,13 @@ class SubspaceTracker:
         self.Z = np.eye(order)
         if self.code == TREND:
             self.Cz, self.Phi = trend_init(self.W)
+            self._Wh = np.empty_like(self.W)  # trend_step's extrapolated basis (unused here: horizon 0)
 
     def update(self, z: np.ndarray) -> np.ndarray:
         """Feed one vector z(k); return the updated basis ``W(k)``."""
         x = np.ascontiguousarray(z, dtype=float)
         if self.code == TREND:
-            trend_step(self.W, self.Cz, self.Phi, x, self.forgetting, self.W.copy(), 0.0)
+            trend_step(self.W, self.Cz, self.Phi, x, self.forgetting, self._Wh, 0.0)
         else:
             tracker_step(self.code, self.W, self.Z, x, self.forgetting)
         return self.W
