@@ -1,0 +1,63 @@
+"""Accuracy of closed_loop_subspace settings on the two-link arm: 20-trial MAPE against the 5x target.
+
+Each argument is a JSON object of keyword arguments for ``sysid.closed_loop_subspace`` (M = 20 and
+order 4 are fixed; ``forgetting`` defaults to 0.98). For each setting and SNR (none, 100, 50, 30) it
+prints the mean MAPE % of w_d1, zeta1, w_d2, zeta2 over the trials (after the first 5 % of samples) and
+the ratio to the target (the paper's Table 2 / 5; a ratio above 1 misses). This is the grid of
+docs/subspace.md ("Session 2"); the acceptance test (sysid/tests/test_subspace.py) checks three settings.
+
+Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/subspace_settings.py \\
+        '{"tracker": "trend", "forgetting": 0.9875, "projection_forgetting": 0.97, "horizon": 21}' [more ...]
+     (about 40 s a setting; --trials K for fewer trials)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from sysid.subspace import closed_loop_subspace  # noqa: E402
+from sysid.subspace import examples as ex  # noqa: E402
+
+# the paper's Table 2 (MAPE %, w_d1, zeta1, w_d2, zeta2)
+TABLE2 = {None: (2.8403, 9.7853, 1.3573, 4.7642), 100: (3.3434, 11.6785, 1.9344, 6.3567),
+          50: (3.7443, 22.3465, 2.3689, 6.9557), 30: (4.1446, 26.4785, 2.5853, 9.6801)}
+
+
+def trial_errors(seed: int, snr: float | None, setting: dict) -> np.ndarray:
+    """MAPE % (w_d1, zeta1, w_d2, zeta2) of one seeded arm record after its first 5 % of samples."""
+    rec = ex.two_link_arm(seed, snr=snr)
+    res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=20,
+                               **({"forgetting": 0.98} | setting))
+    fd, z = rec.true_modes()
+    s = len(rec.r) // 20
+    f_err = 100 * np.mean(np.abs(res.frequency_hz[s:] - fd[s:]) / fd[s:], axis=0)
+    z_err = 100 * np.mean(np.abs(res.damping_ratio[s:] - z[s:]) / z[s:], axis=0)
+    return np.array([f_err[0], z_err[0], f_err[1], z_err[1]])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("settings", nargs="+", type=json.loads, help="JSON keyword arguments")
+    parser.add_argument("--trials", type=int, default=20)
+    args = parser.parse_args()
+    for setting in args.settings:
+        print(json.dumps(setting))
+        worst = 0.0
+        for snr in (None, 100, 50, 30):
+            errs = np.array([trial_errors(seed, snr, setting) for seed in range(args.trials)])
+            mean = errs.mean(axis=0)
+            ratio = mean / (np.array(TABLE2[snr]) / 5)
+            worst = max(worst, float(ratio.max()))
+            print(f"  SNR {snr!s:>4}: mean {np.round(mean, 3)}  ratio to target {np.round(ratio, 2)}  "
+                  f"worst trial {np.round(errs.max(axis=0), 2)}")
+        print(f"  largest ratio {worst:.3f} ({'all targets met' if worst <= 1 else 'misses'})")
+
+
+if __name__ == "__main__":
+    main()
