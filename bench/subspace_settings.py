@@ -8,7 +8,7 @@ docs/subspace.md ("Session 2"); the acceptance test (sysid/tests/test_subspace.p
 
 Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/subspace_settings.py \\
         '{"tracker": "trend", "forgetting": 0.9875, "projection_forgetting": 0.97, "horizon": 21}' [more ...]
-     (about 40 s a setting; --trials K for fewer trials)
+     (about 40 s a setting; --trials K for fewer trials; no argument: the tuned trend setting)
 """
 
 from __future__ import annotations
@@ -28,6 +28,9 @@ from sysid.subspace import examples as ex  # noqa: E402
 TABLE2 = {None: (2.8403, 9.7853, 1.3573, 4.7642), 100: (3.3434, 11.6785, 1.9344, 6.3567),
           50: (3.7443, 22.3465, 2.3689, 6.9557), 30: (4.1446, 26.4785, 2.5853, 9.6801)}
 
+# the best setting measured (the acceptance test's trend_tuned), run when no setting is given (make bench)
+TUNED = {"tracker": "trend", "forgetting": 0.9875, "projection_forgetting": 0.97, "horizon": 21}
+
 
 def trial_errors(seed: int, snr: float | None, setting: dict) -> np.ndarray:
     """MAPE % (w_d1, zeta1, w_d2, zeta2) of one seeded arm record after its first 5 % of samples."""
@@ -43,7 +46,8 @@ def trial_errors(seed: int, snr: float | None, setting: dict) -> np.ndarray:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("settings", nargs="+", type=json.loads, help="JSON keyword arguments")
+    parser.add_argument("settings", nargs="*", type=json.loads, default=[TUNED],
+                        help="JSON keyword arguments (default: the tuned trend setting)")
     parser.add_argument("--trials", type=int, default=20)
     args = parser.parse_args()
     for setting in args.settings:
