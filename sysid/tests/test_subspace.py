@@ -1,7 +1,7 @@
 """Closed-loop recursive subspace identification (issue 6, paper 002).
 
-The full 20-trial acceptance run of the two-link arm runs by default (about 25 s);
-``SYSID_QUICK=1`` skips it while developing.
+The full 20-trial acceptance run of the two-link arm (three settings, ARM_SETTINGS) runs by default
+(about 45 s); ``SYSID_QUICK=1`` skips it while developing.
 """
 
 from __future__ import annotations
