@@ -24,10 +24,6 @@ import numpy as np  # noqa: E402
 from sysid.subspace import closed_loop_subspace  # noqa: E402
 from sysid.subspace import examples as ex  # noqa: E402
 
-# the paper's Table 2 (MAPE %, w_d1, zeta1, w_d2, zeta2)
-TABLE2 = {None: (2.8403, 9.7853, 1.3573, 4.7642), 100: (3.3434, 11.6785, 1.9344, 6.3567),
-          50: (3.7443, 22.3465, 2.3689, 6.9557), 30: (4.1446, 26.4785, 2.5853, 9.6801)}
-
 # the best setting measured (the acceptance test's trend_tuned), run when no setting is given (make bench)
 TUNED = {"tracker": "trend", "forgetting": 0.9875, "projection_forgetting": 0.97, "horizon": 21}
 
@@ -37,11 +33,7 @@ def trial_errors(seed: int, snr: float | None, setting: dict) -> np.ndarray:
     rec = ex.two_link_arm(seed, snr=snr)
     res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=20,
                                **({"forgetting": 0.98} | setting))
-    fd, z = rec.true_modes()
-    s = len(rec.r) // 20
-    f_err = 100 * np.mean(np.abs(res.frequency_hz[s:] - fd[s:]) / fd[s:], axis=0)
-    z_err = 100 * np.mean(np.abs(res.damping_ratio[s:] - z[s:]) / z[s:], axis=0)
-    return np.array([f_err[0], z_err[0], f_err[1], z_err[1]])
+    return rec.modal_mape(res.frequency_hz, res.damping_ratio)
 
 
 def main() -> None:
@@ -56,7 +48,7 @@ def main() -> None:
         for snr in (None, 100, 50, 30):
             errs = np.array([trial_errors(seed, snr, setting) for seed in range(args.trials)])
             mean = errs.mean(axis=0)
-            ratio = mean / (np.array(TABLE2[snr]) / 5)
+            ratio = mean / (np.array(ex.PAPER_TABLE2[snr]) / 5)
             worst = max(worst, float(ratio.max()))
             print(f"  SNR {snr!s:>4}: mean {np.round(mean, 3)}  ratio to target {np.round(ratio, 2)}  "
                   f"worst trial {np.round(errs.max(axis=0), 2)}")

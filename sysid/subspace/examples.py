@@ -43,9 +43,13 @@ import numpy as np
 from scipy.linalg import expm, solve_discrete_are, solve_discrete_lyapunov
 from scipy.optimize import minimize
 
-__all__ = ["ClosedLoopRecord", "spring_mass", "two_link_arm", "two_link_arm_ensemble"]
+__all__ = ["PAPER_TABLE2", "ClosedLoopRecord", "spring_mass", "two_link_arm", "two_link_arm_ensemble"]
 
 G_ACC = 9.81
+
+# The paper's Table 2: MAPE % of w_d1, zeta1, w_d2, zeta2 on the two-link arm, by SNR (None = noise-free)
+PAPER_TABLE2 = {None: (2.8403, 9.7853, 1.3573, 4.7642), 100: (3.3434, 11.6785, 1.9344, 6.3567),
+                50: (3.7443, 22.3465, 2.3689, 6.9557), 30: (4.1446, 26.4785, 2.5853, 9.6801)}
 
 
 @dataclass(frozen=True)
@@ -97,6 +101,28 @@ class ClosedLoopRecord:
         z = np.take_along_axis(z, order, axis=1)
         nm = p.shape[1] // 2
         return fd[:, :nm], z[:, :nm]
+
+    def modal_mape(self, frequency_hz: np.ndarray, damping_ratio: np.ndarray,
+                   skip: float = 0.05) -> np.ndarray:
+        """MAPE % of tracked closed-loop modes against the truth, as the paper's Table 2 (eq 24).
+
+        Parameters
+        ----------
+        frequency_hz, damping_ratio : ndarray, shape (N, modes)
+            Estimates per sample (e.g. ``SubspaceResult.frequency_hz`` / ``damping_ratio``).
+        skip : float
+            Fraction of the first samples left out (the tracker settling).
+
+        Returns
+        -------
+        ndarray, shape (2 modes,)
+            ``[w_d1, zeta1, w_d2, zeta2, ...]``; NaN if an estimate is NaN after the skipped part.
+        """
+        fd, z = self.true_modes()
+        s = int(len(self.r) * skip)
+        f_err = 100 * np.mean(np.abs(frequency_hz[s:] - fd[s:]) / fd[s:], axis=0)
+        z_err = 100 * np.mean(np.abs(damping_ratio[s:] - z[s:]) / z[s:], axis=0)
+        return np.column_stack([f_err, z_err]).ravel()
 
 
 def _zoh(Ac: np.ndarray, Bc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -18,9 +18,7 @@ from sysid.subspace.preprocess import batch_projection, hankel_columns, recursiv
 from sysid.subspace.realisation import pole_modes, track_modes
 from sysid.subspace.trackers import TRACKERS, SubspaceTracker
 
-# the paper's Table 2 (MAPE %, w_d1, zeta1, w_d2, zeta2)
-TABLE2 = {None: (2.8403, 9.7853, 1.3573, 4.7642), 100: (3.3434, 11.6785, 1.9344, 6.3567),
-          50: (3.7443, 22.3465, 2.3689, 6.9557), 30: (4.1446, 26.4785, 2.5853, 9.6801)}
+TABLE2 = ex.PAPER_TABLE2  # MAPE %, w_d1, zeta1, w_d2, zeta2
 
 
 def _lti_data(seed=0, N=3000, M=6):
@@ -140,10 +138,6 @@ def test_markov_route_for_b_when_outputs_fewer_than_order():
     assert np.all(res.fit_percent > 99.0)
 
 
-def _mape(est, true, start):
-    return 100 * np.mean(np.abs(est[start:] - true[start:]) / np.abs(true[start:]), axis=0)
-
-
 # Settings of the arm acceptance: the paper's (API, M = 20, beta = 0.98), the trend tracker at the same
 # forgetting, and the best trend setting measured (docs/subspace.md): a longer tracker memory (0.9875),
 # a shorter projection memory (0.97) and a horizon of 21 samples for the lag after the tracker
@@ -158,11 +152,9 @@ def _arm_trial(seed, snr, setting="api"):
     rec = ex.two_link_arm(seed, snr=snr)
     kw = {"forgetting": 0.98} | ARM_SETTINGS[setting]
     res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=20, **kw)
-    fd, z = rec.true_modes()
     s = len(rec.r) // 20  # after the first 5 % of samples
     assert not np.isnan(res.frequency_hz[s:]).any()
-    f_err, z_err = _mape(res.frequency_hz, fd, s), _mape(res.damping_ratio, z, s)
-    return np.array([f_err[0], z_err[0], f_err[1], z_err[1]])
+    return rec.modal_mape(res.frequency_hz, res.damping_ratio)
 
 
 def _arm_errors(snr, trials, setting="api"):
@@ -234,17 +226,7 @@ def test_trend_tracker_removes_the_window_lag():
 
 def test_trend_tracker_on_the_arm():
     # noise-free, 2 trials: w_d1 MAPE 1.7 % (API) -> ~0.7 %; w_d2 and zeta2 stay 5x below the paper
-    errs = []
-    for seed in range(2):
-        rec = ex.two_link_arm(seed)
-        res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=20, forgetting=0.98,
-                                   tracker="trend")
-        fd, z = rec.true_modes()
-        s = len(rec.r) // 20
-        assert not np.isnan(res.frequency_hz[s:]).any()
-        f_err, z_err = _mape(res.frequency_hz, fd, s), _mape(res.damping_ratio, z, s)
-        errs.append([f_err[0], z_err[0], f_err[1], z_err[1]])
-    mean = np.mean(errs, axis=0)
+    mean = _arm_errors(None, 2, "trend").mean(axis=0)
     paper = np.array(TABLE2[None])
     assert mean[0] <= 0.85 and mean[1] <= paper[1] / 4, mean
     assert mean[2] <= paper[2] / 5 and mean[3] <= paper[3] / 5, mean
