@@ -82,6 +82,7 @@ def test_trend_tracker_with_a_horizon_follows_the_drift_closer(api: httpx.Client
     # the tuned trend setting (sysid/tests/test_subspace.py ARM_SETTINGS) against the paper's API setting,
     # on the same record through the API: the mode-1 frequency is closer to the truth
     errors = {}
+    fd, _ = two_link_arm(0, snr=50, n_samples=N).true_modes()
     for params in ({"order": 4, "hankel_rows": 20},
                    {"order": 4, "hankel_rows": 20, "tracker": "trend", "forgetting": 0.9875,
                     "projection_forgetting": 0.97, "horizon": 21}):
@@ -93,7 +94,6 @@ def test_trend_tracker_with_a_horizon_follows_the_drift_closer(api: httpx.Client
         assert doc["resolved_params"]["horizon"] == params.get("horizon", 0)
         freq = api.get(f"/v1/jobs/{job['id']}/curves/frequency").json()
         f1 = np.array([np.nan if v is None else v for v in freq["series"]["mode_1"]])
-        fd, _ = two_link_arm(0, snr=50, n_samples=N).true_modes()
         s = doc["settled_index"]
         errors[params.get("tracker", "api")] = np.nanmean(np.abs(f1[s:] - fd[s:, 0]) / fd[s:, 0])
     assert errors["trend"] < 0.7 * errors["api"], errors
