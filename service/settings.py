@@ -37,6 +37,7 @@ class Settings(BaseSettings):
     heartbeat_interval_s: int = Field(5, ge=1, validation_alias="SYSID_HEARTBEAT_INTERVAL_S")
     stale_after_s: float = Field(20.0, gt=0, validation_alias="SYSID_STALE_AFTER_S")
     worker_ttl_s: int = Field(60, ge=15, validation_alias="SYSID_WORKER_TTL_S")
+    worker_warmup: bool = Field(True, validation_alias="SYSID_WORKER_WARMUP")
 
     # retention (0 = keep until the client deletes it)
     job_retention_days: float = Field(30.0, ge=0, validation_alias="SYSID_JOB_RETENTION_DAYS")

@@ -26,7 +26,14 @@ def main() -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     settings = get_settings()
-    registry()  # import every kind module before forking
+    kinds = registry()  # import every kind module before forking
+    if settings.worker_warmup:  # before registering: every forked horse inherits the compiled kernels
+        from worker.warmup import warm_up
+
+        try:
+            warm_up(kinds)
+        except Exception:  # the worker runs without it (each job then loads its kernels)
+            logging.getLogger("sysid.warmup").exception("warm-up failed; the worker starts without it")
     conn = redis.Redis.from_url(q.redis_url(settings), socket_connect_timeout=5, health_check_interval=15)
     name = f"sysid-{socket.gethostname()}-{os.getpid()}"
     w = Worker(

@@ -1,0 +1,144 @@
+"""The worker's warm-up: every kind's numba kernels have machine code before the worker takes jobs, a job
+then compiles nothing, and a failing warm-up is logged without stopping the worker."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from service.kinds import JobContext, JobKind, registry
+from service.kinds.testing import SleepParams
+from service.settings import Settings, get_settings
+from worker import warmup
+
+
+def _signatures() -> dict[str, int]:
+    return {f"{d.__module__}.{d.__name__}": len(d.signatures) for d in warmup.numba_kernels()}
+
+
+@pytest.fixture(scope="module")
+def warmed() -> warmup.WarmupReport:
+    threads_before = warmup.thread_count()
+    report = warmup.warm_up(registry(Settings(test_kinds=False)))
+    assert report.threads == threads_before  # nothing left running that a fork would lose
+    return report
+
+
+def test_warm_up_gives_every_kind_kernel_machine_code(warmed):
+    assert warmed.failed == ()
+    assert len(warmed.ran) == len(warmup.CASES)
+    sigs = _signatures()
+    for kernel in (
+        "sysid.fmls._nb_core",
+        "sysid.subspace._kernel.run_loop",
+        "sysid.subspace._kernel.simulate",
+        "sysid.subspace.realisation._track",
+    ):
+        assert sigs[kernel] >= 1, (kernel, sigs)
+    assert warmed.kernels_ready == sum(1 for n in sigs.values() if n) and warmed.kernels_total == len(sigs)
+
+
+def _job_context(kind: JobKind, channels, inputs, outputs, references, params) -> JobContext:
+    params = kind.params_model(**params)
+    return JobContext("job", "rec", 0.01, 0.0, channels, inputs, outputs, references, params)
+
+
+def test_a_job_after_the_warm_up_compiles_nothing(warmed):
+    """Jobs unlike the warm-up's cases (lengths, channel counts, params) use the signatures it compiled."""
+    from sysid.subspace.examples import two_link_arm
+
+    kinds = registry(Settings(test_kinds=False))
+    arm = two_link_arm(3, snr=30, n_samples=1200)
+    rng = np.random.default_rng(7)
+    u = rng.standard_normal(1500)
+    y = np.convolve(u, [0.0, 1.0, 0.4])[:1500] + 0.1 * rng.standard_normal(1500)
+    channels = {"u": u, "y": y} | {f"r{i}": arm.r[:, i] for i in range(2)}
+    channels |= {f"y{i}": arm.y[:, i] for i in range(4)} | {f"u{i}": arm.u[:, i] for i in range(2)}
+    arm_channels = {k: v for k, v in channels.items() if k not in ("u", "y")}
+    before = _signatures()
+    jobs = [
+        ("order_sweep", channels, ["u"], ["y"], [], {"max_order": 5, "estimator": "fmls", "noise_order": 2}),
+        ("closed_loop_subspace", arm_channels, [], ["y0", "y1"], ["r0", "r1"],
+         {"order": 2, "hankel_rows": 6, "tracker": "trend", "horizon": 3.0}),
+        ("closed_loop_subspace", arm_channels, ["u0", "u1"], ["y0", "y1", "y2", "y3"], ["r0", "r1"],
+         {"order": 4, "hankel_rows": 8, "tracker": "past", "b_route": "direct"}),
+    ]
+    for name, ch, i, o, r, params in jobs:
+        kinds[name].compute(_job_context(kinds[name], ch, i, o, r, params))
+    assert _signatures() == before
+
+
+def _kind(name: str, compute) -> JobKind:
+    return JobKind(name=name, summary="", params_model=SleepParams, compute=compute, curves=lambda r, c: [])
+
+
+def test_a_failing_case_is_logged_and_the_others_still_run(caplog):
+    calls: list[str] = []
+
+    def broken(ctx: JobContext) -> None:
+        raise FloatingPointError("kernel blew up")
+
+    kinds = {"broken": _kind("broken", broken), "fine": _kind("fine", lambda ctx: calls.append(ctx.job_id))}
+    cases = (warmup.WarmupCase("broken", outputs=("y",)), warmup.WarmupCase("fine", outputs=("y",)),
+             warmup.WarmupCase("not_registered", outputs=("y",)))
+    with caplog.at_level(logging.INFO, logger="sysid.warmup"):
+        report = warmup.warm_up(kinds, cases)
+    assert report.failed == ("broken{}",) and report.ran == ("fine{}",) and calls == ["warmup"]
+    failure = [r for r in caplog.records if r.levelno == logging.WARNING and "broken" in r.getMessage()]
+    assert failure and "FloatingPointError: kernel blew up" in failure[0].getMessage() and failure[0].exc_info
+    assert any("1 failed" in r.getMessage() for r in caplog.records)
+
+
+class _FakeWorker:
+    """Stands in for rq.Worker in ``worker.main.main``: records that the worker went on to take jobs."""
+
+    started: list[str] = []
+
+    def __init__(self, queues, **kwargs) -> None:
+        self.name = kwargs["name"]
+
+    def work(self, **kwargs) -> None:
+        _FakeWorker.started.append(self.name)
+
+
+@pytest.fixture
+def fake_worker(monkeypatch):
+    import rq
+
+    monkeypatch.setattr(rq, "Worker", _FakeWorker)
+    monkeypatch.setenv("REDIS_URL", "redis://127.0.0.1:1/0")  # never connected to: the worker is a fake
+    _FakeWorker.started = []
+    get_settings.cache_clear()
+    yield
+    get_settings.cache_clear()
+
+
+def test_the_worker_starts_even_when_the_warm_up_raises(fake_worker, monkeypatch, caplog):
+    from worker import main
+
+    def explode(kinds):
+        raise RuntimeError("no compiler today")
+
+    monkeypatch.setattr(warmup, "warm_up", explode)
+    with caplog.at_level(logging.INFO, logger="sysid.warmup"):
+        assert main.main() == 0
+    assert len(_FakeWorker.started) == 1
+    rec = [r for r in caplog.records if "warm-up failed" in r.getMessage()]
+    assert rec and rec[0].exc_info and "no compiler today" in str(rec[0].exc_info[1])
+
+
+def test_sysid_worker_warmup_false_skips_it(fake_worker, monkeypatch):
+    from worker import main
+
+    called: list[object] = []
+    monkeypatch.setattr(warmup, "warm_up", lambda kinds: called.append(kinds))
+    monkeypatch.setenv("SYSID_WORKER_WARMUP", "false")
+    get_settings.cache_clear()
+    assert main.main() == 0
+    assert called == [] and len(_FakeWorker.started) == 1
+    monkeypatch.setenv("SYSID_WORKER_WARMUP", "true")
+    get_settings.cache_clear()
+    assert main.main() == 0
+    assert len(called) == 1 and set(called[0]) >= {"order_sweep", "lp_check", "closed_loop_subspace"}

@@ -1,0 +1,186 @@
+"""Warm-up of the worker parent: each kind runs once on a tiny record before the worker takes jobs.
+
+RQ forks a work horse per job. A numba dispatcher (``@njit(cache=True)`` in ``sysid``) gets its machine
+code at its first call: compiled, or loaded from numba's on-disk cache (~0.2 s per job for the kinds'
+kernels). Running every kind's ``compute`` once in the parent compiles or loads each kernel with the
+argument types a job really passes (same code path: ``JobContext`` arrays -> the public ``sysid``
+function), and imports the modules the kinds import lazily, so every forked horse inherits them ready.
+
+On an empty numba cache the first warm-up compiles everything (tens of seconds) and writes the cache;
+later starts load it. The warm-up runs before the worker registers with the broker (jobs wait in the
+queue meanwhile), in the worker's main thread: nothing is left running when RQ forks. A case that fails
+is logged and skipped; the worker starts anyway (that kernel is then compiled in the horse, as before).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from service.kinds import JobContext, JobKind
+
+log = logging.getLogger("sysid.warmup")
+
+N_SAMPLES = 400  # enough for every case below to run through (closed_loop_subspace's settling time)
+
+
+@dataclass(frozen=True)
+class WarmupCase:
+    """One ``compute`` call of one kind on the synthetic record (:func:`synthetic_channels`)."""
+
+    kind: str
+    inputs: tuple[str, ...] = ()
+    outputs: tuple[str, ...] = ()
+    references: tuple[str, ...] = ()
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+
+# Every kind with numba kernels or lazily imported modules; a case per distinct kernel path.
+CASES: tuple[WarmupCase, ...] = (
+    WarmupCase("order_sweep", ("u",), ("y",), (), {"max_order": 3}),
+    WarmupCase("order_sweep", ("u",), ("y",), (), {"max_order": 3, "estimator": "fmls"}),  # sysid.fmls
+    WarmupCase("lp_check", ("u",), ("y",), (), {"p": 2, "q": 0}),
+    WarmupCase(  # sysid.subspace: run_loop (every tracker: a code argument), simulate, _track
+        "closed_loop_subspace",
+        ("u0", "u1"),
+        ("y0", "y1", "y2", "y3"),
+        ("r0", "r1"),
+        {"order": 4, "hankel_rows": 4, "forgetting": 0.9},
+    ),
+)
+
+
+@dataclass(frozen=True)
+class WarmupReport:
+    """What :func:`warm_up` did: seconds, the cases run and failed, numba kernels with machine code."""
+
+    seconds: float
+    ran: tuple[str, ...]
+    failed: tuple[str, ...]
+    kernels_ready: int
+    kernels_total: int
+    threads: int
+
+
+def synthetic_channels(n: int = N_SAMPLES, seed: int = 0) -> dict[str, np.ndarray]:
+    """A small record: ``u``, ``y`` (a damped second-order ARX system) and the two-link arm's ``r0, r1``
+    (references), ``y0..y3`` (outputs), ``u0, u1`` (plant inputs) from ``sysid.subspace.examples``."""
+    from sysid.subspace.examples import two_link_arm
+
+    rng = np.random.default_rng(seed)
+    u = rng.standard_normal(n)
+    y = np.zeros(n)
+    for t in range(2, n):
+        y[t] = 1.5 * y[t - 1] - 0.7 * y[t - 2] + u[t - 1] + 0.5 * u[t - 2]
+    y += 0.01 * rng.standard_normal(n)
+    arm = two_link_arm(seed, snr=50, n_samples=n)
+    out = {"u": u, "y": y}
+    out |= {f"r{i}": np.ascontiguousarray(arm.r[:, i]) for i in range(arm.r.shape[1])}
+    out |= {f"y{i}": np.ascontiguousarray(arm.y[:, i]) for i in range(arm.y.shape[1])}
+    out |= {f"u{i}": np.ascontiguousarray(arm.u[:, i]) for i in range(arm.u.shape[1])}
+    return out
+
+
+def _context(case: WarmupCase, kind: JobKind, channels: dict[str, np.ndarray], dt: float) -> JobContext:
+    return JobContext(
+        job_id="warmup",
+        record_id="warmup",
+        dt=dt,
+        t0=0.0,
+        channels=channels,
+        inputs=list(case.inputs),
+        outputs=list(case.outputs),
+        references=list(case.references),
+        params=kind.params_model(**case.params),
+    )
+
+
+def numba_kernels() -> list[Any]:
+    """The numba dispatchers defined in the loaded ``sysid`` modules."""
+    try:
+        from numba.core.registry import CPUDispatcher
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return []
+    seen: dict[int, Any] = {}
+    for name, module in list(sys.modules.items()):
+        if module is None or not (name == "sysid" or name.startswith("sysid.")):
+            continue
+        for obj in vars(module).values():
+            if isinstance(obj, CPUDispatcher) and obj.__module__ == name:
+                seen[id(obj)] = obj
+    return list(seen.values())
+
+
+def thread_count() -> int:
+    """OS threads of this process (1 = safe to fork); Python's count where /proc is missing."""
+    try:
+        return len(os.listdir("/proc/self/task"))
+    except OSError:  # pragma: no cover - not Linux
+        import threading
+
+        return threading.active_count()
+
+
+def warm_up(kinds: Mapping[str, JobKind], cases: tuple[WarmupCase, ...] = CASES) -> WarmupReport:
+    """Run each case whose kind is in ``kinds`` once (results discarded); never raises on a case's failure.
+
+    Parameters
+    ----------
+    kinds : mapping
+        The worker's kinds by name (``service.kinds.registry()``); cases of other kinds are skipped.
+    cases : tuple of WarmupCase
+        The calls to make (default :data:`CASES`).
+
+    Returns
+    -------
+    WarmupReport
+        Timing, which cases ran and failed, how many ``sysid`` numba kernels have machine code, and the
+        process's thread count afterwards (a warning is logged unless it is 1: forking needs one thread).
+    """
+    t0 = time.monotonic()
+    ran: list[str] = []
+    failed: list[str] = []
+    channels: dict[str, np.ndarray] | None = None
+    for case in cases:
+        kind = kinds.get(case.kind)
+        if kind is None:
+            continue
+        label = f"{case.kind}{dict(case.params)}"
+        try:
+            if channels is None:
+                channels = synthetic_channels()
+            kind.compute(_context(case, kind, channels, dt=0.01))
+            ran.append(label)
+        except Exception as exc:  # a warm-up failure must not stop the worker: the job compiles instead
+            log.warning("warm-up case %s failed: %s: %s", label, type(exc).__name__, exc, exc_info=True)
+            failed.append(label)
+    kernels = numba_kernels()
+    ready = sum(1 for d in kernels if d.signatures)
+    threads = thread_count()
+    report = WarmupReport(
+        seconds=time.monotonic() - t0,
+        ran=tuple(ran),
+        failed=tuple(failed),
+        kernels_ready=ready,
+        kernels_total=len(kernels),
+        threads=threads,
+    )
+    log.info(
+        "warm-up: %d cases in %.1f s (%d failed); numba kernels with machine code: %d of %d "
+        "(the others are only called from inside compiled kernels)",
+        len(ran),
+        report.seconds,
+        len(failed),
+        ready,
+        len(kernels),
+    )
+    if threads != 1:
+        log.warning("warm-up left %d threads in the worker process: forking work horses is unsafe", threads)
+    return report
