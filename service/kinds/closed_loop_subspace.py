@@ -40,6 +40,11 @@ class ClosedLoopSubspaceParams(KindParams):
         description="trend tracker only: samples ahead its basis is extrapolated along the fitted drift, to "
                     "compensate the lag after the tracker (about hankel_rows on the arm; sysid docs).",
     )
+    forget_at: list[float] | None = Field(
+        None, max_length=1000,
+        description="Known change points, s from the first sample: there the tracker discounts its past to "
+                    "1 % and follows the new dynamics without a memory straddling the change.",
+    )
 
     @model_validator(mode="after")
     def _feedback_finite(self) -> ClosedLoopSubspaceParams:
@@ -47,6 +52,8 @@ class ClosedLoopSubspaceParams(KindParams):
             widths = {len(row) for row in self.feedback}
             if len(widths) != 1 or not all(math.isfinite(v) for row in self.feedback for v in row):
                 raise ValueError("feedback must be a rectangular matrix of finite numbers")
+        if self.forget_at is not None and not all(math.isfinite(t) and t >= 0 for t in self.forget_at):
+            raise ValueError("forget_at must hold finite times >= 0 (s from the first sample)")
         return self
 
 
@@ -71,6 +78,12 @@ def check(record: RecordInfo, inputs: list[str], outputs: list[str], references:
         raise SubmissionError(
             f"horizon needs tracker 'trend' (the only tracker that fits a drift); got {params.tracker!r}",
             [{"loc": ["params", "horizon"], "msg": "only with tracker 'trend'", "type": "value_error"}])
+    duration = record.n_samples * record.dt
+    if params.forget_at and max(params.forget_at) >= duration:
+        raise SubmissionError(
+            f"forget_at has {max(params.forget_at):g} s, after the end of record {record.id} "
+            f"({duration:g} s)",
+            [{"loc": ["params", "forget_at"], "msg": "after the end of the record", "type": "value_error"}])
     lam = params.forgetting if params.projection_forgetting is None else params.projection_forgetting
     memory = max(1 / (1 - params.forgetting) if params.forgetting < 1 else record.n_samples / 10,
                  1 / (1 - lam) if lam < 1 else record.n_samples / 10)

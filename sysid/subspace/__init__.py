@@ -29,7 +29,11 @@ from sysid.subspace._kernel import run_loop, simulate
 from sysid.subspace.realisation import matrix_root, track_modes
 from sysid.subspace.trackers import TRACKERS
 
-__all__ = ["SubspaceResult", "closed_loop_subspace"]
+__all__ = ["FORGET_DISCOUNT", "SubspaceResult", "closed_loop_subspace"]
+
+# weight left to the past at a known change point (``forget_at``): 1e-2 measured best on the spring-mass
+# (0.05: slow mode 7.7 %, 0.01: 7.1 %, 0.001: the recursions lose their conditioning, > 100 %)
+FORGET_DISCOUNT = 1e-2
 
 _ARRAY_FIELDS = ("time", "frequency_hz", "natural_frequency_hz", "damping_ratio", "A", "B", "C",
                  "simulated_output", "measured_output", "residuals")
@@ -152,6 +156,18 @@ def _as_2d(name: str, x, n: int | None = None) -> np.ndarray:
     return a
 
 
+def _change_points(forget_at: ArrayLike | None, N: int, dt: float, M: int) -> np.ndarray:
+    """Per-sample flags (uint8, length N) of the Hankel columns where the past is discounted."""
+    cuts = np.zeros(N, dtype=np.uint8)
+    if forget_at is None:
+        return cuts
+    times = np.atleast_1d(np.asarray(forget_at, dtype=float))
+    if times.ndim != 1 or not np.all(np.isfinite(times)) or np.any(times < 0) or np.any(times >= N * dt):
+        raise ValueError(f"forget_at must be times in s within the record [0, {N * dt:g}); got {forget_at!r}")
+    cuts[np.maximum(np.ceil(times / dt - 1e-9).astype(int), M - 1)] = 1
+    return cuts
+
+
 def _summary(fd: np.ndarray, fn: np.ndarray, zeta: np.ndarray, start: int) -> list[dict]:
     out = []
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
@@ -205,7 +221,7 @@ def closed_loop_subspace(
     tracker: str = "api", u: ArrayLike | None = None, feedback: ArrayLike | None = None,
     projection_forgetting: float | None = None, b_route: str = "auto",
     validation_start: float | None = None, shift: int = 1, jump_detection: float | None = None,
-    fast_forgetting: float | None = None, horizon: float = 0.0,
+    fast_forgetting: float | None = None, horizon: float = 0.0, forget_at: ArrayLike | None = None,
 ) -> SubspaceResult:
     """Track the state-space model and pseudo-modes of a time-varying closed loop, sample by sample.
 
@@ -262,6 +278,12 @@ def closed_loop_subspace(
         its memories. For abrupt changes under long (noise-averaging) memories.
     fast_forgetting : float, optional
         Forgetting used after a detected jump; default ``1 - 4 (1 - forgetting)``, at most 0.9.
+    forget_at : array_like of float, optional
+        Known change points, s from the first sample (e.g. a configuration switch the rig logged): at the
+        first Hankel column ending at or after each, projection and tracker discount everything before it
+        to ``FORGET_DISCOUNT`` (1 %) of its weight and start again from the current basis, so the new
+        dynamics are followed without a straddling memory. On the spring-mass at SNR 50 (jumps known) the
+        slow mode's MAPE falls from 10.7 to 7.1 % (docs/subspace.md).
     validation_start : float, optional
         Time (s from the first sample) where the validation simulation starts; default (and at the
         earliest) the settled time. The initial state there is fitted by least squares.
@@ -312,6 +334,7 @@ def closed_loop_subspace(
     if horizon and tracker != "trend":
         raise ValueError(f"horizon needs tracker='trend' (the only tracker that fits a drift); got "
                          f"tracker={tracker!r}")
+    cuts = _change_points(forget_at, N, float(dt), M)
     if b_route not in ("auto", "markov", "direct"):
         raise ValueError(f"b_route must be 'auto', 'markov' or 'direct'; got {b_route!r}")
     direct = (m >= order) if b_route == "auto" else (b_route == "direct")
@@ -354,7 +377,8 @@ def closed_loop_subspace(
     T = np.zeros((N, order, order))
     T[:] = np.eye(order)
     run_loop(Rs.ravel(), Ys.ravel(), N, nr, m, M, order, float(forgetting), lam, TRACKERS[tracker],
-             bool(direct), 1e-3, int(shift), float(bf), float(kappa), settle, float(horizon), A, Bs, Cs, T)
+             bool(direct), 1e-3, int(shift), float(bf), float(kappa), settle, float(horizon), cuts,
+             FORGET_DISCOUNT, A, Bs, Cs, T)
     if shift > 1:
         A[M - 1:] = matrix_root(A[M - 1:], int(shift))
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(Bs)) and np.all(np.isfinite(Cs))):
@@ -395,7 +419,8 @@ def closed_loop_subspace(
               "projection_forgetting": lam, "b_route": "direct" if direct else "markov",
               "validation_start": v0 * float(dt), "shift": int(shift),
               "jump_detection": jump_detection, "fast_forgetting": bf if jump_detection is not None else None,
-              "horizon": float(horizon)}
+              "horizon": float(horizon),
+              "forget_at": None if forget_at is None else [float(t) for t in np.atleast_1d(forget_at)]}
     return SubspaceResult(
         dt=float(dt), params=params, time=np.arange(N) * float(dt), frequency_hz=fd,
         natural_frequency_hz=fn, damping_ratio=zeta, A=A, B=B, C=C, settled_index=settle,

@@ -15,13 +15,34 @@ _FM = {"reassoc", "contract", "arcp"}  # SIMD reductions; no nnan/ninf assumptio
 
 
 @njit(cache=True, fastmath=_FM)
+def forget_past(P: np.ndarray, Z: np.ndarray, Phi: np.ndarray, Cz: np.ndarray, Pb: np.ndarray,
+                discount: float, trend: bool) -> None:
+    """Scale the information of the past by ``discount`` in every recursion, in place: the inverse
+    covariances (projection ``P = R_uu^-1``, the tracker's ``Z``, the direct-B ``Pb``) by ``1 / discount``,
+    the trend tracker's information ``Phi`` and cross-term ``Cz`` by ``discount``. The estimates
+    themselves (``G``, ``W``, ``Th``, the trend fit) are ratios of these and do not change; the next
+    samples then outweigh the past, as after a restart that keeps the current basis as its prior."""
+    inv = 1.0 / discount
+    P *= inv
+    Pb *= inv
+    if trend:
+        Phi *= discount
+        Cz *= discount
+    else:
+        Z *= inv
+
+
+@njit(cache=True, fastmath=_FM)
 def run_loop(rflat: np.ndarray, yflat: np.ndarray, N: int, r: int, m: int, M: int, n: int, beta: float,
              lam: float, code: int, direct_b: bool, prior: float, shift: int,
-             beta_fast: float, kappa: float, settle: int, horizon: float,
-             A_out: np.ndarray, B_out: np.ndarray, C_out: np.ndarray, T_out: np.ndarray) -> None:
+             beta_fast: float, kappa: float, settle: int, horizon: float, cuts: np.ndarray,
+             discount: float, A_out: np.ndarray, B_out: np.ndarray, C_out: np.ndarray,
+             T_out: np.ndarray) -> None:
     """Fill ``A_out[t], B_out[t], C_out[t]`` (basis of ``W(t)``) and ``T_out[t] = pinv(W(t)) W(t-1)``
     for ``t = M-1 .. N-1`` from the Hankel column that ends at sample ``t``. With the trend tracker the
-    realisation uses its basis extrapolated ``horizon`` samples ahead (``trackers.trend_step``)."""
+    realisation uses its basis extrapolated ``horizon`` samples ahead (``trackers.trend_step``). Where
+    ``cuts[t]`` is set, every recursion's accumulated information is multiplied by ``discount`` before
+    column ``t`` (a known change point: the past then weighs like ``discount`` of itself)."""
     p = r * M + 1  # + a constant regressor: offsets in r and y are projected out exactly
     q = m * M
     P = np.eye(p) / prior
@@ -62,6 +83,8 @@ def run_loop(rflat: np.ndarray, yflat: np.ndarray, N: int, r: int, m: int, M: in
     for t in range(M - 1, N):
         ubar[:p - 1] = rflat[(t - M + 1) * r:(t + 1) * r]
         ybar = yflat[(t - M + 1) * m:(t + 1) * m]
+        if cuts[t]:
+            forget_past(P, Z, Phi, Cz, Pb, discount, code == TREND)
         b_t = beta
         l_t = lam
         if hold > 0:

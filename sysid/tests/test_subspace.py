@@ -6,6 +6,7 @@ The full 20-trial acceptance run of the two-link arm (three settings, ARM_SETTIN
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 
@@ -399,9 +400,10 @@ def test_shift_invariance_with_a_larger_shift():
 SNR50 = {"hankel_rows": 60, "forgetting": 0.998}
 
 
-def _spring_snr50():
+@functools.cache
+def _spring_snr50(forget_at: tuple[float, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
     rec = ex.spring_mass(0, snr=50)
-    res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, **SNR50)
+    res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, forget_at=forget_at, **SNR50)
     fd, _ = rec.true_modes()
     s = len(rec.r) // 20
     err = 100 * np.abs(res.frequency_hz - fd) / fd
@@ -412,6 +414,35 @@ def test_spring_mass_snr50():
     mape, tracked = _spring_snr50()
     assert tracked.min() >= 0.8, tracked  # NaN before settling (0.31 s) and in jump transients
     assert mape[1] <= 5.0 and mape[0] <= 12.0, mape
+
+
+def test_known_change_points_cut_the_straddling_memory():
+    # forget_at = the jump times: the slow mode no longer averages old and new stiffness (10.7 -> 7.2 %);
+    # this is also the bound of any jump detector with this setting (it cannot know the jumps better)
+    plain, _ = _spring_snr50()
+    cut, tracked = _spring_snr50(ex.SPRING_MASS_JUMPS)
+    assert tracked.min() >= 0.75, tracked
+    assert cut[0] <= 0.75 * plain[0] and cut[0] <= 7.5 and cut[1] <= 2.0, (plain, cut)
+
+
+def test_known_change_points_noise_free():
+    rec = ex.spring_mass(0)
+    fd, _ = rec.true_modes()
+    starts = [int(np.floor(tj / rec.dt)) + 1 for tj in ex.SPRING_MASS_JUMPS]
+    out = {}
+    for forget_at in (None, ex.SPRING_MASS_JUMPS):
+        res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=10, forgetting=0.98,
+                                   forget_at=forget_at)
+        err = 100 * np.abs(res.frequency_hz - fd) / fd
+        out[forget_at is None] = (np.nanmean(err[len(err) // 20:, 0]),
+                                  [_followed(np.nan_to_num(err, nan=100.0), k) for k in starts])
+        assert res.params["forget_at"] == (None if forget_at is None else list(forget_at))
+    (cut_mape, cut_follow), (plain_mape, plain_follow) = out[False], out[True]
+    assert cut_mape <= 0.75 * plain_mape, out
+    assert all(c < p for c, p in zip(cut_follow, plain_follow, strict=True)), out
+    for bad in ([-0.1], [2.0], [np.nan], [[0.1]]):
+        with pytest.raises(ValueError, match="forget_at"):
+            closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=10, forget_at=bad)
 
 
 @pytest.mark.xfail(strict=True, reason="slow mode ~10 % MAPE at SNR 50 (5 % not reached): jump transients "
