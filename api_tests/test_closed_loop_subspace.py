@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from api_tests.helpers import assert_problem, upload_json, wait_for
-from sysid.subspace.examples import two_link_arm
+from sysid.subspace.examples import SPRING_MASS_JUMPS, spring_mass, two_link_arm
 
 N = 3000
 
@@ -97,3 +97,32 @@ def test_trend_tracker_with_a_horizon_follows_the_drift_closer(api: httpx.Client
         s = doc["settled_index"]
         errors[params.get("tracker", "api")] = np.nanmean(np.abs(f1[s:] - fd[s:, 0]) / fd[s:, 0])
     assert errors["trend"] < 0.7 * errors["api"], errors
+
+
+def test_known_change_points_through_the_api(api: httpx.Client) -> None:
+    # the spring-mass (stiffness jumps at 0.3, 0.8 and 1.6 s): with the jumps given as forget_at the slow
+    # mode is followed closer than with the memory straddling them
+    rec = spring_mass(0)
+    channels = {f"r{i}": rec.r[:, i].tolist() for i in range(2)}
+    channels |= {f"y{i}": rec.y[:, i].tolist() for i in range(2)}
+    record = upload_json(api, {"name": "spring-mass", "dt": rec.dt, "channels": channels})
+    fd, _ = rec.true_modes()
+    errors = {}
+    for forget_at in (None, list(SPRING_MASS_JUMPS)):
+        spec = {"kind": "closed_loop_subspace", "record_id": record["id"], "outputs": ["y0", "y1"],
+                "references": ["r0", "r1"],
+                "params": {"order": 4, "hankel_rows": 10, "forget_at": forget_at}}
+        r = api.post("/v1/jobs", json=spec)
+        assert r.status_code == 202, r.text
+        job = wait_for(api, r.json()["id"], timeout=120)
+        assert job["status"] == "succeeded", job.get("error")
+        doc = api.get(f"/v1/jobs/{job['id']}/result").json()
+        assert doc["resolved_params"]["forget_at"] == forget_at
+        freq = api.get(f"/v1/jobs/{job['id']}/curves/frequency").json()
+        f1 = np.array([np.nan if v is None else v for v in freq["series"]["mode_1"]])
+        errors[forget_at is not None] = np.nanmean(np.abs(f1[500:] - fd[500:, 0]) / fd[500:, 0])
+    assert errors[True] < 0.75 * errors[False], errors
+    spec["params"]["forget_at"] = [0.3, 2.0]
+    assert_problem(api.post("/v1/jobs", json=spec), 422, "forget_at")
+    spec["params"]["forget_at"] = [-1]
+    assert_problem(api.post("/v1/jobs", json=spec), 422, "forget_at")
