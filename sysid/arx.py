@@ -20,6 +20,7 @@ import scipy.signal
 import scipy.stats
 
 from sysid._jsonable import jsonable
+from sysid._validation import integer, number
 from sysid.correlation import residual_tests, welch_spectra
 from sysid.modes import Mode, modes_from_poles
 
@@ -68,16 +69,14 @@ class ArxModel:
             raise ValueError("ArxModel.a must be a 1-D array starting with 1: [1, a1, ..., an]")
         if b.ndim != 1:
             raise ValueError("ArxModel.b must be a 1-D array [b0, ..., b_{nb-1}]")
-        if int(self.delay) < 0:
-            raise ValueError(f"ArxModel.delay must be >= 0, got {self.delay}")
-        if not self.dt > 0:
-            raise ValueError(f"ArxModel.dt must be > 0, got {self.dt}")
+        delay = integer("ArxModel.delay", self.delay, minimum=0)
+        number("ArxModel.dt", self.dt, minimum=0, open_low=True)
         a.flags.writeable = False
         b.flags.writeable = False
         object.__setattr__(self, "a", a)
         object.__setattr__(self, "b", b)
         object.__setattr__(self, "order", int(self.order))
-        object.__setattr__(self, "delay", int(self.delay))
+        object.__setattr__(self, "delay", delay)
         object.__setattr__(self, "loss", float(self.loss))
         object.__setattr__(self, "dt", float(self.dt))
 

@@ -32,8 +32,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from sysid._validation import siso_record
 from sysid.arx import ArxModel, regressor_matrix
-from sysid.fmls import RUU_DIRECT, FmlsModel, _as_record, _check_orders
+from sysid.fmls import RUU_DIRECT, FmlsModel, _check_orders
 
 __all__ = ["cor_ls", "ls_arx", "msls", "regressor_matrix"]
 
@@ -57,7 +58,7 @@ def ls_arx(u: np.ndarray, y: np.ndarray, *, order: int, delay: int = 1, dt: floa
     ArxModel
         ``a``, ``b``, and ``loss`` = mean squared equation error over ``t = max(n, d+n-1) .. N-1``.
     """
-    u, y = _as_record(u, y)
+    u, y = siso_record(u, y)
     n, _, d = _check_orders(order, 0, delay)
     t0 = max(n, d + n - 1)
     Phi = regressor_matrix(u, y, n, n, d, t0)
@@ -132,7 +133,7 @@ def msls(
     FmlsModel
         Same shape as :func:`sysid.fmls`, with ``estimator="msls"`` and ``ruu_path="direct_lstsq"``.
     """
-    u, y = _as_record(u, y)
+    u, y = siso_record(u, y)
     n, m, d = _check_orders(order, noise_order, delay)
     p = n + m
     t0 = max(p, d + p - 1)
@@ -207,7 +208,7 @@ def cor_ls(
     ArxModel
         ``a``, ``b``; ``loss`` is the mean squared equation error ``A y - B u`` of the estimate.
     """
-    u, y = _as_record(u, y)
+    u, y = siso_record(u, y)
     n, _, d = _check_orders(order, 0, delay)
     tmin, tmax = (0, 4 * n + d + 4) if lags is None else (int(lags[0]), int(lags[1]))
     if tmax - tmin + 1 < 2 * n:

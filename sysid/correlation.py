@@ -13,6 +13,8 @@ import scipy.linalg
 import scipy.signal
 import scipy.stats
 
+from sysid._validation import integer
+
 __all__ = [
     "autocorrelation",
     "residual_tests",
@@ -67,9 +69,7 @@ def lagged_products(X: np.ndarray, max_lag: int) -> np.ndarray:
     """
     X = np.atleast_2d(np.asarray(X, dtype=float))
     m, L = X.shape
-    K = int(max_lag)
-    if K < 0:
-        raise ValueError("max_lag must be >= 0")
+    K = integer("max_lag", max_lag, minimum=0)
     if K > _FFT_MIN_LAG:
         return _lagged_products_fft(X, K)
     B = max(K, 16)

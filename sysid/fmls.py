@@ -48,6 +48,7 @@ import scipy.signal
 from numba import njit
 
 from sysid._jsonable import jsonable
+from sysid._validation import choice, integer, siso_record
 from sysid.arx import ArxModel
 
 __all__ = ["FmlsModel", "detect_mseq", "fmls", "fmls_orders", "reduce_auxiliary", "required_samples"]
@@ -175,26 +176,13 @@ class FmlsModel(ArxModel):
 # input checks
 
 
-def _as_record(u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    u = np.ascontiguousarray(u, dtype=float)
-    y = np.ascontiguousarray(y, dtype=float)
-    if u.ndim != 1 or y.ndim != 1:
-        raise ValueError("u and y must be 1-D arrays (one input channel, one output channel)")
-    if u.shape != y.shape:
-        raise ValueError(f"u and y must have the same length, got {u.size} and {y.size}")
-    # a NaN or inf sample makes the sum non-finite (one cheap pass); only then look element-wise
-    if not (np.isfinite(u.sum()) and np.isfinite(y.sum())) and not (
-        np.all(np.isfinite(u)) and np.all(np.isfinite(y))
-    ):
-        raise ValueError("u and y must be finite (no NaN or inf samples)")
-    return u, y
-
-
 def _check_orders(order: int, noise_order: int, delay: int) -> tuple[int, int, int]:
-    for name, v, lo in (("order", order, 1), ("noise_order", noise_order, 0), ("delay", delay, 0)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) < lo:
-            raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
-    return int(order), int(noise_order), int(delay)
+    """``order >= 1``, ``noise_order >= 0`` and ``delay >= 0`` as ints (here and in sysid.baselines_ls)."""
+    return (
+        integer("order", order, minimum=1),
+        integer("noise_order", noise_order, minimum=0),
+        integer("delay", delay, minimum=0),
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -840,9 +828,11 @@ def fmls_orders(
     sample_range : (int, int)
         ``(t0, N - 1)``.
     """
-    u, y = _as_record(u, y)
-    n_max, m, d = _check_orders(max_order, noise_order, delay)
-    n_min = _check_orders(min_order, 0, 0)[0]
+    u, y = siso_record(u, y)
+    n_min = integer("min_order", min_order, minimum=1)
+    n_max = integer("max_order", max_order, minimum=1)
+    m = integer("noise_order", noise_order, minimum=0)
+    d = integer("delay", delay, minimum=0)
     if n_min > n_max:
         raise ValueError(f"min_order ({n_min}) must not exceed max_order ({n_max})")
     t0c = n_max + m + max(d - 1, 0)
@@ -941,17 +931,12 @@ def fmls(
         ``a``, ``b``, ``delay``, ``loss`` (mean square of ``eps = C (A y - B u)``), the auxiliary model,
         ``residuals``, the noise model ``c``, and ``ruu_path`` (which ``R_uu^-1`` path ran).
     """
-    u, y = _as_record(u, y)
+    u, y = siso_record(u, y)
     n, m, d = _check_orders(order, noise_order, delay)
-    if window not in ("exact", "correlation"):
-        raise ValueError(f"window must be 'exact' or 'correlation', got {window!r}")
-    if ruu not in ("auto", "closed_form", "solve"):
-        raise ValueError(f"ruu must be 'auto', 'closed_form' or 'solve', got {ruu!r}")
-    if engine not in ("numba", "numpy"):
-        raise ValueError(f"engine must be 'numba' or 'numpy', got {engine!r}")
-    if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 0:
-        raise ValueError(f"refine must be an integer >= 0, got {refine!r}")
-    refine = int(refine)
+    window = choice("window", window, ("exact", "correlation"))
+    ruu = choice("ruu", ruu, ("auto", "closed_form", "solve"))
+    engine = choice("engine", engine, ("numba", "numpy"))
+    refine = integer("refine", refine, minimum=0)
     p = m + n
     N = y.size
     t0 = max(p, d + p - 1)  # first t with y(t-p) and u(t-d-p+1) measured

@@ -35,6 +35,8 @@ from scipy.linalg import expm
 from scipy.ndimage import median_filter
 from scipy.signal import lfilter
 
+from sysid._validation import choice
+
 __all__ = [
     "INTEGRATION_RULES",
     "cascade",
@@ -48,12 +50,10 @@ INTEGRATION_RULES = ("spline", "trapezoid")
 
 def _local_polynomials(x: np.ndarray, dt: float, integration: str) -> np.ndarray:
     """Ascending coefficients ``c[m, k]`` of the interpolant ``sum_m c[m, k] tau^m`` on ``[t_k, t_k+dt]``."""
-    if integration == "spline":
+    if choice("integration", integration, INTEGRATION_RULES) == "spline":
         t = dt * np.arange(x.size)
         return CubicSpline(t, x, bc_type="not-a-knot").c[::-1]
-    if integration == "trapezoid":
-        return np.vstack([x[:-1], np.diff(x) / dt])
-    raise ValueError(f"integration must be one of {INTEGRATION_RULES}, got {integration!r}")
+    return np.vstack([x[:-1], np.diff(x) / dt])
 
 
 def _stage_matrices(order: int, lam: float, dt: float, degree: int) -> tuple[np.ndarray, np.ndarray]:

@@ -29,6 +29,8 @@ import numpy as np
 from scipy import sparse
 from scipy.optimize import linprog
 
+from sysid._validation import choice, signal, signal_2d
+
 __all__ = ["LadSolution", "lad"]
 
 # Below this many rows the full dual LP is solved directly (it takes a few ms to ~0.1 s).
@@ -174,15 +176,12 @@ def lad(
     LadSolution
         Coefficients, objective, residual and what ran.
     """
-    X = np.asarray(X, dtype=float)
-    r = np.asarray(r, dtype=float)
-    if X.ndim != 2 or r.ndim != 1 or X.shape[0] != r.shape[0]:
-        raise ValueError(f"X must be (N, k) and r (N,); got {X.shape} and {r.shape}")
+    X = signal_2d("X", X)
+    r = signal("r", r, n_samples=X.shape[0])
     N, k = X.shape
     if k > N:
         raise ValueError(f"LAD needs at least as many rows as coefficients ({N} < {k})")
-    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(r))):
-        raise ValueError("X and r must be finite")
+    method = choice("method", method, ("dual", "primal"))
     mask = _nonneg_mask(nonnegative, k)
     # Column scaling to unit rms: the L1 objective is unchanged, theta_scaled = theta * scale.
     scale = np.sqrt(np.mean(X * X, axis=0))
@@ -191,8 +190,6 @@ def lad(
 
     if method == "primal":
         return _solution(X, r, _solve_primal(Xs, r, mask) / scale, "primal", N, 1)
-    if method != "dual":
-        raise ValueError(f"method must be 'dual' or 'primal', got {method!r}")
 
     lp_method = "highs-ds" if N <= _DS_MAX_ROWS else "highs-ipm"
     if glob is None:

@@ -54,6 +54,7 @@ import numpy as np
 from scipy import signal
 
 from sysid._jsonable import jsonable
+from sysid._validation import boolean, choice, integer, number, siso_record, varying
 from sysid.arx import regressor_matrix, simulation_fit_percent
 from sysid.integral_filters import (
     INTEGRATION_RULES,
@@ -193,38 +194,6 @@ class LpCheckResult:
                 "solver": self.solver,
             }
         )
-
-
-# --------------------------------------------------------------------------------------------------
-# input checks
-
-
-def _as_signal(x: Any, name: str) -> np.ndarray:
-    try:
-        arr = np.asarray(x, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a 1-D array of numbers") from exc
-    if arr.ndim != 1:
-        raise ValueError(f"{name} must be 1-D (one channel), got shape {arr.shape}")
-    bad = np.flatnonzero(~np.isfinite(arr))
-    if bad.size:
-        raise ValueError(f"{name} has a non-finite value at sample {int(bad[0])}")
-    return arr
-
-
-def _as_order(v: Any, name: str, lo: int) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer, got {v!r}")
-    v = int(v)
-    if not lo <= v <= MAX_ORDER:
-        raise ValueError(f"{name} must be between {lo} and {MAX_ORDER}, got {v}")
-    return v
-
-
-def _choice(v: Any, name: str, options: tuple[str, ...]) -> str:
-    if v not in options:
-        raise ValueError(f"{name} must be one of {', '.join(map(repr, options))}; got {v!r}")
-    return v
 
 
 # --------------------------------------------------------------------------------------------------
@@ -586,14 +555,8 @@ def _filter_bandwidth(path: str, bandwidth_hz: Any, y: np.ndarray, dt: float) ->
         return None, 0.0
     if bandwidth_hz is None:
         bw = default_bandwidth_hz(y, dt)
-    else:
-        try:
-            bw = float(bandwidth_hz)
-        except (TypeError, ValueError) as exc:
-            msg = f"bandwidth_hz must be a positive number of Hz, got {bandwidth_hz!r}"
-            raise ValueError(msg) from exc
-        if not (np.isfinite(bw) and 0 < bw < 0.5 / dt):
-            raise ValueError(f"bandwidth_hz must be in (0, {0.5 / dt:g}) Hz (below Nyquist), got {bw}")
+    else:  # below Nyquist
+        bw = number("bandwidth_hz", bandwidth_hz, minimum=0, maximum=0.5 / dt, open_low=True, open_high=True)
     return bw, 2.0 * np.pi * bw
 
 
@@ -668,53 +631,30 @@ def lp_check(
     RuntimeError
         When HiGHS cannot solve the linear program.
     """
-    u = _as_signal(u, "u")
-    y = _as_signal(y, "y")
-    if u.size != y.size:
-        raise ValueError(f"u and y must have the same length, got {u.size} and {y.size} samples")
-    try:
-        dt = float(dt)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}") from exc
-    if not (np.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
-    domain = _choice(domain, "domain", ("continuous", "discrete"))
-    p = _as_order(p, "p", 1)
-    q = _as_order(q, "q", 0)
+    u, y = siso_record(u, y)
+    dt = number("dt", dt, minimum=0, open_low=True)
+    domain = choice("domain", domain, ("continuous", "discrete"))
+    p = integer("p", p, minimum=1, maximum=MAX_ORDER)
+    q = integer("q", q, minimum=0, maximum=MAX_ORDER)
     if domain == "continuous" and q > p:
         raise ValueError(
             f"q must not exceed p in the continuous domain (got p={p}, q={q}): "
             "the integrated equation would need derivatives of u"
         )
-    integration = _choice(integration, "integration", INTEGRATION_RULES)
-    initial_conditions = _choice(initial_conditions, "initial_conditions", ("zero", "estimate"))
-    filter = _choice(filter, "filter", FILTERS)
-    if isinstance(nonnegative, (bool, np.bool_)):
-        nonnegative = bool(nonnegative)
-    else:
-        raise ValueError(f"nonnegative must be true or false, got {nonnegative!r}")
-    if isinstance(refit, (bool, np.bool_)):
-        refit = bool(refit)
-    else:
-        raise ValueError(f"refit must be true or false, got {refit!r}")
-    try:
-        zero_tol = float(zero_tol)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"zero_tol must be a number in [0, 1), got {zero_tol!r}") from exc
-    if not 0 <= zero_tol < 1:
-        raise ValueError(f"zero_tol must be in [0, 1), got {zero_tol}")
-    try:
-        b0 = float(b0)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"b0 must be a non-zero number, got {b0!r}") from exc
-    if domain == "continuous" and not (np.isfinite(b0) and b0 != 0):
-        raise ValueError(f"b0 (the normalisation) must be a finite non-zero number, got {b0}")
+    integration = choice("integration", integration, INTEGRATION_RULES)
+    initial_conditions = choice("initial_conditions", initial_conditions, ("zero", "estimate"))
+    filter = choice("filter", filter, FILTERS)
+    nonnegative = boolean("nonnegative", nonnegative)
+    refit = boolean("refit", refit)
+    zero_tol = number("zero_tol", zero_tol, minimum=0, maximum=1, open_high=True)
+    b0 = number("b0", b0)
+    if domain == "continuous" and b0 == 0:
+        raise ValueError(f"b0 (the normalisation) must be non-zero in the continuous domain; got {b0}")
     N = y.size
     need = required_samples(p, q, initial_conditions)
     if need > N:
         raise ValueError(f"{N} samples are too few for p={p}, q={q}: need at least {need}")
-    if np.ptp(y) == 0:
-        raise ValueError("y is constant: there is nothing to identify")
+    varying("y", y)
     if np.ptp(u) == 0 and not np.any(u):
         raise ValueError("u is zero everywhere: the input does not excite the system")
     t = dt * np.arange(N)

@@ -92,6 +92,7 @@ import scipy.stats
 from numpy.typing import ArrayLike
 
 from sysid._jsonable import jsonable
+from sysid._validation import choice, integer, number, siso_record, varying
 from sysid.arx import ArxFit, ArxModel, fit_diagnostics
 from sysid.correlation import lagged_products
 from sysid.fmls import FmlsModel, fmls_orders
@@ -589,47 +590,18 @@ def _select(criteria: dict, orders: np.ndarray, criterion: str, alpha: float) ->
 
 # ==================================================================================================
 # validation
-def _as_int(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        if isinstance(value, (float, np.floating)) and float(value).is_integer():
-            return int(value)
-        raise ValueError(f"{name} must be an integer, got {value!r}")
-    return int(value)
-
-
 def _check_options(dt, min_order, max_order, delay, method, criterion, alpha, detrend, lags) -> tuple:
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
-    if criterion not in CRITERIA:
-        raise ValueError(f"criterion must be one of {', '.join(CRITERIA)}; got {criterion!r}")
-    if detrend not in DETRENDS:
-        raise ValueError(f"detrend must be one of {', '.join(DETRENDS)}; got {detrend!r}")
-    min_order = _as_int("min_order", min_order)
-    max_order = _as_int("max_order", max_order)
-    delay = _as_int("delay", delay)
-    lags = _as_int("lags", lags)
-    if min_order < 1:
-        raise ValueError(f"min_order must be at least 1, got {min_order}")
-    if max_order > MAX_ORDER_LIMIT:
-        raise ValueError(f"max_order must be at most {MAX_ORDER_LIMIT}, got {max_order}")
+    choice("method", method, METHODS)
+    choice("criterion", criterion, CRITERIA)
+    choice("detrend", detrend, DETRENDS)
+    min_order = integer("min_order", min_order, minimum=1)
+    max_order = integer("max_order", max_order, minimum=1, maximum=MAX_ORDER_LIMIT)
     if min_order > max_order:
         raise ValueError(f"min_order ({min_order}) must not exceed max_order ({max_order})")
-    if delay < 0:
-        raise ValueError(f"delay must be >= 0 samples, got {delay}")
-    if lags < 1:
-        raise ValueError(f"lags must be at least 1, got {lags}")
-    try:
-        dt = float(dt)
-    except (TypeError, ValueError):
-        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}") from None
-    if not (np.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be a positive, finite number of seconds, got {dt!r}")
-    try:
-        alpha = float(alpha)
-    except (TypeError, ValueError):
-        raise ValueError(f"alpha must be a number between 0 and 1, got {alpha!r}") from None
-    if not 0.0 < alpha < 1.0:
-        raise ValueError(f"alpha must be strictly between 0 and 1, got {alpha!r}")
+    delay = integer("delay", delay, minimum=0)
+    lags = integer("lags", lags, minimum=1)
+    dt = number("dt", dt, minimum=0, open_low=True)
+    alpha = number("alpha", alpha, minimum=0, maximum=1, open_low=True, open_high=True)
     return dt, min_order, max_order, delay, alpha, lags
 
 
@@ -656,34 +628,14 @@ def required_samples(max_order: int, delay: int = 1, noise_order: int = 0) -> in
 
 
 def _check_signals(u, y, max_order: int, delay: int, noise_order: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    arrs = []
-    for name, v in (("u", u), ("y", y)):
-        try:
-            a = np.asarray(v, dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError(f"channel {name} must be a sequence of numbers") from None
-        if a.ndim == 2 and 1 in a.shape:
-            a = a.ravel()
-        if a.ndim != 1:
-            raise ValueError(f"channel {name} must be one-dimensional (SISO), got shape {a.shape}")
-        bad = np.flatnonzero(~np.isfinite(a))
-        if bad.size:
-            raise ValueError(
-                f"channel {name} has {bad.size} NaN/Inf value(s), first at sample {int(bad[0])}; "
-                "remove or interpolate them first"
-            )
-        big = float(np.max(np.abs(a))) if a.size else 0.0
+    u, y = siso_record(u, y)
+    for name, a in (("u", u), ("y", y)):
+        big = float(np.max(np.abs(a)))
         if big > _MAX_ABS_VALUE:
             raise ValueError(
                 f"channel {name} has values up to {big:.3g}: rescale the record "
                 f"(|values| <= {_MAX_ABS_VALUE:g}), its squares would overflow"
             )
-        arrs.append(a)
-    u, y = arrs
-    if u.size != y.size:
-        raise ValueError(
-            f"channels u and y must have the same length: u has {u.size} samples, y has {y.size}"
-        )
     need = required_samples(max_order, delay, noise_order)
     if y.size < need:
         with_m = f" and noise_order={noise_order}" if noise_order else ""
@@ -691,13 +643,7 @@ def _check_signals(u, y, max_order: int, delay: int, noise_order: int = 0) -> tu
             f"the record is too short: {y.size} samples, but max_order={max_order} with delay={delay}"
             f"{with_m} needs at least {need} samples; lower max_order or supply a longer record"
         )
-    scale = max(float(np.max(np.abs(u))), np.finfo(float).tiny)
-    if np.ptp(u) <= 1e-12 * scale:
-        raise ValueError("input u is constant: it does not excite the system, so no model can be identified")
-    yscale = max(float(np.max(np.abs(y))), np.finfo(float).tiny)
-    if np.ptp(y) <= 1e-12 * yscale:
-        raise ValueError("output y is constant: there is no response to identify")
-    return u, y
+    return varying("u", u), varying("y", y)
 
 
 def _rms(x: np.ndarray) -> float:
@@ -778,11 +724,8 @@ def order_sweep(
     dt, min_order, max_order, delay, alpha, lags = _check_options(
         dt, min_order, max_order, delay, method, criterion, alpha, detrend, lags
     )
-    if estimator not in ESTIMATORS:
-        raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}; got {estimator!r}")
-    m = _as_int("noise_order", noise_order) if estimator == "fmls" else 0
-    if m < 0:
-        raise ValueError(f"noise_order must be >= 0, got {m}")
+    estimator = choice("estimator", estimator, ESTIMATORS)
+    m = integer("noise_order", noise_order, minimum=0) if estimator == "fmls" else 0
     u, y = _check_signals(u, y, max_order, delay, m)
     ud = _detrend(u, detrend)
     yd = _detrend(y, detrend)

@@ -23,6 +23,7 @@ import numpy as np
 import scipy.signal
 
 from sysid._jsonable import jsonable
+from sysid._validation import choice, integer, number
 
 __all__ = [
     "MIN_BITS",
@@ -39,16 +40,6 @@ MIN_BITS = 3
 MAX_BITS = 24
 
 
-def _check_int(name: str, value: int, lo: int, hi: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
-    v = int(value)
-    if v < lo or (hi is not None and v > hi):
-        rng = f"{lo}..{hi}" if hi is not None else f">= {lo}"
-        raise ValueError(f"{name} must be in {rng}, got {v}")
-    return v
-
-
 def mls_bits(bits: int) -> np.ndarray:
     """One period of the maximal-length 0/1 sequence of a ``bits``-bit register.
 
@@ -63,7 +54,7 @@ def mls_bits(bits: int) -> np.ndarray:
         ``2**bits - 1`` values in {0, 1}; ``2**(bits-1)`` ones and ``2**(bits-1) - 1`` zeros. The
         register starts from the all-ones state.
     """
-    bits = _check_int("bits", bits, MIN_BITS, MAX_BITS)
+    bits = integer("bits", bits, minimum=MIN_BITS, maximum=MAX_BITS)
     seq, _ = scipy.signal.max_len_seq(bits)
     return np.asarray(seq, dtype=np.int8)
 
@@ -174,15 +165,11 @@ def prbs(
         autocorrelation is ``a^2`` at lag 0 and ``-a^2 / N_p`` at every other lag (paper 001, the
         basis of eq 12).
     """
-    bits = _check_int("bits", bits, MIN_BITS, MAX_BITS)
-    clock = _check_int("clock", clock, 1)
-    periods = _check_int("periods", periods, 1)
-    amplitude = float(amplitude)
-    offset = float(offset)
-    if not (np.isfinite(amplitude) and amplitude > 0):
-        raise ValueError(f"amplitude must be a positive finite number, got {amplitude}")
-    if not np.isfinite(offset):
-        raise ValueError(f"offset must be finite, got {offset}")
+    bits = integer("bits", bits, minimum=MIN_BITS, maximum=MAX_BITS)
+    clock = integer("clock", clock, minimum=1)
+    periods = integer("periods", periods, minimum=1)
+    amplitude = number("amplitude", amplitude, minimum=0, open_low=True)
+    offset = number("offset", offset)
     chips = mls_bits(bits)
     one = offset + amplitude * (2.0 * chips.astype(float) - 1.0)
     if clock > 1:
@@ -318,13 +305,11 @@ def multisine(
     Multisine
         Samples and description.
     """
-    P = _check_int("period_samples", period_samples, 4)
-    periods = _check_int("periods", periods, 1)
-    dt = float(dt)
-    if not (np.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be > 0, got {dt}")
-    if not (np.isfinite(rms) and rms > 0):
-        raise ValueError(f"rms must be > 0, got {rms}")
+    P = integer("period_samples", period_samples, minimum=4)
+    periods = integer("periods", periods, minimum=1)
+    dt = number("dt", dt, minimum=0, open_low=True)
+    rms = number("rms", rms, minimum=0, open_low=True)
+    phase_rule = choice("phase_rule", phase_rule, ("schroeder", "zero", "random"))
     kmax = (P - 1) // 2  # strictly below Nyquist
     if harmonics is not None:
         k = np.unique(np.asarray(harmonics, dtype=int))
@@ -346,10 +331,8 @@ def multisine(
         phases = -np.pi * idx * (idx - 1) / K
     elif phase_rule == "zero":
         phases = np.zeros(K)
-    elif phase_rule == "random":
-        phases = np.random.default_rng(seed).uniform(-np.pi, np.pi, K)
     else:
-        raise ValueError(f"phase_rule must be 'schroeder', 'zero' or 'random', got {phase_rule!r}")
+        phases = np.random.default_rng(seed).uniform(-np.pi, np.pi, K)
     spec = np.zeros(P // 2 + 1, dtype=complex)
     spec[k] = np.exp(1j * phases)
     one = np.fft.irfft(spec, n=P)
@@ -364,7 +347,7 @@ def multisine(
         harmonics=k,
         phases=np.mod(phases + np.pi, 2 * np.pi) - np.pi,
         dt=dt,
-        rms=float(rms),
+        rms=rms,
         crest_factor=cf,
         phase_rule=phase_rule,
     )

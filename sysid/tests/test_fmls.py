@@ -289,11 +289,11 @@ def test_bad_arguments(kwargs, match):
 
 @pytest.mark.parametrize("engine", ["numba", "numpy"])
 def test_bad_records(engine):
-    with pytest.raises(ValueError, match="same length"):
+    with pytest.raises(ValueError, match=r"y must have as many samples as u \(10\); got 11"):
         fmls(np.zeros(10), np.zeros(11), order=1, noise_order=1)
     y = np.ones(100)
     y[5] = np.nan
-    with pytest.raises(ValueError, match="finite"):
+    with pytest.raises(ValueError, match="y must be finite; got nan at sample 5"):
         fmls(np.ones(100), y, order=1, noise_order=1)
     with pytest.raises(ValueError, match="persistently exciting"):
         fmls(

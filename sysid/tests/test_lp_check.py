@@ -406,16 +406,19 @@ def test_result_document_and_curves():
     ("kwargs", "match"),
     [
         ({"p": 2, "q": 3}, "q must not exceed p"),
-        ({"p": 0, "q": 0}, "p must be between"),
+        ({"p": 0, "q": 0}, r"p must be an integer in \[1, 12\]; got 0"),
         ({"p": 2.5, "q": 0}, "p must be an integer"),
+        ({"p": 2.0, "q": 0}, r"p must be an integer in \[1, 12\]; got 2.0"),
+        ({"p": True, "q": 0}, "p must be an integer"),
         ({"p": 2, "q": 1, "integration": "simpson38"}, "integration must be one of"),
         ({"p": 2, "q": 1, "initial_conditions": "guess"}, "initial_conditions must be one of"),
         ({"p": 2, "q": 1, "domain": "z"}, "domain must be one of"),
         ({"p": 2, "q": 1, "zero_tol": 1.5}, "zero_tol"),
         ({"p": 2, "q": 1, "b0": 0.0}, "b0"),
-        ({"p": 2, "q": 1, "filter": "svf", "bandwidth_hz": 100.0}, "below Nyquist"),
+        ({"p": 2, "q": 1, "filter": "svf", "bandwidth_hz": 100.0}, r"bandwidth_hz must be .* \(0, 25\)"),
         ({"p": 2, "q": 1, "filter": "integral", "bandwidth_hz": 1.0}, "state-variable filter only"),
-        ({"p": 2, "q": 1, "dt": -1.0}, "dt must be a positive"),
+        ({"p": 2, "q": 1, "dt": -1.0}, "dt must be a finite number > 0; got -1.0"),
+        ({"p": 2, "q": 1, "refit": 1}, "refit must be True or False; got 1"),
     ],
 )
 def test_bad_input_raises(kwargs, match):
@@ -427,17 +430,17 @@ def test_bad_input_raises(kwargs, match):
 
 def test_bad_signals_raise():
     u, y = _record(N=300, seed=0)
-    with pytest.raises(ValueError, match="same length"):
+    with pytest.raises(ValueError, match=r"y must have as many samples as u \(300\); got 299"):
         lp_check(u, y[:-1], dt=0.02, p=2, q=1)
     y_nan = y.copy()
     y_nan[17] = np.nan
-    with pytest.raises(ValueError, match="sample 17"):
+    with pytest.raises(ValueError, match="y must be finite; got nan at sample 17"):
         lp_check(u, y_nan, dt=0.02, p=2, q=1)
     with pytest.raises(ValueError, match="too few"):
         lp_check(u[:10], y[:10], dt=0.02, p=4, q=2)
-    with pytest.raises(ValueError, match="constant"):
+    with pytest.raises(ValueError, match="y must vary"):
         lp_check(u, np.ones_like(y), dt=0.02, p=2, q=1)
-    with pytest.raises(ValueError, match="1-D"):
+    with pytest.raises(ValueError, match=r"u must be .* shape \(samples,\) or \(samples, 1\)"):
         lp_check(np.c_[u, u], y, dt=0.02, p=2, q=1)
 
 

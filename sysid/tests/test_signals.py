@@ -79,7 +79,9 @@ def test_prbs_amplitude_offset_clock_periods():
         ({"bits": 7, "clock": 0}, ValueError),
         ({"bits": 7, "periods": 0}, ValueError),
         ({"bits": 7, "amplitude": 0.0}, ValueError),
-        ({"bits": 7.0}, TypeError),
+        ({"bits": 7.0}, ValueError),
+        ({"bits": True}, ValueError),
+        ({"bits": 7, "amplitude": True}, ValueError),
     ],
 )
 def test_prbs_rejects_bad_parameters(kwargs, err):
