@@ -28,9 +28,13 @@ def test_params_defaults_are_the_library_defaults():
     p = ClosedLoopSubspaceParams(order=4, hankel_rows=20)
     assert p.model_dump() == {"order": 4, "hankel_rows": 20, "forgetting": 0.98, "tracker": "api",
                               "feedback": None, "projection_forgetting": None, "b_route": "auto",
-                              "horizon": 0.0}
+                              "horizon": 0.0, "forget_at": None}
     with pytest.raises(ValidationError):
         ClosedLoopSubspaceParams(order=4, hankel_rows=20, dt=0.1)
+    assert ClosedLoopSubspaceParams(order=4, hankel_rows=20, forget_at=[1, 2.5]).forget_at == [1.0, 2.5]
+    for bad in ([-1.0], [float("nan")], ["1"], 1.0):
+        with pytest.raises(ValidationError, match="forget_at"):
+            ClosedLoopSubspaceParams(order=4, hankel_rows=20, forget_at=bad)
     with pytest.raises(ValidationError):
         ClosedLoopSubspaceParams(order=4, hankel_rows=20, tracker="svd")
     with pytest.raises(ValidationError):
@@ -42,6 +46,9 @@ def test_check_refuses_what_the_record_cannot_support():
     with pytest.raises(SubmissionError, match="need at least"):
         KIND.check(rec, [], ["y"], ["r"], ClosedLoopSubspaceParams(order=4, hankel_rows=20))
     rec = RecordInfo(id="r1", n_samples=5000, dt=0.01, channels=("r", "y"), summary={})
+    with pytest.raises(SubmissionError, match="after the end of record"):
+        KIND.check(rec, [], ["y"], ["r"],
+                   ClosedLoopSubspaceParams(order=4, hankel_rows=20, forget_at=[10, 50]))
     with pytest.raises(SubmissionError, match="at least order"):
         KIND.check(rec, [], ["y"], ["r"], ClosedLoopSubspaceParams(order=8, hankel_rows=5))
     with pytest.raises(SubmissionError, match="feedback"):
