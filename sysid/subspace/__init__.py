@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from sysid._jsonable import jsonable
+from sysid._validation import choice, integer, number, signal_2d, varying
 from sysid.subspace._kernel import run_loop, simulate
 from sysid.subspace.realisation import matrix_root, track_modes
 from sysid.subspace.trackers import TRACKERS
@@ -138,22 +139,6 @@ class SubspaceResult:
             if self.open_loop is not None:
                 doc["open_loop"] = {k: v for k, v in self.open_loop.items()}
         return jsonable(doc)
-
-
-def _as_2d(name: str, x, n: int | None = None) -> np.ndarray:
-    a = np.asarray(x, dtype=float)
-    if a.ndim == 1:
-        a = a[:, None]
-    if a.ndim != 2 or a.shape[0] == 0 or a.shape[1] == 0:
-        raise ValueError(f"{name} must be a non-empty array of shape (samples,) or (samples, channels); "
-                         f"got shape {np.shape(x)}")
-    if n is not None and a.shape[0] != n:
-        raise ValueError(f"{name} has {a.shape[0]} samples but r has {n}")
-    bad = ~np.isfinite(a)
-    if bad.any():
-        row, col = np.argwhere(bad)[0]
-        raise ValueError(f"{name} has a non-finite value at sample {row}, channel {col}")
-    return a
 
 
 def _change_points(forget_at: ArrayLike | None, N: int, dt: float, M: int) -> np.ndarray:
@@ -297,62 +282,48 @@ def closed_loop_subspace(
     ValueError
         On inconsistent shapes, non-finite or constant channels, or parameters out of range.
     """
-    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be a positive number of seconds; got {dt!r}")
-    R = _as_2d("r", r)
+    dt = number("dt", dt, minimum=0, open_low=True)
+    R = signal_2d("r", r)
     N, nr = R.shape
-    Y = _as_2d("y", y, N)
+    Y = signal_2d("y", y, N)
     m = Y.shape[1]
-    if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 1:
-        raise ValueError(f"order must be a positive integer; got {order!r}")
-    if isinstance(hankel_rows, bool) or not isinstance(hankel_rows, (int, np.integer)) or hankel_rows < 2:
-        raise ValueError(f"hankel_rows must be an integer >= 2; got {hankel_rows!r}")
-    order, M = int(order), int(hankel_rows)
+    order = integer("order", order, minimum=1)
+    M = integer("hankel_rows", hankel_rows, minimum=2)
     if m * (M - 1) < order:
         raise ValueError(f"outputs * (hankel_rows - 1) = {m * (M - 1)} must be at least order = {order} "
                          f"(shift invariance needs it): raise hankel_rows")
-    if isinstance(shift, bool) or not isinstance(shift, (int, np.integer)) or not 1 <= shift < M:
-        raise ValueError(f"shift must be an integer between 1 and hankel_rows - 1; got {shift!r}")
+    shift = integer("shift", shift, minimum=1, maximum=M - 1)
     if m * (M - shift) < order:
         raise ValueError(f"outputs * (hankel_rows - shift) = {m * (M - shift)} must be at least order = "
                          f"{order}: lower shift or raise hankel_rows")
-    if not (isinstance(forgetting, (int, float)) and 0 < forgetting <= 1):
-        raise ValueError(f"forgetting must be in (0, 1]; got {forgetting!r}")
-    lam = float(forgetting if projection_forgetting is None else projection_forgetting)
-    if not 0 < lam <= 1:
-        raise ValueError(f"projection_forgetting must be in (0, 1]; got {projection_forgetting!r}")
-    kappa = 0.0 if jump_detection is None else float(jump_detection)
-    if jump_detection is not None and not (math.isfinite(kappa) and kappa > 1):
-        raise ValueError(f"jump_detection must be a threshold > 1; got {jump_detection!r}")
-    bf = min(0.9, 1 - 4 * (1 - float(forgetting))) if fast_forgetting is None else float(fast_forgetting)
-    if not 0 < bf <= 1:
-        raise ValueError(f"fast_forgetting must be in (0, 1]; got {fast_forgetting!r}")
-    if tracker not in TRACKERS:
-        raise ValueError(f"tracker must be one of {sorted(TRACKERS)}; got {tracker!r}")
-    if isinstance(horizon, bool) or not (isinstance(horizon, (int, float)) and 0 <= horizon <= N):
-        raise ValueError(f"horizon must be a number of samples between 0 and {N}; got {horizon!r}")
+    forgetting = number("forgetting", forgetting, minimum=0, maximum=1, open_low=True)
+    lam = forgetting if projection_forgetting is None else number(
+        "projection_forgetting", projection_forgetting, minimum=0, maximum=1, open_low=True)
+    kappa = 0.0 if jump_detection is None else number("jump_detection", jump_detection, minimum=1,
+                                                      open_low=True)
+    bf = min(0.9, 1 - 4 * (1 - forgetting)) if fast_forgetting is None else number(
+        "fast_forgetting", fast_forgetting, minimum=0, maximum=1, open_low=True)
+    choice("tracker", tracker, tuple(TRACKERS))
+    horizon = number("horizon", horizon, minimum=0, maximum=N)
     if horizon and tracker != "trend":
         raise ValueError(f"horizon needs tracker='trend' (the only tracker that fits a drift); got "
                          f"tracker={tracker!r}")
-    cuts = _change_points(forget_at, N, float(dt), M)
-    if b_route not in ("auto", "markov", "direct"):
-        raise ValueError(f"b_route must be 'auto', 'markov' or 'direct'; got {b_route!r}")
+    cuts = _change_points(forget_at, N, dt, M)
+    choice("b_route", b_route, ("auto", "markov", "direct"))
     direct = (m >= order) if b_route == "auto" else (b_route == "direct")
     if direct and m < order:
         raise ValueError(f"b_route='direct' needs outputs >= order ({m} < {order})")
-    memory = 1.0 / (1.0 - float(forgetting)) if forgetting < 1 else N / 10
+    memory = 1.0 / (1.0 - forgetting) if forgetting < 1 else N / 10
     memory_p = 1.0 / (1.0 - lam) if lam < 1 else N / 10
     # settled: three memories of the slower recursion, and five times the projection's dimension
     settle = int(M - 1 + math.ceil(max(3 * max(memory, memory_p), 5 * (nr * M + 1))))
     if settle + 2 * M > N:
         raise ValueError(f"{N} samples are too few: hankel_rows={M} and forgetting={forgetting} need the "
                          f"first {settle} samples to settle; give at least {settle + 2 * M}")
+    varying("r", R)
+    varying("y", Y)
     r_mean, r_std = R.mean(axis=0), R.std(axis=0)
     y_mean, y_std = Y.mean(axis=0), Y.std(axis=0)
-    for name, sd in (("r", r_std), ("y", y_std)):
-        flat = np.flatnonzero(sd <= 1e-12 * max(1.0, float(np.max(sd))))
-        if flat.size:
-            raise ValueError(f"{name} channel {int(flat[0])} is constant: it carries no information")
     Rs = np.ascontiguousarray(R / r_std)
     Ys = np.ascontiguousarray(Y / y_std)
 
@@ -364,7 +335,7 @@ def closed_loop_subspace(
             raise ValueError(f"feedback must be a finite ({nr}, {m}) matrix (references x outputs); "
                              f"got shape {F.shape}")
     elif u is not None:
-        U = _as_2d("u", u, N)
+        U = signal_2d("u", u, N)
         if U.shape[1] != nr:
             raise ValueError(f"u must have as many channels as r ({nr}); got {U.shape[1]}")
         Yc = Y - y_mean
@@ -376,11 +347,11 @@ def closed_loop_subspace(
     Cs = np.zeros((N, m, order))
     T = np.zeros((N, order, order))
     T[:] = np.eye(order)
-    run_loop(Rs.ravel(), Ys.ravel(), N, nr, m, M, order, float(forgetting), lam, TRACKERS[tracker],
-             bool(direct), 1e-3, int(shift), float(bf), float(kappa), settle, float(horizon), cuts,
+    run_loop(Rs.ravel(), Ys.ravel(), N, nr, m, M, order, forgetting, lam, TRACKERS[tracker],
+             bool(direct), 1e-3, shift, bf, kappa, settle, horizon, cuts,
              FORGET_DISCOUNT, A, Bs, Cs, T)
     if shift > 1:
-        A[M - 1:] = matrix_root(A[M - 1:], int(shift))
+        A[M - 1:] = matrix_root(A[M - 1:], shift)
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(Bs)) and np.all(np.isfinite(Cs))):
         raise ValueError("the recursion produced non-finite values: the data are singular for this order "
                          "and hankel_rows (check the excitation of r)")
@@ -393,10 +364,9 @@ def closed_loop_subspace(
     # validation (section 3): same input, initial state by least squares over the first samples
     v0 = settle
     if validation_start is not None:
-        if not (isinstance(validation_start, (int, float)) and 0 <= validation_start < (N - 2 * M) * dt):
-            raise ValueError(f"validation_start must be between 0 and {(N - 2 * M) * dt:g} s; "
-                             f"got {validation_start!r}")
-        v0 = max(settle, int(round(validation_start / dt)))
+        start = number("validation_start", validation_start, minimum=0, maximum=(N - 2 * M) * dt,
+                       open_high=True)
+        v0 = max(settle, int(round(start / dt)))
     ysim = _validation_simulation(A, Bs, Cs, T, Rs, Ys, v0, M) * y_std
     ysim[:v0] = np.nan
     resid = Y - ysim
@@ -415,14 +385,14 @@ def closed_loop_subspace(
         open_loop = {"frequency_hz": ofd, "natural_frequency_hz": ofn, "damping_ratio": oz,
                      "modes": _summary(ofd, ofn, oz, settle)}
 
-    params = {"order": order, "hankel_rows": M, "forgetting": float(forgetting), "tracker": tracker,
+    params = {"order": order, "hankel_rows": M, "forgetting": forgetting, "tracker": tracker,
               "projection_forgetting": lam, "b_route": "direct" if direct else "markov",
-              "validation_start": v0 * float(dt), "shift": int(shift),
+              "validation_start": v0 * dt, "shift": shift,
               "jump_detection": jump_detection, "fast_forgetting": bf if jump_detection is not None else None,
-              "horizon": float(horizon),
+              "horizon": horizon,
               "forget_at": None if forget_at is None else [float(t) for t in np.atleast_1d(forget_at)]}
     return SubspaceResult(
-        dt=float(dt), params=params, time=np.arange(N) * float(dt), frequency_hz=fd,
+        dt=dt, params=params, time=np.arange(N) * dt, frequency_hz=fd,
         natural_frequency_hz=fn, damping_ratio=zeta, A=A, B=B, C=C, settled_index=settle,
         modes=_summary(fd, fn, zeta, settle), fit_percent=fit, simulated_output=ysim, measured_output=Y,
         residuals=resid, feedback=F, open_loop=open_loop, feedback_estimated=F_est,

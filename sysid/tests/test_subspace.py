@@ -286,6 +286,10 @@ def test_result_document_is_json_and_small():
     [
         ({"dt": 0.0}, "dt"),
         ({"order": 0}, "order"),
+        ({"order": 4.0}, "order must be an integer"),
+        ({"hankel_rows": True}, "hankel_rows must be an integer"),
+        ({"forgetting": "0.9"}, "forgetting must be a number"),
+        ({"shift": 10}, "shift must be an integer in"),
         ({"hankel_rows": 1}, "hankel_rows"),
         ({"forgetting": 1.5}, "forgetting"),
         ({"tracker": "svd"}, "tracker"),
