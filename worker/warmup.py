@@ -1,25 +1,32 @@
 """Warm-up of the worker parent: each kind runs once on a tiny record before the worker takes jobs.
 
 RQ forks a work horse per job. A numba dispatcher (``@njit(cache=True)`` in ``sysid``) gets its machine
-code at its first call: compiled, or loaded from numba's on-disk cache (~0.2 s per job for the kinds'
+code at its first call: compiled, or loaded from numba's on-disk cache (0.2-0.6 s per job for the kinds'
 kernels). Running every kind's ``compute`` once in the parent compiles or loads each kernel with the
 argument types a job really passes (same code path: ``JobContext`` arrays -> the public ``sysid``
 function), and imports the modules the kinds import lazily, so every forked horse inherits them ready.
 
 On an empty numba cache the first warm-up compiles everything (tens of seconds) and writes the cache;
-later starts load it. The warm-up runs before the worker registers with the broker (jobs wait in the
-queue meanwhile), in the worker's main thread: nothing is left running when RQ forks. A case that fails
-is logged and skipped; the worker starts anyway (that kernel is then compiled in the horse, as before).
+later starts load it. The workers of one host take turns (a file lock per numba cache), so on an empty
+cache one compiles and the others then load its cache instead of all compiling at once. The warm-up
+runs before the worker registers with the broker (jobs wait in the queue meanwhile), in the worker's
+main thread: nothing is left running when RQ forks. A case that fails is logged and skipped; the
+worker starts anyway (that kernel is then loaded or compiled in each horse, as without the warm-up).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import hashlib
 import logging
 import os
 import sys
+import tempfile
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -29,6 +36,7 @@ from service.kinds import JobContext, JobKind
 log = logging.getLogger("sysid.warmup")
 
 N_SAMPLES = 400  # enough for every case below to run through (closed_loop_subspace's settling time)
+LOCK_WAIT_S = 300.0  # longest wait for another worker's warm-up; then this one runs anyway
 
 
 @dataclass(frozen=True)
@@ -128,6 +136,43 @@ def thread_count() -> int:
         return threading.active_count()
 
 
+def lock_path() -> Path:
+    """The host-wide lock of the warm-up, one per numba cache (``NUMBA_CACHE_DIR``, else next to sysid)."""
+    import numba
+
+    import sysid
+
+    key = f"{numba.config.CACHE_DIR}|{Path(sysid.__file__).resolve().parent}"
+    return Path(tempfile.gettempdir()) / f"sysid-warmup-{hashlib.sha256(key.encode()).hexdigest()[:16]}.lock"
+
+
+@contextlib.contextmanager
+def _one_at_a_time(path: Path, wait_s: float = LOCK_WAIT_S) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``path`` (released when the file closes, or the process dies)."""
+    t0 = time.monotonic()
+    try:
+        f = open(path, "a+b")  # noqa: SIM115 - closed in finally
+    except OSError as exc:  # no lock: warm up anyway
+        log.warning("warm-up lock %s unavailable (%s); not waiting for other workers", path, exc)
+        yield
+        return
+    try:
+        while True:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() - t0 > wait_s:
+                    log.warning("another warm-up held %s for %.0f s; warming up anyway", path, wait_s)
+                    break
+                time.sleep(0.1)
+        if time.monotonic() - t0 > 1.0:
+            log.info("waited %.1f s for another worker's warm-up (shared numba cache)", time.monotonic() - t0)
+        yield
+    finally:
+        f.close()  # before RQ forks: no horse inherits the lock
+
+
 def warm_up(kinds: Mapping[str, JobKind], cases: tuple[WarmupCase, ...] = CASES) -> WarmupReport:
     """Run each case whose kind is in ``kinds`` once (results discarded); never raises on a case's failure.
 
@@ -148,19 +193,18 @@ def warm_up(kinds: Mapping[str, JobKind], cases: tuple[WarmupCase, ...] = CASES)
     ran: list[str] = []
     failed: list[str] = []
     channels: dict[str, np.ndarray] | None = None
-    for case in cases:
-        kind = kinds.get(case.kind)
-        if kind is None:
-            continue
-        label = f"{case.kind}{dict(case.params)}"
-        try:
-            if channels is None:
-                channels = synthetic_channels()
-            kind.compute(_context(case, kind, channels, dt=0.01))
-            ran.append(label)
-        except Exception as exc:  # a warm-up failure must not stop the worker: the job compiles instead
-            log.warning("warm-up case %s failed: %s: %s", label, type(exc).__name__, exc, exc_info=True)
-            failed.append(label)
+    todo = [(case, kinds[case.kind]) for case in cases if case.kind in kinds]
+    with _one_at_a_time(lock_path()) if todo else contextlib.nullcontext():
+        for case, kind in todo:
+            label = f"{case.kind}{dict(case.params)}"
+            try:
+                if channels is None:
+                    channels = synthetic_channels()
+                kind.compute(_context(case, kind, channels, dt=0.01))
+                ran.append(label)
+            except Exception as exc:  # a warm-up failure must not stop the worker: the job compiles instead
+                log.warning("warm-up case %s failed: %s: %s", label, type(exc).__name__, exc, exc_info=True)
+                failed.append(label)
     kernels = numba_kernels()
     ready = sum(1 for d in kernels if d.signatures)
     threads = thread_count()

@@ -142,3 +142,21 @@ def test_sysid_worker_warmup_false_skips_it(fake_worker, monkeypatch):
     get_settings.cache_clear()
     assert main.main() == 0
     assert len(called) == 1 and set(called[0]) >= {"order_sweep", "lp_check", "closed_loop_subspace"}
+
+
+def test_workers_of_one_host_take_turns(tmp_path, caplog):
+    import fcntl
+
+    path = tmp_path / "w.lock"
+    with open(path, "a+b") as other:  # another worker's warm-up holds the lock
+        fcntl.flock(other, fcntl.LOCK_EX)
+        with caplog.at_level(logging.INFO, logger="sysid.warmup"), warmup._one_at_a_time(path, wait_s=0.3):
+            pass
+        assert any("warming up anyway" in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="sysid.warmup"), warmup._one_at_a_time(path, wait_s=30), \
+            open(path, "a+b") as probe, pytest.raises(BlockingIOError):  # held now ...
+        fcntl.flock(probe, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    assert not caplog.records  # ... taken at once (no wait logged)
+    with open(path, "a+b") as probe:  # ... and released on exit
+        fcntl.flock(probe, fcntl.LOCK_EX | fcntl.LOCK_NB)
