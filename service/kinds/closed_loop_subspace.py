@@ -105,7 +105,11 @@ def compute(ctx: JobContext) -> Any:
     if kwargs["feedback"] is not None:
         kwargs["feedback"] = np.asarray(kwargs["feedback"], dtype=float)
     u = ctx.u if ctx.inputs else None
-    result = closed_loop_subspace(ctx.r, ctx.y, dt=ctx.dt, u=u, **kwargs)
+
+    def tracked(done: float) -> None:  # between chunks of the per-sample loop; also notices a cancel
+        ctx.progress(0.05 + 0.85 * done, "tracking")
+
+    result = closed_loop_subspace(ctx.r, ctx.y, dt=ctx.dt, u=u, progress=tracked, **kwargs)
     ctx.progress(0.95, "writing results")
     return result
 

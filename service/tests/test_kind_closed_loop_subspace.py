@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 
@@ -91,3 +92,12 @@ def test_without_inputs_no_open_loop_curves():
     names = {c.name for c in KIND.curves(result, ctx)}
     assert "open_loop_frequency" not in names and "frequency" in names
     assert KIND.document(result)["open_loop"] is None
+
+
+def test_compute_reports_progress_while_tracking():
+    _, ctx = _ctx(ClosedLoopSubspaceParams(order=4, hankel_rows=10), with_u=False, n=12_000)
+    seen: list[tuple[float, str]] = []
+    KIND.compute(dataclasses.replace(ctx, report=lambda fraction, stage: seen.append((fraction, stage))))
+    tracking = [f for f, stage in seen if stage == "tracking"]
+    assert len(tracking) == 4 and tracking[0] == 0.05 and tracking[-1] == pytest.approx(0.9)  # 3 chunks
+    assert np.all(np.diff([f for f, _ in seen]) > 0) and seen[-1] == (0.95, "writing results")

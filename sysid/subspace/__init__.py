@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,7 +27,7 @@ from numpy.typing import ArrayLike
 
 from sysid._jsonable import jsonable
 from sysid._validation import choice, integer, number, signal_2d, varying
-from sysid.subspace._kernel import run_loop, simulate
+from sysid.subspace._kernel import initial_state, run_loop, simulate
 from sysid.subspace.realisation import matrix_root, track_modes
 from sysid.subspace.trackers import TRACKERS
 
@@ -35,6 +36,8 @@ __all__ = ["FORGET_DISCOUNT", "SubspaceResult", "closed_loop_subspace"]
 # weight left to the past at a known change point (``forget_at``): 1e-2 measured best on the spring-mass
 # (0.05: slow mode 7.7 %, 0.01: 7.1 %, 0.001: the recursions lose their conditioning, > 100 %)
 FORGET_DISCOUNT = 1e-2
+# the per-sample loop runs in chunks of at least this many samples (at most 20 chunks), reporting progress
+PROGRESS_CHUNK = 5_000
 
 _ARRAY_FIELDS = ("time", "frequency_hz", "natural_frequency_hz", "damping_ratio", "A", "B", "C",
                  "simulated_output", "measured_output", "residuals")
@@ -207,6 +210,7 @@ def closed_loop_subspace(
     projection_forgetting: float | None = None, b_route: str = "auto",
     validation_start: float | None = None, shift: int = 1, jump_detection: float | None = None,
     fast_forgetting: float | None = None, horizon: float = 0.0, forget_at: ArrayLike | None = None,
+    progress: Callable[[float], None] | None = None,
 ) -> SubspaceResult:
     """Track the state-space model and pseudo-modes of a time-varying closed loop, sample by sample.
 
@@ -272,6 +276,9 @@ def closed_loop_subspace(
     validation_start : float, optional
         Time (s from the first sample) where the validation simulation starts; default (and at the
         earliest) the settled time. The initial state there is fitted by least squares.
+    progress : callable, optional
+        Called with the fraction of samples tracked so far (0-1], after each chunk of the per-sample
+        loop (at most 20 calls; the modes and the validation simulation that follow take a few % more).
 
     Returns
     -------
@@ -347,9 +354,15 @@ def closed_loop_subspace(
     Cs = np.zeros((N, m, order))
     T = np.zeros((N, order, order))
     T[:] = np.eye(order)
-    run_loop(Rs.ravel(), Ys.ravel(), N, nr, m, M, order, forgetting, lam, TRACKERS[tracker],
-             bool(direct), 1e-3, shift, bf, kappa, settle, horizon, cuts,
-             FORGET_DISCOUNT, A, Bs, Cs, T)
+    rflat, yflat = Rs.ravel(), Ys.ravel()
+    state = initial_state(nr, m, M, order, 1e-3)
+    chunk = max(PROGRESS_CHUNK, N // 20)
+    for start in range(M - 1, N, chunk):
+        stop = min(N, start + chunk)
+        run_loop(rflat, yflat, start, stop, nr, m, M, order, forgetting, lam, TRACKERS[tracker],
+                 bool(direct), shift, bf, kappa, settle, horizon, cuts, FORGET_DISCOUNT, state, A, Bs, Cs, T)
+        if progress is not None:
+            progress(stop / N)
     if shift > 1:
         A[M - 1:] = matrix_root(A[M - 1:], shift)
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(Bs)) and np.all(np.isfinite(Cs))):

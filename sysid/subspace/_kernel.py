@@ -32,42 +32,45 @@ def forget_past(P: np.ndarray, Z: np.ndarray, Phi: np.ndarray, Cz: np.ndarray, P
         Z *= inv
 
 
-@njit(cache=True, fastmath=_FM)
-def run_loop(rflat: np.ndarray, yflat: np.ndarray, N: int, r: int, m: int, M: int, n: int, beta: float,
-             lam: float, code: int, direct_b: bool, prior: float, shift: int,
-             beta_fast: float, kappa: float, settle: int, horizon: float, cuts: np.ndarray,
-             discount: float, A_out: np.ndarray, B_out: np.ndarray, C_out: np.ndarray,
-             T_out: np.ndarray) -> None:
-    """Fill ``A_out[t], B_out[t], C_out[t]`` (basis of ``W(t)``) and ``T_out[t] = pinv(W(t)) W(t-1)``
-    for ``t = M-1 .. N-1`` from the Hankel column that ends at sample ``t``. With the trend tracker the
-    realisation uses its basis extrapolated ``horizon`` samples ahead (``trackers.trend_step``). Where
-    ``cuts[t]`` is set, every recursion's accumulated information is multiplied by ``discount`` before
-    column ``t`` (a known change point: the past then weighs like ``discount`` of itself)."""
+def initial_state(r: int, m: int, M: int, n: int, prior: float) -> tuple[np.ndarray, ...]:
+    """The recursions' state before the first column, as :func:`run_loop` carries it from chunk to chunk:
+    ``(P, G, W, Z, Cz, Phi, Wh, Pb, Th, detector)``. ``P = I / prior`` (``R_uu^-1`` with a prior worth
+    ``prior`` samples), ``W = [I; 0]`` (table 1), the trend tracker's ``W0 = W, W1 = 0`` with information
+    1e-3 (``trackers.trend_init``), the direct-B RLS ``Pb = I / prior``; ``detector`` holds the jump
+    detector's short and long energies and its hold counter."""
     p = r * M + 1  # + a constant regressor: offsets in r and y are projected out exactly
     q = m * M
-    P = np.eye(p) / prior
-    G = np.zeros((q, p))
-    W = np.zeros((q, n))
-    for i in range(n):
-        W[i, i] = 1.0
-    Z = np.eye(n)
-    # trend tracker state (trackers.trend_init with prior 1e-3: W0 = W, W1 = 0)
+    W = np.eye(q, n)
     Cz = np.zeros((q, 2 * n))
-    Phi = np.zeros((2 * n, 2 * n))
-    for i in range(2 * n):
-        Phi[i, i] = 1e-3
-    for i in range(n):
-        Cz[i, i] = 1e-3
-    Wh = W.copy()  # the basis the realisation uses (W itself except for the trend tracker's horizon)
-    Wprev = W.copy()
+    Cz[:n, :n] = 1e-3 * np.eye(n)
+    d = m + r + 1
+    return (np.eye(p) / prior, np.zeros((q, p)), W, np.eye(n), Cz, 1e-3 * np.eye(2 * n), W.copy(),
+            np.eye(d) / prior, np.zeros((m, d)), np.zeros(3))
+
+
+@njit(cache=True, fastmath=_FM)
+def run_loop(rflat: np.ndarray, yflat: np.ndarray, start: int, stop: int, r: int, m: int, M: int, n: int,
+             beta: float, lam: float, code: int, direct_b: bool, shift: int,
+             beta_fast: float, kappa: float, settle: int, horizon: float, cuts: np.ndarray,
+             discount: float, state: tuple, A_out: np.ndarray, B_out: np.ndarray, C_out: np.ndarray,
+             T_out: np.ndarray) -> None:
+    """Fill ``A_out[t], B_out[t], C_out[t]`` (basis of ``W(t)``) and ``T_out[t] = pinv(W(t)) W(t-1)``
+    for ``t = start .. stop-1`` (``start >= M-1``) from the Hankel column that ends at sample ``t``,
+    updating ``state`` (:func:`initial_state`) in place, so consecutive calls continue one run. With the
+    trend tracker the realisation uses its basis extrapolated ``horizon`` samples ahead
+    (``trackers.trend_step``). Where ``cuts[t]`` is set, every recursion's accumulated information is
+    multiplied by ``discount`` before column ``t`` (a known change point: the past then weighs like
+    ``discount`` of itself)."""
+    P, G, W, Z, Cz, Phi, Wh, Pb, Th, detector = state
+    p = r * M + 1
+    q = m * M
+    Wprev = Wh.copy()
     w = np.empty(p)
     z = np.empty(q)
     ubar = np.empty(p)
     ubar[p - 1] = 1.0
     # direct route for B (outputs >= order): RLS of y(t) on phi = [y(t-1); r(t-1)], eq 15
     d = m + r + 1
-    Pb = np.eye(d) / prior
-    Th = np.zeros((m, d))
     phi = np.empty(d)
     hb = np.empty(d)
     ctp = np.empty((n, r))
@@ -76,11 +79,11 @@ def run_loop(rflat: np.ndarray, yflat: np.ndarray, N: int, r: int, m: int, M: in
     # change detection (optional, kappa > 0): the energy of z outside the tracked subspace, short average
     # against a long baseline; a jump in the dynamics makes it leap, and both recursions then forget
     # with beta_fast for a few of their memories
-    e_fast = 0.0
-    e_base = 0.0
-    hold = 0
+    e_fast = detector[0]
+    e_base = detector[1]
+    hold = int(detector[2])
     hold_len = int(3.0 / (1.0 - beta_fast)) if beta_fast < 1.0 else 0
-    for t in range(M - 1, N):
+    for t in range(start, stop):
         ubar[:p - 1] = rflat[(t - M + 1) * r:(t + 1) * r]
         ybar = yflat[(t - M + 1) * m:(t + 1) * m]
         if cuts[t]:
@@ -168,6 +171,9 @@ def run_loop(rflat: np.ndarray, yflat: np.ndarray, N: int, r: int, m: int, M: in
             solve_small(gram, ctp, B_out[t])
         else:
             markov_b(Wh, G, m, r, M, B_out[t])
+    detector[0] = e_fast
+    detector[1] = e_base
+    detector[2] = hold
 
 
 @njit(cache=True, fastmath=_FM)

@@ -470,3 +470,21 @@ def test_long_record_stays_accurate(tracker):
     early, late = np.mean(err[s:s + 10_000], axis=0), np.mean(err[-10_000:], axis=0)
     assert np.all(np.isfinite(res.A[s:])) and not np.isnan(res.frequency_hz[s:]).any()
     assert np.all(late < 0.01) and np.all(late < 2 * early + 1e-3), (early, late)
+
+
+@pytest.mark.parametrize("tracker", ["api", "trend"])
+def test_chunked_loop_is_one_run_and_reports_progress(monkeypatch, tracker):
+    # the per-sample loop runs in chunks (progress between them); the state carried from chunk to chunk
+    # makes the result identical to one uninterrupted run, jump detection and a forget_at included
+    import sysid.subspace as subspace
+
+    dt, r, y, *_ = _lti_arm(N=3000, snr=50)
+    kwargs = {"dt": dt, "order": 4, "hankel_rows": 10, "tracker": tracker, "forget_at": [12.3],
+              "jump_detection": 3.0}
+    whole = closed_loop_subspace(r, y, **kwargs)
+    monkeypatch.setattr(subspace, "PROGRESS_CHUNK", 7)  # 20 chunks of 150 samples
+    seen: list[float] = []
+    chunked = closed_loop_subspace(r, y, progress=seen.append, **kwargs)
+    for name in ("A", "B", "C", "frequency_hz", "damping_ratio", "simulated_output"):
+        np.testing.assert_array_equal(getattr(chunked, name), getattr(whole, name), err_msg=name)
+    assert len(seen) == 20 and seen[-1] == 1.0 and np.all(np.diff(seen) > 0)
