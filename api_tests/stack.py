@@ -5,10 +5,12 @@ from __future__ import annotations
 import contextlib
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import httpx
 import redis
+from rq import Worker
 
 from service.run import child_env, free_port, start_api, start_broker, start_workers, stop, wait_http
 
@@ -98,6 +100,7 @@ class Stack:
         try:
             self.start()
             self.wait_ready()
+            self.wait_workers()
         except BaseException:
             self.stop()
             raise
@@ -111,3 +114,15 @@ class Stack:
 
     def wait_ready(self) -> None:
         wait_http(self.url + "/readyz", self.api)
+
+    def wait_workers(self, timeout: float = 300.0) -> None:
+        """Until every worker has registered with the broker: each first warms up its numba kernels
+        (worker/warmup.py), ~1 s from the cache, 40-55 s on an empty one (a clean clone's first run)."""
+        broker = redis.Redis.from_url(self.redis_url)
+        deadline = time.monotonic() + timeout
+        while len(Worker.all(connection=broker)) < self.workers_n:
+            if self.workers is not None and self.workers.poll() is not None:
+                raise RuntimeError(f"the worker supervisor exited with {self.workers.returncode}")
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{self.workers_n} workers not registered after {timeout:g} s")
+            time.sleep(0.2)
