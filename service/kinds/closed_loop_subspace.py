@@ -42,8 +42,10 @@ class ClosedLoopSubspaceParams(KindParams):
     )
     forget_at: list[float] | None = Field(
         None, max_length=1000,
-        description="Known change points, s from the first sample: there the tracker discounts its past to "
-                    "1 % and follows the new dynamics without a memory straddling the change.",
+        description="Known change points, s from the first sample: at the first Hankel column ending at "
+                    "or after each, every recursion (projection, tracker, direct-B fit) discounts its past "
+                    "to 1 % and restarts from the current basis; times before the first column change "
+                    "nothing.",
     )
 
     @model_validator(mode="after")

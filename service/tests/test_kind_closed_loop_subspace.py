@@ -94,7 +94,10 @@ def test_without_inputs_no_open_loop_curves():
     assert KIND.document(result)["open_loop"] is None
 
 
-def test_compute_reports_progress_while_tracking():
+def test_compute_reports_progress_while_tracking(monkeypatch):
+    import sysid.subspace
+
+    monkeypatch.setattr(sysid.subspace, "PROGRESS_CHUNK", 4000)
     _, ctx = _ctx(ClosedLoopSubspaceParams(order=4, hankel_rows=10), with_u=False, n=12_000)
     seen: list[tuple[float, str]] = []
     KIND.compute(dataclasses.replace(ctx, report=lambda fraction, stage: seen.append((fraction, stage))))

@@ -144,16 +144,23 @@ class SubspaceResult:
         return jsonable(doc)
 
 
-def _change_points(forget_at: ArrayLike | None, N: int, dt: float, M: int) -> np.ndarray:
-    """Per-sample flags (uint8, length N) of the Hankel columns where the past is discounted."""
+def _change_points(
+    forget_at: ArrayLike | None, N: int, dt: float, M: int
+) -> tuple[list[float] | None, np.ndarray]:
+    """The checked ``forget_at`` times and the per-sample flags (uint8, length N) of the Hankel columns
+    where the past is discounted. A time at or before the first column's end has no past to discount, and
+    one after the last sample reaches no column: both flag nothing."""
     cuts = np.zeros(N, dtype=np.uint8)
     if forget_at is None:
-        return cuts
-    times = np.atleast_1d(np.asarray(forget_at, dtype=float))
-    if times.ndim != 1 or not np.all(np.isfinite(times)) or np.any(times < 0) or np.any(times >= N * dt):
-        raise ValueError(f"forget_at must be times in s within the record [0, {N * dt:g}); got {forget_at!r}")
-    cuts[np.maximum(np.ceil(times / dt - 1e-9).astype(int), M - 1)] = 1
-    return cuts
+        return None, cuts
+    values = np.asarray(forget_at, dtype=object)
+    if values.ndim > 1:
+        raise ValueError(f"forget_at must be a list of times in s; got {forget_at!r}")
+    times = [number(f"forget_at[{i}]", t, minimum=0, maximum=N * dt, open_high=True)
+             for i, t in enumerate(np.atleast_1d(values))]
+    columns = np.ceil(np.asarray(times) / dt - 1e-9).astype(int)
+    cuts[columns[(columns > M - 1) & (columns < N)]] = 1
+    return times, cuts
 
 
 def _summary(fd: np.ndarray, fn: np.ndarray, zeta: np.ndarray, start: int) -> list[dict]:
@@ -269,10 +276,12 @@ def closed_loop_subspace(
         Forgetting used after a detected jump; default ``1 - 4 (1 - forgetting)``, at most 0.9.
     forget_at : array_like of float, optional
         Known change points, s from the first sample (e.g. a configuration switch the rig logged): at the
-        first Hankel column ending at or after each, projection and tracker discount everything before it
-        to ``FORGET_DISCOUNT`` (1 %) of its weight and start again from the current basis, so the new
-        dynamics are followed without a straddling memory. On the spring-mass at SNR 50 (jumps known) the
-        slow mode's MAPE falls from 10.7 to 7.1 % (docs/subspace.md).
+        first Hankel column ending at or after each, every recursion (projection, tracker, direct-B fit)
+        discounts everything before it to ``FORGET_DISCOUNT`` (1 %) of its weight and starts again from the
+        current basis, so the new dynamics are followed without a straddling memory. Times before the
+        first column's end or after the last sample change nothing. On the spring-mass at SNR 50 (jumps
+        known) the slow mode's MAPE falls from 10.7 to 7.2 %, the fast mode's rises from 0.9 to 1.2 %
+        (each restart costs it a transient; docs/subspace.md).
     validation_start : float, optional
         Time (s from the first sample) where the validation simulation starts; default (and at the
         earliest) the settled time. The initial state there is fitted by least squares.
@@ -315,7 +324,7 @@ def closed_loop_subspace(
     if horizon and tracker != "trend":
         raise ValueError(f"horizon needs tracker='trend' (the only tracker that fits a drift); got "
                          f"tracker={tracker!r}")
-    cuts = _change_points(forget_at, N, dt, M)
+    forget_times, cuts = _change_points(forget_at, N, dt, M)
     choice("b_route", b_route, ("auto", "markov", "direct"))
     direct = (m >= order) if b_route == "auto" else (b_route == "direct")
     if direct and m < order:
@@ -356,7 +365,7 @@ def closed_loop_subspace(
     T[:] = np.eye(order)
     rflat, yflat = Rs.ravel(), Ys.ravel()
     state = initial_state(nr, m, M, order, 1e-3)
-    chunk = max(PROGRESS_CHUNK, N // 20)
+    chunk = max(PROGRESS_CHUNK, -(-(N - M + 1) // 20))  # at most 20 chunks
     for start in range(M - 1, N, chunk):
         stop = min(N, start + chunk)
         run_loop(rflat, yflat, start, stop, nr, m, M, order, forgetting, lam, TRACKERS[tracker],
@@ -377,9 +386,9 @@ def closed_loop_subspace(
     # validation (section 3): same input, initial state by least squares over the first samples
     v0 = settle
     if validation_start is not None:
-        start = number("validation_start", validation_start, minimum=0, maximum=(N - 2 * M) * dt,
-                       open_high=True)
-        v0 = max(settle, int(round(start / dt)))
+        t_start = number("validation_start", validation_start, minimum=0, maximum=(N - 2 * M) * dt,
+                         open_high=True)
+        v0 = max(settle, int(round(t_start / dt)))
     ysim = _validation_simulation(A, Bs, Cs, T, Rs, Ys, v0, M) * y_std
     ysim[:v0] = np.nan
     resid = Y - ysim
@@ -403,7 +412,7 @@ def closed_loop_subspace(
               "validation_start": v0 * dt, "shift": shift,
               "jump_detection": jump_detection, "fast_forgetting": bf if jump_detection is not None else None,
               "horizon": horizon,
-              "forget_at": None if forget_at is None else [float(t) for t in np.atleast_1d(forget_at)]}
+              "forget_at": forget_times}
     return SubspaceResult(
         dt=dt, params=params, time=np.arange(N) * dt, frequency_hz=fd,
         natural_frequency_hz=fn, damping_ratio=zeta, A=A, B=B, C=C, settled_index=settle,

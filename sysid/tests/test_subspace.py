@@ -444,9 +444,19 @@ def test_known_change_points_noise_free():
     (cut_mape, cut_follow), (plain_mape, plain_follow) = out[False], out[True]
     assert cut_mape <= 0.75 * plain_mape, out
     assert all(c < p for c, p in zip(cut_follow, plain_follow, strict=True)), out
-    for bad in ([-0.1], [2.0], [np.nan], [[0.1]]):
+    for bad in ([-0.1], [2.0], [np.nan], [[0.1]], ["0.3"], [True], "x"):
         with pytest.raises(ValueError, match="forget_at"):
             closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=10, forget_at=bad)
+
+
+def test_forget_at_outside_the_columns_changes_nothing():
+    # before the first column's end there is no past to discount; after the last sample no column
+    dt, r, y, *_ = _lti_arm(N=1000, snr=50)
+    plain = closed_loop_subspace(r, y, dt=dt, order=4, hankel_rows=10)
+    for edge in ([0.0, 9 * dt], [(1000 - 0.5) * dt], []):
+        res = closed_loop_subspace(r, y, dt=dt, order=4, hankel_rows=10, forget_at=edge)
+        np.testing.assert_array_equal(res.A, plain.A)
+        assert res.params["forget_at"] == edge
 
 
 @pytest.mark.xfail(strict=True, reason="slow mode ~10 % MAPE at SNR 50 (5 % not reached): jump transients "
