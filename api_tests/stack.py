@@ -118,11 +118,11 @@ class Stack:
     def wait_workers(self, timeout: float = 300.0) -> None:
         """Until every worker has registered with the broker: each first warms up its numba kernels
         (worker/warmup.py), ~1 s from the cache, 40-55 s on an empty one (a clean clone's first run)."""
-        broker = redis.Redis.from_url(self.redis_url)
         deadline = time.monotonic() + timeout
-        while len(Worker.all(connection=broker)) < self.workers_n:
-            if self.workers is not None and self.workers.poll() is not None:
-                raise RuntimeError(f"the worker supervisor exited with {self.workers.returncode}")
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"{self.workers_n} workers not registered after {timeout:g} s")
-            time.sleep(0.2)
+        with redis.Redis.from_url(self.redis_url) as broker:
+            while len(Worker.all(connection=broker)) < self.workers_n:
+                if self.workers is not None and self.workers.poll() is not None:
+                    raise RuntimeError(f"the worker supervisor exited with {self.workers.returncode}")
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"{self.workers_n} workers not registered after {timeout:g} s")
+                time.sleep(0.2)

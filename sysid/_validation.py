@@ -113,7 +113,10 @@ def number(
         For a non-number, NaN, infinity, or a number out of range.
     """
     ok = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
-    v = float(value) if ok else float("nan")
+    try:
+        v = float(value) if ok else float("nan")
+    except OverflowError:  # an int beyond float's range
+        v = float("inf")
     if not (np.isfinite(v) and _in_range(v, minimum, maximum, open_low, open_high)):
         # both bounds given: "in (a, b]" says finite; one or none: say it
         kind = "a number" if minimum is not None and maximum is not None else "a finite number"
@@ -206,7 +209,7 @@ def signal(name: str, x: Any, n_samples: int | None = None) -> np.ndarray:
     Returns
     -------
     ndarray, shape (N,)
-        Contiguous float64 samples (``x`` itself when it already is one).
+        Contiguous float64 samples (a view of ``x``, no copy, when it already is one).
 
     Raises
     ------

@@ -85,6 +85,11 @@ def test_number_refuses_non_finite_bools_strings_and_complex(value, shown):
         number("x", value)
 
 
+def test_number_refuses_an_integer_beyond_float_range():
+    with pytest.raises(ValueError, match="^x must be a finite number; got "):
+        number("x", 10**400)
+
+
 def test_number_bounds_closed_and_open():
     assert number("zero_tol", 0.0, minimum=0, maximum=1, open_high=True) == 0.0
     with pytest.raises(ValueError, match=r"^zero_tol must be a number in \[0, 1\); got 1.0$"):
@@ -131,7 +136,7 @@ def test_choice_takes_one_of_the_names():
 def test_signal_returns_contiguous_float_samples():
     np.testing.assert_array_equal(signal("u", [1, 2, 3]), [1.0, 2.0, 3.0])
     x = np.arange(10.0)
-    assert signal("u", x) is not None and np.shares_memory(signal("u", x), x)  # no copy when not needed
+    assert np.shares_memory(signal("u", x), x)  # no copy when not needed
     s = signal("u", x[::2])
     assert s.flags.c_contiguous and s.dtype == np.float64
     np.testing.assert_array_equal(s, x[::2])

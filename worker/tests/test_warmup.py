@@ -3,7 +3,13 @@ then compiles nothing, and a failing warm-up is logged without stopping the work
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,26 +24,8 @@ def _signatures() -> dict[str, int]:
     return {f"{d.__module__}.{d.__name__}": len(d.signatures) for d in warmup.numba_kernels()}
 
 
-@pytest.fixture(scope="module")
-def warmed() -> warmup.WarmupReport:
-    threads_before = warmup.thread_count()
-    report = warmup.warm_up(registry(Settings(test_kinds=False)))
-    assert report.threads == threads_before  # nothing left running that a fork would lose
-    return report
-
-
-def test_warm_up_gives_every_kind_kernel_machine_code(warmed):
-    assert warmed.failed == ()
-    assert len(warmed.ran) == len(warmup.CASES)
-    sigs = _signatures()
-    for kernel in (
-        "sysid.fmls._nb_core",
-        "sysid.subspace._kernel.run_loop",
-        "sysid.subspace._kernel.simulate",
-        "sysid.subspace.realisation._track",
-    ):
-        assert sigs[kernel] >= 1, (kernel, sigs)
-    assert warmed.kernels_ready == sum(1 for n in sigs.values() if n) and warmed.kernels_total == len(sigs)
+KERNELS = ("sysid.fmls._nb_core", "sysid.subspace._kernel.run_loop", "sysid.subspace._kernel.simulate",
+           "sysid.subspace.realisation._track")
 
 
 def _job_context(kind: JobKind, channels, inputs, outputs, references, params) -> JobContext:
@@ -45,29 +33,63 @@ def _job_context(kind: JobKind, channels, inputs, outputs, references, params) -
     return JobContext("job", "rec", 0.01, 0.0, channels, inputs, outputs, references, params)
 
 
-def test_a_job_after_the_warm_up_compiles_nothing(warmed):
-    """Jobs unlike the warm-up's cases (lengths, channel counts, params) use the signatures it compiled."""
+def _jobs_unlike_the_warm_up() -> list[tuple]:
+    """Jobs unlike the warm-up's cases (lengths, channel counts, params)."""
     from sysid.subspace.examples import two_link_arm
 
-    kinds = registry(Settings(test_kinds=False))
     arm = two_link_arm(3, snr=30, n_samples=1200)
     rng = np.random.default_rng(7)
     u = rng.standard_normal(1500)
     y = np.convolve(u, [0.0, 1.0, 0.4])[:1500] + 0.1 * rng.standard_normal(1500)
-    channels = {"u": u, "y": y} | {f"r{i}": arm.r[:, i] for i in range(2)}
-    channels |= {f"y{i}": arm.y[:, i] for i in range(4)} | {f"u{i}": arm.u[:, i] for i in range(2)}
-    arm_channels = {k: v for k, v in channels.items() if k not in ("u", "y")}
-    before = _signatures()
-    jobs = [
-        ("order_sweep", channels, ["u"], ["y"], [], {"max_order": 5, "estimator": "fmls", "noise_order": 2}),
+    arm_channels = {f"r{i}": arm.r[:, i] for i in range(2)} | {f"y{i}": arm.y[:, i] for i in range(4)}
+    arm_channels |= {f"u{i}": arm.u[:, i] for i in range(2)}
+    return [
+        ("order_sweep", {"u": u, "y": y}, ["u"], ["y"], [],
+         {"max_order": 5, "estimator": "fmls", "noise_order": 2}),
         ("closed_loop_subspace", arm_channels, [], ["y0", "y1"], ["r0", "r1"],
          {"order": 2, "hankel_rows": 6, "tracker": "trend", "horizon": 3.0}),
         ("closed_loop_subspace", arm_channels, ["u0", "u1"], ["y0", "y1", "y2", "y3"], ["r0", "r1"],
          {"order": 4, "hankel_rows": 8, "tracker": "past", "b_route": "direct"}),
     ]
-    for name, ch, i, o, r, params in jobs:
+
+
+def measure_in_this_process() -> dict:
+    """Signature counts of the sysid kernels before the warm-up, after it and after the other jobs, and
+    the warm-up's report; meant for a fresh interpreter (``fresh`` below), where nothing ran before."""
+    kinds = registry(Settings(test_kinds=False))
+    out: dict = {"before": _signatures(), "threads_before": warmup.thread_count()}
+    report = warmup.warm_up(kinds)
+    out |= {"warmed": _signatures(), "report": dataclasses.asdict(report)}
+    for name, ch, i, o, r, params in _jobs_unlike_the_warm_up():
         kinds[name].compute(_job_context(kinds[name], ch, i, o, r, params))
-    assert _signatures() == before
+    out["after_jobs"] = _signatures()
+    return out
+
+
+@pytest.fixture(scope="module")
+def fresh() -> dict:
+    """``measure_in_this_process`` in a new interpreter: in this one earlier tests compiled the kernels."""
+    code = "import json; from worker.tests.test_warmup import measure_in_this_process; " \
+           "print(json.dumps(measure_in_this_process()))"
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600,
+                         cwd=Path(__file__).resolve().parents[2],
+                         env=os.environ | {"OPENBLAS_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stderr[-3000:]
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def test_warm_up_gives_every_kind_kernel_machine_code(fresh):
+    report = fresh["report"]
+    assert report["failed"] == [] and len(report["ran"]) == len(warmup.CASES)
+    assert report["threads"] == fresh["threads_before"]  # nothing left running that a fork would lose
+    for kernel in KERNELS:  # absent before: its module not even imported yet
+        assert fresh["before"].get(kernel, 0) == 0 and fresh["warmed"][kernel] >= 1, (kernel, fresh)
+    ready = sum(1 for n in fresh["warmed"].values() if n)
+    assert report["kernels_ready"] == ready and report["kernels_total"] == len(fresh["warmed"])
+
+
+def test_a_job_after_the_warm_up_compiles_nothing(fresh):
+    assert fresh["after_jobs"] == fresh["warmed"]
 
 
 def _kind(name: str, compute) -> JobKind:
