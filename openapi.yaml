@@ -71,6 +71,9 @@ paths:
       summary: Upload a record
       description: Upload a record as JSON, CSV, MCAP or a multipart form with a ``file`` part.
       operationId: upload_record_v1_records_post
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: dt
         in: query
@@ -132,6 +135,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/RecordSummary'
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '400':
           description: Bad Request
           content:
@@ -202,6 +211,9 @@ paths:
       - records
       summary: List records (newest first)
       operationId: list_records_v1_records_get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: page_size
         in: query
@@ -227,6 +239,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/RecordPage'
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '400':
           description: Bad Request
           content:
@@ -251,6 +269,9 @@ paths:
       - records
       summary: A record's summary
       operationId: get_record_v1_records__record_id__get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: record_id
         in: path
@@ -265,6 +286,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/RecordSummary'
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: Not Found
           content:
@@ -288,6 +315,9 @@ paths:
       - records
       summary: Delete a record
       operationId: delete_record_v1_records__record_id__delete
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: record_id
         in: path
@@ -298,6 +328,12 @@ paths:
       responses:
         '204':
           description: Successful Response
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: Not Found
           content:
@@ -323,6 +359,9 @@ paths:
       summary: Download a record's samples
       description: 'The samples in the upload''s own shape (``json``: dt, t0, channels) or as CSV with a time column.'
       operationId: get_record_data_v1_records__record_id__data_get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: record_id
         in: path
@@ -350,6 +389,12 @@ paths:
             text/csv:
               schema:
                 type: string
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: Not Found
           content:
@@ -375,6 +420,9 @@ paths:
       summary: Submit a job
       description: 'Validate and queue a job: ``202`` with the job and ``Location: /v1/jobs/{id}``.'
       operationId: submit_job_v1_jobs_post
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: idempotency-key
         in: header
@@ -402,6 +450,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/JobView'
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: Not Found
           content:
@@ -455,6 +509,9 @@ paths:
       - jobs
       summary: List jobs (newest first)
       operationId: list_jobs_v1_jobs_get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: status
         in: query
@@ -510,6 +567,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/JobPage'
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '400':
           description: Bad Request
           content:
@@ -548,6 +611,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/BatchResult'
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '413':
           description: Request Entity Too Large
           content:
@@ -584,12 +653,18 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
   /v1/jobs/{job_id}:
     get:
       tags:
       - jobs
       summary: A job's status and progress
       operationId: get_job_v1_jobs__job_id__get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: job_id
         in: path
@@ -604,6 +679,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/JobView'
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: Not Found
           content:
@@ -628,6 +709,9 @@ paths:
       summary: Delete a job and its results
       description: Delete a job with its result, curves and artifacts (a queued or running job is canceled first).
       operationId: delete_job_v1_jobs__job_id__delete
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: job_id
         in: path
@@ -638,6 +722,12 @@ paths:
       responses:
         '204':
           description: Successful Response
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: Not Found
           content:
@@ -663,6 +753,9 @@ paths:
       summary: Cancel a job
       description: Cancel a queued job, or stop a running one (its work horse is killed); the job ends ``canceled``.
       operationId: cancel_job_v1_jobs__job_id__cancel_post
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: job_id
         in: path
@@ -677,6 +770,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/JobView'
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: Not Found
           content:
@@ -708,6 +807,9 @@ paths:
       summary: The job's result document
       description: The kind's result document with the envelope (kind, params, record_id, channels, elapsed_s, ...).
       operationId: get_result_v1_jobs__job_id__result_get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: job_id
         in: path
@@ -721,6 +823,12 @@ paths:
           content:
             application/json:
               schema: {}
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: Not Found
           content:
@@ -751,6 +859,9 @@ paths:
       - jobs
       summary: The job's curves
       operationId: list_curves_v1_jobs__job_id__curves_get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: job_id
         in: path
@@ -765,6 +876,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/CurveList'
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: Not Found
           content:
@@ -795,6 +912,9 @@ paths:
       - jobs
       summary: One curve
       operationId: get_curve_v1_jobs__job_id__curves__name__get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: job_id
         in: path
@@ -842,6 +962,12 @@ paths:
             text/csv:
               schema:
                 type: string
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: Not Found
           content:
@@ -872,6 +998,9 @@ paths:
       - jobs
       summary: The job's binary artifacts
       operationId: list_artifacts_v1_jobs__job_id__artifacts_get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: job_id
         in: path
@@ -886,6 +1015,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ArtifactList'
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: Not Found
           content:
@@ -916,6 +1051,9 @@ paths:
       - jobs
       summary: Download one artifact
       operationId: get_artifact_v1_jobs__job_id__artifacts__name__get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: job_id
         in: path
@@ -939,6 +1077,12 @@ paths:
               schema:
                 type: string
                 format: binary
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: Not Found
           content:
@@ -979,6 +1123,12 @@ paths:
                   $ref: '#/components/schemas/KindInfo'
                 type: array
                 title: Response List Kinds V1 Kinds Get
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '422':
           description: Unprocessable content
           content:
@@ -991,6 +1141,9 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
   /v1/signals/prbs:
     get:
       tags:
@@ -998,6 +1151,9 @@ paths:
       summary: A maximal-length binary sequence (PRBS) as an excitation signal
       description: Generate ``sysid.signals.prbs(bits, amplitude=, clock=, periods=, offset=)`` sampled at ``dt``.
       operationId: get_prbs_v1_signals_prbs_get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
       parameters:
       - name: bits
         in: query
@@ -1100,6 +1256,12 @@ paths:
             text/csv:
               schema:
                 type: string
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '201':
           description: Stored as a record (store=true); Location names it.
         '422':
@@ -1705,6 +1867,17 @@ components:
       - channels
       title: RecordData
       type: object
+  securitySchemes:
+    HTTPBearer:
+      type: http
+      description: 'An API key as a bearer token: `Authorization: Bearer <key>`. Required when the server is configured with
+        `SYSID_API_KEYS`.'
+      scheme: bearer
+    APIKeyHeader:
+      type: apiKey
+      description: The same API key in the `X-API-Key` header (an alternative to the bearer token).
+      in: header
+      name: X-API-Key
 tags:
 - name: records
   description: Input/output records.

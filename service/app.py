@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import logging
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 
 from service import __version__
+from service.auth import require_api_key
 from service.problems import install_problem_handlers, patch_openapi
 from service.routes import routers
 from service.schemas import RecordData
@@ -17,6 +18,9 @@ DESCRIPTION = """System identification as a service. Upload input/output records
 submit identification jobs (order sweep, ...), poll their status, fetch result documents and curves.
 Errors are RFC 9457 problem details (`application/problem+json`)."""
 
+# routes that stay open when SYSID_API_KEYS is set (as do the OpenAPI document and the docs pages)
+OPEN_PATHS = frozenset({"/healthz", "/readyz"})
+
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app (routers, problem handlers, OpenAPI patch) configured by ``settings``.
@@ -24,6 +28,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     ``settings`` (default: the process settings from the environment) is the app's only configuration:
     it is kept in ``app.state.settings``, and routes take it as ``SettingsDep`` (data directory, limits,
     broker and queue, test kinds), so two apps in one process with different settings are independent.
+    Every ``/v1`` router gets the ``require_api_key`` dependency (service/auth.py: open unless
+    ``SYSID_API_KEYS`` is set).
     """
     settings = settings or get_settings()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -42,6 +48,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.storage = Storage(settings.data_dir)
     install_problem_handlers(app)
     for r in routers():
-        app.include_router(r)
+        if all(getattr(route, "path", None) in OPEN_PATHS for route in r.routes):
+            app.include_router(r)
+        else:  # protected by default: a new router is not left open by accident
+            app.include_router(r, dependencies=[Depends(require_api_key)], responses={401: {}})
+    if settings.api_keys:
+        logging.getLogger("sysid.service").info("API keys required on /v1 (%d keys)", len(settings.api_keys))
     patch_openapi(app, extra_models=(RecordData,))
     return app

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import Annotated, Any
 
-from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 
 class Settings(BaseSettings):
@@ -20,6 +21,9 @@ class Settings(BaseSettings):
     host: str = Field("127.0.0.1", validation_alias="SYSID_HOST")
     workers: int = Field(2, ge=0, validation_alias="SYSID_WORKERS")
     queue_name: str = Field("sysid", validation_alias="SYSID_QUEUE")
+
+    # authentication: comma-separated API keys; empty = every route open (service/auth.py)
+    api_keys: Annotated[tuple[str, ...], NoDecode] = Field((), validation_alias="SYSID_API_KEYS", repr=False)
 
     # limits
     max_upload_bytes: int = Field(512 * 1024 * 1024, validation_alias="SYSID_MAX_UPLOAD_BYTES")
@@ -44,6 +48,18 @@ class Settings(BaseSettings):
 
     # development / tests only: registers the `sleep` kind (service/kinds/testing.py)
     test_kinds: bool = Field(False, validation_alias="SYSID_TEST_KINDS")
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_api_keys(cls, value: Any) -> Any:
+        """``"k1,k2"`` (the environment's spelling) or a sequence -> the keys, blanks dropped."""
+        if value is None:
+            return ()
+        items = value.split(",") if isinstance(value, str) else value
+        if not isinstance(items, (list, tuple)):
+            return value  # pydantic reports the wrong type
+        keys = (k.strip() if isinstance(k, str) else k for k in items)
+        return tuple(k for k in keys if k != "")
 
 
 @lru_cache(maxsize=1)
