@@ -6,7 +6,8 @@ every default check but ``positive_data_acceptance``: that check expects any sch
 succeed, but this API rightly refuses some with a 4xx problem the schema cannot express (a ``record_id``
 that does not exist, channels of unequal length, an altered ``page_token``, a PRBS longer than
 ``SYSID_MAX_SAMPLES``). Everything else must hold: no 5xx, documented status codes and content types,
-responses matching their schemas, negative data rejected, ``Allow`` on 405.
+responses matching their schemas, negative data rejected, ``Allow`` on 405, and (the stack has an API
+key) every ``/v1`` operation refusing requests without it (``ignored_auth``).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import pytest
 from api_tests.stack import Stack
 
 SCHEMATHESIS = Path(sys.executable).with_name("schemathesis")
+FUZZ_KEY = "fuzz-key-1"
 
 pytestmark = pytest.mark.skipif(
     not SCHEMATHESIS.exists() and shutil.which("schemathesis") is None,
@@ -32,7 +34,8 @@ pytestmark = pytest.mark.skipif(
 @pytest.fixture(scope="module")
 def fuzz_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     # small sample limit: fuzzed PRBS/uploads stay small, so each request answers fast
-    small = {"SYSID_MAX_SAMPLES": "100000"}
+    # and an API key: schemathesis' ignored_auth check then proves every /v1 operation enforces it
+    small = {"SYSID_MAX_SAMPLES": "100000", "SYSID_API_KEYS": FUZZ_KEY}
     with Stack(tmp_path_factory.mktemp("sysid-fuzz"), workers=1, extra_env=small) as s:
         yield s
 
@@ -58,6 +61,8 @@ def test_schemathesis_finds_nothing(fuzz_stack: Stack, tmp_path: Path) -> None:
         "--generation-database",
         ":memory:",
         "--no-color",
+        "--header",
+        f"Authorization: Bearer {FUZZ_KEY}",
     ]
     proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     out = proc.stdout + proc.stderr
