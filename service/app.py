@@ -7,7 +7,7 @@ import logging
 from fastapi import Depends, FastAPI
 
 from service import __version__
-from service.auth import require_api_key
+from service.auth import OPEN_PATHS, require_api_key
 from service.problems import install_problem_handlers, patch_openapi
 from service.routes import routers
 from service.schemas import RecordData
@@ -17,9 +17,6 @@ from service.storage import Storage
 DESCRIPTION = """System identification as a service. Upload input/output records (JSON, CSV, MCAP),
 submit identification jobs (order sweep, ...), poll their status, fetch result documents and curves.
 Errors are RFC 9457 problem details (`application/problem+json`)."""
-
-# routes that stay open when SYSID_API_KEYS is set (as do the OpenAPI document and the docs pages)
-OPEN_PATHS = frozenset({"/healthz", "/readyz"})
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+from collections.abc import Mapping
 from typing import Annotated
 
 from fastapi import Depends
@@ -23,6 +24,8 @@ from service.dependencies import SettingsDep
 from service.problems import TYPE_BASE, ProblemError
 
 API_KEY_HEADER = "X-API-Key"
+# routes that stay open when SYSID_API_KEYS is set (as do the OpenAPI document and the docs pages)
+OPEN_PATHS = frozenset({"/healthz", "/readyz"})
 _HOW = f"send 'Authorization: Bearer <key>' (or '{API_KEY_HEADER}: <key>') with one of the server's keys"
 
 # auto_error=False: the dependency below decides (and answers with a problem document, not FastAPI's 403)
@@ -92,10 +95,22 @@ def require_api_key(
     api_key : str or None
         The ``X-API-Key`` header, if sent.
     """
-    keys = settings.api_keys
+    check_key(settings.api_keys, bearer.credentials if bearer else None, api_key)
+
+
+def check_key(keys: tuple[str, ...], bearer: str | None, api_key: str | None) -> None:
+    """Raise the ``401`` problem unless ``keys`` is empty or one of the keys sent is among them.
+
+    Parameters
+    ----------
+    keys : tuple of str
+        The configured keys (empty: open).
+    bearer, api_key : str or None
+        The ``Authorization: Bearer`` credentials and the ``X-API-Key`` header, if sent.
+    """
     if not keys:
         return
-    sent = [c for c in (bearer.credentials if bearer else None, api_key) if c]
+    sent = [c for c in (bearer, api_key) if c]
     if not sent:
         raise unauthorized(f"this API requires an API key: {_HOW}")
     valid = False
@@ -103,3 +118,18 @@ def require_api_key(
         valid |= key_is_valid(candidate, keys)
     if not valid:
         raise unauthorized(f"the API key sent is not valid: {_HOW}")
+
+
+def check_headers(keys: tuple[str, ...], headers: Mapping[str, str]) -> None:
+    """:func:`check_key` on a request's raw headers, for code that runs before FastAPI's dependencies
+    (``routes/body.py`` checks the key before it reads a JSON body).
+
+    Parameters
+    ----------
+    keys : tuple of str
+        The configured keys (empty: open).
+    headers : mapping
+        The request headers (case-insensitive, as Starlette's).
+    """
+    scheme, _, credentials = headers.get("authorization", "").partition(" ")
+    check_key(keys, credentials.strip() if scheme.lower() == "bearer" else None, headers.get(API_KEY_HEADER))

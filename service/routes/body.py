@@ -15,6 +15,7 @@ from fastapi import Request, Response
 from fastapi.routing import APIRoute
 from starlette.types import Message
 
+from service.auth import OPEN_PATHS, check_headers
 from service.problems import TYPE_BASE, ProblemError
 
 
@@ -64,10 +65,15 @@ class JSONBodyRoute(APIRoute):
         handler = super().get_route_handler()
         if self.body_field is None:
             return handler
+        # FastAPI parses the body before the route's dependencies run: check the API key first here, so
+        # a client without one gets its 401 and not a 413 or 422 about a body it may not send
+        protected = self.path not in OPEN_PATHS
 
         async def bounded(request: Request) -> Response:
-            limit = request.app.state.settings.max_json_body_bytes
-            body = await read_body(request, limit, "SYSID_MAX_JSON_BODY_BYTES")
+            settings = request.app.state.settings
+            if protected:
+                check_headers(settings.api_keys, request.headers)
+            body = await read_body(request, settings.max_json_body_bytes, "SYSID_MAX_JSON_BODY_BYTES")
             return await handler(replayed(request, body))
 
         return bounded

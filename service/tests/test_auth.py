@@ -129,6 +129,20 @@ def test_every_v1_operation_requires_a_key(locked):
     assert n >= 15
 
 
+def test_key_is_checked_before_a_json_body_is_read(locked):
+    # too large (413), not JSON (422), schema-invalid (422) for a client with the key; 401 without one
+    big = b'{"jobs": [' + b" " * (2 * 1024 * 1024) + b"]}"
+    for body in (big, b"{not json", b'{"kind": 3}'):
+        for path in ("/v1/jobs", "/v1/jobs/batch"):
+            r = locked.post(path, content=body, headers={"content-type": "application/json"})
+            _assert_unauthorized(r, "requires an API key")
+            r = locked.post(path, content=body, headers={"content-type": "application/json",
+                                                         "Authorization": f"Bearer {KEY_A}"})
+            assert r.status_code in (413, 422), (path, r.status_code, r.text)
+    r = locked.post("/v1/jobs", content=b"{}", headers={"Authorization": "Bearer nope"})
+    _assert_unauthorized(r, "not valid")
+
+
 def test_key_comparison():
     keys = (KEY_A, KEY_B)
     assert key_is_valid(KEY_A, keys) and key_is_valid(KEY_B, keys)
