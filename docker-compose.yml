@@ -23,6 +23,7 @@ services:
       REDIS_URL: redis://redis:6379/0
       SYSID_DATA_DIR: /data
       SYSID_PORT: "8000"
+      SYSID_API_KEYS: ${SYSID_API_KEYS:-}  # comma-separated keys from the host's environment; empty = open
     ports:
       - "8000:8000"
     volumes:
