@@ -63,6 +63,7 @@ def test_closed_loop_subspace_job(api: httpx.Client, arm_record: dict) -> None:
     with np.load(io.BytesIO(r.content)) as npz:
         A = npz["A"]
         assert A.shape == (N, 4, 4) and npz["B"].shape == (N, 4, 2) and npz["C"].shape == (N, 4, 4)
+        assert npz["basis_change"].shape == (N, 4, 4)
         lam = np.sort_complex(np.linalg.eigvals(A[-1]))
     assert np.allclose(lam, np.sort_complex(rec.poles[-1]), atol=0.01)
 

@@ -4,7 +4,8 @@ Channels: ``references`` = r (the closed loop's input), ``outputs`` = y, optiona
 input; with it the feedback F of ``u = r - F y`` is estimated and the open-loop modes reported).
 Result: ``SubspaceResult.to_dict()`` without the per-sample arrays. Curves ``frequency``, ``damping``
 (x = time in s; series ``mode_1``, ``mode_2``, ...), ``open_loop_frequency`` / ``open_loop_damping``
-when F is known, ``simulated_output``, ``residuals``. Artifact ``state_space.npz``: per-sample A, B, C.
+when F is known, ``simulated_output``, ``residuals``. Artifact ``state_space.npz``: per-sample A, B, C and
+``basis_change`` (the state's change of basis from sample k-1 to k, to run the time-varying model).
 """
 
 from __future__ import annotations
@@ -156,8 +157,8 @@ def curves(result: Any, ctx: JobContext) -> list[Curve]:
 def artifacts(result: Any, ctx: JobContext) -> dict[str, bytes]:
     buf = io.BytesIO()
     np.savez_compressed(buf, time=np.asarray(result.time) + ctx.t0, A=result.A, B=result.B, C=result.C,
-                        frequency_hz=result.frequency_hz, damping_ratio=result.damping_ratio,
-                        settled_index=np.array(result.settled_index))
+                        basis_change=result.basis_change, frequency_hz=result.frequency_hz,
+                        damping_ratio=result.damping_ratio, settled_index=np.array(result.settled_index))
     return {"state_space.npz": buf.getvalue()}
 
 

@@ -40,7 +40,7 @@ FORGET_DISCOUNT = 1e-2
 PROGRESS_CHUNK = 5_000
 
 _ARRAY_FIELDS = ("time", "frequency_hz", "natural_frequency_hz", "damping_ratio", "A", "B", "C",
-                 "simulated_output", "measured_output", "residuals")
+                 "basis_change", "simulated_output", "measured_output", "residuals")
 
 
 @dataclass(frozen=True)
@@ -61,8 +61,12 @@ class SubspaceResult:
         mode's complex pair is momentarily lost). Modes ordered by mean frequency.
     A, B, C : ndarray, shapes (N, n, n), (N, n, references), (N, outputs, n)
         The realisation per sample, each in the basis of the tracked ``W(k)`` (consecutive bases are
-        related by ``pinv(W(k+1)) W(k)``, which the validation simulation applies); zero before the
-        first full Hankel column. ``B`` maps the reference ``r`` (the closed loop's input).
+        related by ``basis_change``); zero before the first full Hankel column. ``B`` maps the reference
+        ``r`` (the closed loop's input).
+    basis_change : ndarray, shape (N, n, n)
+        ``T(k) = pinv(W(k)) W(k-1)``: carries a state from the basis of sample ``k-1`` into that of ``k``,
+        so the time-varying realisation runs as ``x(k+1) = T(k+1) (A(k) x(k) + B(k) r(k))``,
+        ``y(k) = C(k) x(k)`` (as the validation simulation does); the identity before the first column.
     settled_index : int
         First sample with reported modes.
     modes : list of dict
@@ -88,6 +92,7 @@ class SubspaceResult:
     A: np.ndarray
     B: np.ndarray
     C: np.ndarray
+    basis_change: np.ndarray
     settled_index: int
     modes: list
     fit_percent: np.ndarray
@@ -415,7 +420,7 @@ def closed_loop_subspace(
               "forget_at": forget_times}
     return SubspaceResult(
         dt=dt, params=params, time=np.arange(N) * dt, frequency_hz=fd,
-        natural_frequency_hz=fn, damping_ratio=zeta, A=A, B=B, C=C, settled_index=settle,
+        natural_frequency_hz=fn, damping_ratio=zeta, A=A, B=B, C=C, basis_change=T, settled_index=settle,
         modes=_summary(fd, fn, zeta, settle), fit_percent=fit, simulated_output=ysim, measured_output=Y,
         residuals=resid, feedback=F, open_loop=open_loop, feedback_estimated=F_est,
         info={"n_references": nr, "n_outputs": m, "n_samples": N},

@@ -498,3 +498,25 @@ def test_chunked_loop_is_one_run_and_reports_progress(monkeypatch, tracker):
     for name in ("A", "B", "C", "frequency_hz", "damping_ratio", "simulated_output"):
         np.testing.assert_array_equal(getattr(chunked, name), getattr(whole, name), err_msg=name)
     assert len(seen) == 20 and seen[-1] == 1.0 and np.all(np.diff(seen) > 0)
+
+
+def test_returned_realisation_runs_with_its_basis_changes():
+    # what a user downloads (A, B, C, basis_change, physical units) simulates the drifting arm: a plain
+    # numpy loop from a zero state at the settled sample follows the clean output once the start-up
+    # transient has died out, as closely as the library's own validation simulation (fit_percent)
+    rec = ex.two_link_arm(0, snr=50, n_samples=6000)
+    res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=10)
+    assert res.basis_change.shape == res.A.shape and np.array_equal(res.basis_change[0], np.eye(4))
+    x = np.zeros(4)
+    out = np.zeros_like(rec.y)
+    for t in range(res.settled_index, len(rec.r)):
+        out[t] = res.C[t] @ x
+        x = res.A[t] @ x + res.B[t] @ rec.r[t]
+        if t + 1 < len(rec.r):
+            x = res.basis_change[t + 1] @ x
+    tail = slice(res.settled_index + 500, None)
+    clean = rec.y_clean[tail] - rec.y_clean[tail].mean(axis=0)
+    fit = 100 * (1 - np.linalg.norm(clean - (out[tail] - out[tail].mean(axis=0)), axis=0)
+                 / np.linalg.norm(clean, axis=0))
+    assert np.all(fit > 85.0) and np.all(fit > res.fit_percent - 5.0), (fit, res.fit_percent)
+    assert "basis_change" in res.to_dict(include_arrays=True)
