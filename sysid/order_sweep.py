@@ -707,7 +707,8 @@ def order_sweep(
         with an AR noise model ``C`` of order ``noise_order`` and one prewhitened LS step, on one common
         sample range, and its loss is the *white* one-step error ``mean (C (A y - B u))^2``, so the
         criteria compare like with like (``method`` is not used; the criteria count ``2n + m``
-        parameters; standard errors are not available and are NaN).
+        parameters; standard errors are the prewhitened-LS ones, a little optimistic on short records:
+        docs/fmls.md).
     noise_order : int
         ``m >= 0``, the order of ``C`` under ``estimator="fmls"`` (ignored under ``"ls"``).
 
@@ -839,7 +840,19 @@ def _fmls_fits(
     loss = np.array([mod.loss for mod in models])
 
     def std_errors(n: int) -> np.ndarray:
-        return np.full(2 * n, np.nan)
+        # FMLS (refined) is the least squares of A (C y) = B (C u) + eps with C its noise model: the
+        # prewhitened-LS covariance sigma_eps^2 (Phi_f^T Phi_f)^-1, Phi_f the regressors of the
+        # C-filtered record (its Gram from correlation sums, as the exact method's)
+        mod = models[n - 1]
+        k = 2 * n
+        eps = mod.one_step_residuals(us, ys)
+        skip = mod.c.size - 1  # the filter's start-up samples
+        yf = scipy.signal.lfilter(mod.c, [1.0], ys)[skip:]
+        uf = scipy.signal.lfilter(mod.c, [1.0], us)[skip:]
+        R = _r_factor_from_gram(_exact_gram(yf, uf, n, delay))[:k, :k]
+        sigma2 = float(np.sum(eps**2)) / (eps.size - k)
+        Rinv = scipy.linalg.pinv(R)
+        return np.sqrt(sigma2 * np.sum(Rinv**2, axis=1))
 
     return models, _Fits(theta=theta, loss=loss, n_equations=M, sample_range=srange, solver="fmls",
                          std_errors=std_errors)

@@ -382,9 +382,27 @@ def test_order_sweep_with_fmls_picks_the_paper_order_where_ls_overfits():
     assert r.model.whiteness["passed"]
     # every order's loss is over the same equations t = 7..N-1 (max_order 6 + m 1)
     assert r.n_equations == 1000 - 7 and tuple(r.sample_range) == (7, 999)
-    assert np.all(np.isnan(r.model.std_errors["a"]))
+    assert np.all(np.isfinite(r.model.std_errors["a"])) and np.all(r.model.std_errors["b"] > 0)
     ls = order_sweep(u, y, max_order=6)
     assert ls.estimator == "ls" and ls.noise_order is None
+
+
+def test_order_sweep_fmls_standard_errors_match_the_monte_carlo_spread():
+    # prewhitened-LS (GLS) standard errors of the FMLS estimate, against 100 seeded records of the
+    # paper's system: unbiased, and the spread within 0.8-1.3 of the reported error (measured 1.05-1.16
+    # at N = 8000, 1.0-1.11 at N = 16 000: the estimated noise model adds a little at finite N)
+    from sysid.order_sweep import order_sweep
+
+    est, se = [], []
+    for seed in range(100):
+        u, y = paper_record(8000, 900 + seed)
+        m = order_sweep(u, y, min_order=2, max_order=2, estimator="fmls", noise_order=1).model
+        est.append(np.r_[m.a[1:], m.b])
+        se.append(np.r_[m.std_errors["a"], m.std_errors["b"]])
+    est, se = np.array(est), np.mean(se, axis=0)
+    assert np.all(np.abs(est.mean(axis=0) - THETA) < 4 * se / np.sqrt(len(est))), (est.mean(axis=0), THETA)
+    ratio = est.std(axis=0) / se
+    assert np.all((ratio > 0.8) & (ratio < 1.3)), ratio
 
 
 def test_order_sweep_fmls_units_and_record_length():
