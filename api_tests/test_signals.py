@@ -53,6 +53,7 @@ def test_prbs_store_saves_a_record(api: httpx.Client):
     rec = r.json()["record"]
     assert loc == f"/v1/records/{rec['id']}"
     assert rec["n_samples"] == 252 and rec["name"] == "rig-7" and rec["dt"] == 0.002
+    assert rec["source_format"] == "generated"
     data = api.get(f"{loc}/data").json()
     np.testing.assert_array_equal(data["channels"]["u"], r.json()["channels"]["u"])
     assert data["metadata"]["signal"]["bits"] == 6

@@ -115,7 +115,7 @@ def get_prbs(
             name=rec_name,
             units={},
             metadata={"generated_by": "GET /v1/signals/prbs", "signal": desc},
-            source_format="json",
+            source_format="generated",
         )
         summary = save_new_record(storage, rec)
         stored = public_summary(summary)
