@@ -81,7 +81,8 @@ def main() -> None:
         res = closed_loop_subspace(r2, y2, dt=rec.dt, order=4, hankel_rows=20)
         peaks[n] = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-        per_sample = sum(getattr(res, f).nbytes for f in ("A", "B", "C", "frequency_hz", "damping_ratio",
+        per_sample = sum(getattr(res, f).nbytes for f in ("A", "B", "C", "basis_change", "frequency_hz",
+                                                          "damping_ratio",
                                                           "natural_frequency_hz", "simulated_output",
                                                           "measured_output", "residuals", "time")) / n
         del res
