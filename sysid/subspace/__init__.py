@@ -81,6 +81,10 @@ class SubspaceResult:
     open_loop : dict or None
         With ``F``: the plant's pseudo-modes from ``A = A_cl + B F C`` (``frequency_hz``,
         ``natural_frequency_hz``, ``damping_ratio`` arrays and a ``modes`` summary).
+    warnings : tuple of str
+        What in the data or the settings makes the estimates doubtful, in words a user can act on
+        (see :func:`_diagnose`): a Hankel column spanning a few % of the slowest mode's period, modes
+        lost on many samples, a poor validation fit, a settling time that eats most of the record.
     """
 
     dt: float
@@ -103,6 +107,7 @@ class SubspaceResult:
     open_loop: dict | None = None
     feedback_estimated: bool = False
     info: dict = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
 
     @property
     def open_loop_frequency_hz(self) -> np.ndarray | None:
@@ -140,6 +145,7 @@ class SubspaceResult:
             "feedback_estimated": self.feedback_estimated,
             "open_loop": None if self.open_loop is None else {"modes": self.open_loop["modes"]},
             "info": self.info,
+            "warnings": list(self.warnings),
         }
         if include_arrays:
             for name in _ARRAY_FIELDS:
@@ -214,6 +220,46 @@ def _validation_simulation(A: np.ndarray, Bs: np.ndarray, Cs: np.ndarray, T: np.
     ysim_s = simulate(A, Bs, Cs, T, Rs, sol[:order], v0, N, True)
     ysim_s[v0:] += (Ys[v0:] - ysim_s[v0:]).mean(axis=0)
     return ysim_s
+
+
+# warning thresholds of _diagnose
+SHORT_WINDOW_FRACTION = 0.05  # Hankel column / slowest mode's period
+LOST_FRACTION = 0.1  # share of settled samples without an estimate of a mode
+POOR_FIT_PERCENT = 50.0
+
+
+def _diagnose(modes: list[dict], fit: np.ndarray, unstable: int, M: int, dt: float, settle: int,
+              N: int) -> tuple[str, ...]:
+    """The result's warnings (thresholds above; the spring-mass study in docs/subspace.md is behind the
+    first). ``unstable``: settled samples whose ``A(k)`` has an eigenvalue outside the unit circle."""
+    notes = []
+    slowest = min((m["mean_frequency_hz"] for m in modes if m["mean_frequency_hz"]), default=None)
+    if slowest and M * dt * slowest < SHORT_WINDOW_FRACTION:
+        notes.append(
+            f"the Hankel column (hankel_rows x dt = {1e3 * M * dt:.3g} ms) spans "
+            f"{100 * M * dt * slowest:.2g} % of the slowest mode's period ({slowest:.3g} Hz): its "
+            f"frequency rests on a small curvature of the observability matrix, exact on clean data but "
+            f"easily swamped by measurement noise; if the modes scatter, raise hankel_rows or low-pass and "
+            f"decimate the record")
+    for m in modes:
+        if m["tracked_fraction"] < 1 - LOST_FRACTION:
+            lost = 100 * (1 - m["tracked_fraction"])
+            notes.append(
+                f"mode {m['mode']} has no estimate on {lost:.0f} % of the settled samples (its complex "
+                f"pair was lost): a longer memory (forgetting), more hankel_rows or a lower order may "
+                f"hold it")
+    poor = [j for j, f in enumerate(np.atleast_1d(fit)) if np.isfinite(f) and f < POOR_FIT_PERCENT]
+    if poor and unstable:
+        notes.append(f"A(k) has an eigenvalue outside the unit circle on {unstable} settled samples "
+                     f"({100 * unstable / max(N - settle, 1):.1f} %), and the free-run validation simulation "
+                     f"grows there: fit_percent (outputs {poor}) says little about the modal estimates")
+    elif poor:
+        notes.append(f"the identified model reproduces outputs {poor} poorly (validation fit below "
+                     f"{POOR_FIT_PERCENT:.0f} %): check order, hankel_rows and the excitation of r")
+    if settle > N / 2:
+        notes.append(f"settling takes {100 * settle / N:.0f} % of the record ({settle} samples, three "
+                     f"memories): a shorter memory or a longer record")
+    return tuple(notes)
 
 
 def closed_loop_subspace(
@@ -418,10 +464,13 @@ def closed_loop_subspace(
               "jump_detection": jump_detection, "fast_forgetting": bf if jump_detection is not None else None,
               "horizon": horizon,
               "forget_at": forget_times}
+    summary = _summary(fd, fn, zeta, settle)
     return SubspaceResult(
         dt=dt, params=params, time=np.arange(N) * dt, frequency_hz=fd,
         natural_frequency_hz=fn, damping_ratio=zeta, A=A, B=B, C=C, basis_change=T, settled_index=settle,
-        modes=_summary(fd, fn, zeta, settle), fit_percent=fit, simulated_output=ysim, measured_output=Y,
+        modes=summary, fit_percent=fit, simulated_output=ysim, measured_output=Y,
         residuals=resid, feedback=F, open_loop=open_loop, feedback_estimated=F_est,
         info={"n_references": nr, "n_outputs": m, "n_samples": N},
+        warnings=_diagnose(summary, fit, int(np.sum(np.abs(poles[settle:]).max(axis=1) > 1.0)), M, dt,
+                           settle, N),
     )

@@ -114,6 +114,7 @@ def test_realisation_matches_truth_on_lti_closed_loop(tracker):
     s = res.settled_index
     assert np.allclose(res.frequency_hz[s:], fd[up][order], rtol=1e-3)
     assert np.allclose(res.frequency_hz[-1], fd[up][order], rtol=1e-7)
+    assert res.warnings == ()
     assert np.allclose(res.damping_ratio[s:], z[up][order], rtol=3e-2)
     assert np.allclose(res.damping_ratio[-1], z[up][order], rtol=1e-6)
     assert np.all(res.fit_percent > 99.0)
@@ -520,3 +521,20 @@ def test_returned_realisation_runs_with_its_basis_changes():
                  / np.linalg.norm(clean, axis=0))
     assert np.all(fit > 85.0) and np.all(fit > res.fit_percent - 5.0), (fit, res.fit_percent)
     assert "basis_change" in res.to_dict(include_arrays=True)
+
+
+def test_warnings_say_what_makes_the_estimates_doubtful():
+    # the paper's spring-mass window: 2 ms of a 2-3 Hz mode (fine noise-free, but the free-run validation
+    # diverges where A(k) leaves the unit circle); at SNR 50 the modes are lost
+    rec = ex.spring_mass(0)
+    res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=10, forgetting=0.85)
+    text = " | ".join(res.warnings)
+    assert "spans 0.53 % of the slowest mode's period (2.67 Hz)" in text and "outside the unit circle" in text
+    assert res.to_dict()["warnings"] == list(res.warnings)
+    rec = ex.spring_mass(0, snr=50)
+    res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=10, forgetting=0.98)
+    assert any(w.startswith("mode 1 has no estimate on 75 %") for w in res.warnings), res.warnings
+    # a record too short for the memory: settling eats most of it
+    dt, r, y, *_ = _lti_arm(N=1200)
+    res = closed_loop_subspace(r, y, dt=dt, order=4, hankel_rows=10, forgetting=0.995)
+    assert any("settling takes" in w for w in res.warnings), res.warnings
