@@ -39,6 +39,7 @@ def test_closed_loop_subspace_job(api: httpx.Client, arm_record: dict) -> None:
     assert doc["kind"] == "closed_loop_subspace" and doc["record_id"] == arm_record["id"]
     assert doc["params"]["forgetting"] == 0.98 and doc["params"]["tracker"] == "api"
     assert "frequency_hz" not in doc and "A" not in doc  # no per-sample arrays in the document
+    assert doc["warnings"] == []
     rec = two_link_arm(0, snr=50, n_samples=N)
     fd, z = rec.true_modes()
     s = doc["settled_index"]
@@ -119,6 +120,7 @@ def test_known_change_points_through_the_api(api: httpx.Client) -> None:
         assert job["status"] == "succeeded", job.get("error")
         doc = api.get(f"/v1/jobs/{job['id']}/result").json()
         assert doc["resolved_params"]["forget_at"] == forget_at
+        assert any("of the slowest mode's period" in w for w in doc["warnings"]), doc["warnings"]
         freq = api.get(f"/v1/jobs/{job['id']}/curves/frequency").json()
         f1 = np.array([np.nan if v is None else v for v in freq["series"]["mode_1"]])
         errors[forget_at is not None] = np.nanmean(np.abs(f1[500:] - fd[500:, 0]) / fd[500:, 0])

@@ -7,7 +7,8 @@ succeed, but this API rightly refuses some with a 4xx problem the schema cannot 
 that does not exist, channels of unequal length, an altered ``page_token``, a PRBS longer than
 ``SYSID_MAX_SAMPLES``). Everything else must hold: no 5xx, documented status codes and content types,
 responses matching their schemas, negative data rejected, ``Allow`` on 405, and (the stack has an API
-key) every ``/v1`` operation refusing requests without it (``ignored_auth``).
+key) the operations that answered 2xx under fuzzing refusing the same requests without it
+(``ignored_auth``; service/tests/test_auth.py sweeps every ``/v1`` operation).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ pytestmark = pytest.mark.skipif(
 @pytest.fixture(scope="module")
 def fuzz_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     # small sample limit: fuzzed PRBS/uploads stay small, so each request answers fast
-    # and an API key: schemathesis' ignored_auth check then proves every /v1 operation enforces it
+    # and an API key: schemathesis' ignored_auth check then replays its 2xx requests without it
     small = {"SYSID_MAX_SAMPLES": "100000", "SYSID_API_KEYS": FUZZ_KEY}
     with Stack(tmp_path_factory.mktemp("sysid-fuzz"), workers=1, extra_env=small) as s:
         yield s

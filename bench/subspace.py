@@ -20,7 +20,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from sysid.subspace import closed_loop_subspace  # noqa: E402
+from sysid.subspace import _ARRAY_FIELDS, closed_loop_subspace  # noqa: E402
 from sysid.subspace import examples as ex  # noqa: E402
 from sysid.subspace.baselines import tv_era  # noqa: E402
 
@@ -81,10 +81,7 @@ def main() -> None:
         res = closed_loop_subspace(r2, y2, dt=rec.dt, order=4, hankel_rows=20)
         peaks[n] = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-        per_sample = sum(getattr(res, f).nbytes for f in ("A", "B", "C", "basis_change", "frequency_hz",
-                                                          "damping_ratio",
-                                                          "natural_frequency_hz", "simulated_output",
-                                                          "measured_output", "residuals", "time")) / n
+        per_sample = sum(getattr(res, f).nbytes for f in _ARRAY_FIELDS) / n
         del res
     growth = (peaks[40_000] - peaks[10_000]) / 30_000
     print(f"memory: peak {peaks[10_000] / 1e6:.1f} MB at N=10k, {peaks[40_000] / 1e6:.1f} MB at N=40k; "

@@ -7,7 +7,7 @@ import logging
 from fastapi import Depends, FastAPI
 
 from service import __version__
-from service.auth import OPEN_PATHS, require_api_key
+from service.auth import is_open, require_api_key
 from service.problems import install_problem_handlers, patch_openapi
 from service.routes import routers
 from service.schemas import RecordData
@@ -45,7 +45,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.storage = Storage(settings.data_dir)
     install_problem_handlers(app)
     for r in routers():
-        if all(getattr(route, "path", None) in OPEN_PATHS for route in r.routes):
+        open_routes = [is_open(getattr(route, "path", "")) for route in r.routes]
+        if any(open_routes) and not all(open_routes):
+            raise RuntimeError(f"router {r.tags} mixes open and protected paths: split it (service/auth.py)")
+        if all(open_routes):
             app.include_router(r)
         else:  # protected by default: a new router is not left open by accident
             app.include_router(r, dependencies=[Depends(require_api_key)], responses={401: {}})

@@ -26,6 +26,12 @@ from service.problems import TYPE_BASE, ProblemError
 API_KEY_HEADER = "X-API-Key"
 # routes that stay open when SYSID_API_KEYS is set (as do the OpenAPI document and the docs pages)
 OPEN_PATHS = frozenset({"/healthz", "/readyz"})
+
+
+def is_open(path: str) -> bool:
+    """Whether a route path stays open when keys are configured (the one rule ``create_app`` and
+    ``routes/body.py`` both follow)."""
+    return path in OPEN_PATHS
 _HOW = f"send 'Authorization: Bearer <key>' (or '{API_KEY_HEADER}: <key>') with one of the server's keys"
 
 # auto_error=False: the dependency below decides (and answers with a problem document, not FastAPI's 403)

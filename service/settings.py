@@ -58,8 +58,12 @@ class Settings(BaseSettings):
         items = value.split(",") if isinstance(value, str) else value
         if not isinstance(items, (list, tuple)):
             return value  # pydantic reports the wrong type
-        keys = (k.strip() if isinstance(k, str) else k for k in items)
-        return tuple(k for k in keys if k != "")
+        keys = tuple(k for k in (k.strip() if isinstance(k, str) else k for k in items) if k != "")
+        for k in keys:  # HTTP carries header values as latin-1 bytes: only printable ASCII round-trips
+            if isinstance(k, str) and not (k.isascii() and k.isprintable() and " " not in k):
+                raise ValueError("SYSID_API_KEYS: a key must be printable ASCII without spaces "
+                                 "(e.g. python -c 'import secrets; print(secrets.token_urlsafe(32))')")
+        return keys
 
 
 @lru_cache(maxsize=1)

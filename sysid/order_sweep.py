@@ -843,14 +843,15 @@ def _fmls_fits(
         # FMLS (refined) is the least squares of A (C y) = B (C u) + eps with C its noise model: the
         # prewhitened-LS covariance sigma_eps^2 (Phi_f^T Phi_f)^-1, Phi_f the regressors of the
         # C-filtered record (its Gram from correlation sums, as the exact method's)
+        # both on the sweep's common range srange (as the estimate and its loss)
         mod = models[n - 1]
-        k = 2 * n
-        eps = mod.one_step_residuals(us, ys)
-        skip = mod.c.size - 1  # the filter's start-up samples
-        yf = scipy.signal.lfilter(mod.c, [1.0], ys)[skip:]
-        uf = scipy.signal.lfilter(mod.c, [1.0], us)[skip:]
+        k, m_c = 2 * n, mod.c.size - 1
+        eps = mod.one_step_residuals(us, ys)[srange[0] - mod.initial_samples:]
+        start = srange[0] - (n + max(delay - 1, 0))  # _exact_gram's range begins n + delay - 1 in
+        yf = scipy.signal.lfilter(mod.c, [1.0], ys)[start:]
+        uf = scipy.signal.lfilter(mod.c, [1.0], us)[start:]
         R = _r_factor_from_gram(_exact_gram(yf, uf, n, delay))[:k, :k]
-        sigma2 = float(np.sum(eps**2)) / (eps.size - k)
+        sigma2 = float(np.sum(eps**2)) / (eps.size - k - m_c)
         Rinv = scipy.linalg.pinv(R)
         return np.sqrt(sigma2 * np.sum(Rinv**2, axis=1))
 

@@ -2,10 +2,11 @@
 
 Channels: ``references`` = r (the closed loop's input), ``outputs`` = y, optional ``inputs`` = u (the plant
 input; with it the feedback F of ``u = r - F y`` is estimated and the open-loop modes reported).
-Result: ``SubspaceResult.to_dict()`` without the per-sample arrays. Curves ``frequency``, ``damping``
-(x = time in s; series ``mode_1``, ``mode_2``, ...), ``open_loop_frequency`` / ``open_loop_damping``
-when F is known, ``simulated_output``, ``residuals``. Artifact ``state_space.npz``: per-sample A, B, C and
-``basis_change`` (the state's change of basis from sample k-1 to k, to run the time-varying model).
+Result: ``SubspaceResult.to_dict()`` without the per-sample arrays (with its ``warnings``). Curves
+``frequency``, ``damping`` (x = time in s; series ``mode_1``, ``mode_2``, ...), ``open_loop_frequency`` /
+``open_loop_damping`` when F is known, ``simulated_output``, ``residuals``. Artifact ``state_space.npz``:
+per-sample A, B, C and ``basis_change`` (the state's change of basis from sample k-1 to k, to run the
+time-varying model).
 """
 
 from __future__ import annotations

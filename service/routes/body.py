@@ -15,7 +15,7 @@ from fastapi import Request, Response
 from fastapi.routing import APIRoute
 from starlette.types import Message
 
-from service.auth import OPEN_PATHS, check_headers
+from service.auth import check_headers, is_open
 from service.problems import TYPE_BASE, ProblemError
 
 
@@ -67,7 +67,7 @@ class JSONBodyRoute(APIRoute):
             return handler
         # FastAPI parses the body before the route's dependencies run: check the API key first here, so
         # a client without one gets its 401 and not a 413 or 422 about a body it may not send
-        protected = self.path not in OPEN_PATHS
+        protected = not is_open(self.path)
 
         async def bounded(request: Request) -> Response:
             settings = request.app.state.settings

@@ -143,6 +143,25 @@ def test_key_is_checked_before_a_json_body_is_read(locked):
     _assert_unauthorized(r, "not valid")
 
 
+
+def test_key_is_checked_before_a_record_upload_is_read(tmp_path):
+    # the upload reads its own body (SYSID_MAX_UPLOAD_BYTES) inside the handler, after the dependency
+    settings = Settings(SYSID_DATA_DIR=str(tmp_path), REDIS_URL="redis://127.0.0.1:1/0", api_keys=KEY_A,
+                        SYSID_MAX_UPLOAD_BYTES=1000)
+    client = TestClient(create_app(settings))
+    big = b"time,u,y\n" + b"0,1,2\n" * 1000
+    for ctype in ("text/csv", "application/json"):
+        _assert_unauthorized(client.post("/v1/records", content=big, headers={"content-type": ctype}))
+        r = client.post("/v1/records", content=big, headers={"content-type": ctype, "X-API-Key": KEY_A})
+        assert r.status_code == 413, r.text
+
+
+@pytest.mark.parametrize("bad", ["clé-1", "two words", "tab\tkey"])
+def test_keys_that_cannot_travel_in_a_header_are_refused(bad):
+    with pytest.raises(ValueError, match="printable ASCII"):
+        Settings(api_keys=f"good-key,{bad}")
+
+
 def test_key_comparison():
     keys = (KEY_A, KEY_B)
     assert key_is_valid(KEY_A, keys) and key_is_valid(KEY_B, keys)

@@ -69,6 +69,7 @@ def test_compute_document_curves_artifacts():
     text = json.dumps(jsonable(doc), allow_nan=False)
     assert "frequency_hz" not in doc and len(text) < 10_000
     assert "params" not in doc and doc["resolved_params"]["b_route"] == "direct"
+    assert doc["warnings"] == list(result.warnings) == []  # a well-posed record: nothing to warn about
     fd, _ = rec.true_modes()
     s = doc["settled_index"]
     assert doc["modes"][1]["mean_frequency_hz"] == pytest.approx(fd[s:, 1].mean(), rel=0.01)

@@ -160,7 +160,8 @@ def _change_points(
 ) -> tuple[list[float] | None, np.ndarray]:
     """The checked ``forget_at`` times and the per-sample flags (uint8, length N) of the Hankel columns
     where the past is discounted. A time at or before the first column's end has no past to discount, and
-    one after the last sample reaches no column: both flag nothing."""
+    one within the last sample interval ((N-1) dt, N dt) reaches no column: both flag nothing (later
+    times are refused)."""
     cuts = np.zeros(N, dtype=np.uint8)
     if forget_at is None:
         return None, cuts
@@ -228,12 +229,14 @@ LOST_FRACTION = 0.1  # share of settled samples without an estimate of a mode
 POOR_FIT_PERCENT = 50.0
 
 
-def _diagnose(modes: list[dict], fit: np.ndarray, unstable: int, M: int, dt: float, settle: int,
-              N: int) -> tuple[str, ...]:
+def _diagnose(modes: list[dict], fit: np.ndarray, unstable: int, validated: int, M: int, dt: float,
+              settle: int, N: int) -> tuple[str, ...]:
     """The result's warnings (thresholds above; the spring-mass study in docs/subspace.md is behind the
-    first). ``unstable``: settled samples whose ``A(k)`` has an eigenvalue outside the unit circle."""
+    first). ``unstable``: samples of the validation run (``validated`` of them) whose ``A(k)`` has an
+    eigenvalue outside the unit circle."""
     notes = []
-    slowest = min((m["mean_frequency_hz"] for m in modes if m["mean_frequency_hz"]), default=None)
+    freqs = [m["mean_frequency_hz"] for m in modes]
+    slowest = min((f for f in freqs if f is not None and np.isfinite(f) and f > 0), default=None)
     if slowest and M * dt * slowest < SHORT_WINDOW_FRACTION:
         notes.append(
             f"the Hankel column (hankel_rows x dt = {1e3 * M * dt:.3g} ms) spans "
@@ -248,14 +251,17 @@ def _diagnose(modes: list[dict], fit: np.ndarray, unstable: int, M: int, dt: flo
                 f"mode {m['mode']} has no estimate on {lost:.0f} % of the settled samples (its complex "
                 f"pair was lost): a longer memory (forgetting), more hankel_rows or a lower order may "
                 f"hold it")
-    poor = [j for j, f in enumerate(np.atleast_1d(fit)) if np.isfinite(f) and f < POOR_FIT_PERCENT]
+    # a diverged simulation leaves a non-finite fit: poor too
+    poor = [j for j, f in enumerate(np.atleast_1d(fit)) if not (np.isfinite(f) and f >= POOR_FIT_PERCENT)]
     if poor and unstable:
-        notes.append(f"A(k) has an eigenvalue outside the unit circle on {unstable} settled samples "
-                     f"({100 * unstable / max(N - settle, 1):.1f} %), and the free-run validation simulation "
-                     f"grows there: fit_percent (outputs {poor}) says little about the modal estimates")
+        notes.append(f"A(k) has an eigenvalue outside the unit circle on {unstable} samples of the "
+                     f"validation run ({100 * unstable / max(validated, 1):.1f} %), and the free-run "
+                     f"simulation grows there: fit_percent (outputs {poor}) says little about the modal "
+                     f"estimates")
     elif poor:
         notes.append(f"the identified model reproduces outputs {poor} poorly (validation fit below "
-                     f"{POOR_FIT_PERCENT:.0f} %): check order, hankel_rows and the excitation of r")
+                     f"{POOR_FIT_PERCENT:.0f} % or not finite): check order, hankel_rows and the excitation "
+                     f"of r")
     if settle > N / 2:
         notes.append(f"settling takes {100 * settle / N:.0f} % of the record ({settle} samples, three "
                      f"memories): a shorter memory or a longer record")
@@ -330,9 +336,9 @@ def closed_loop_subspace(
         first Hankel column ending at or after each, every recursion (projection, tracker, direct-B fit)
         discounts everything before it to ``FORGET_DISCOUNT`` (1 %) of its weight and starts again from the
         current basis, so the new dynamics are followed without a straddling memory. Times before the
-        first column's end or after the last sample change nothing. On the spring-mass at SNR 50 (jumps
-        known) the slow mode's MAPE falls from 10.7 to 7.2 %, the fast mode's rises from 0.9 to 1.2 %
-        (each restart costs it a transient; docs/subspace.md).
+        first column's end or within the last sample interval change nothing; later ones are refused.
+        On the spring-mass at SNR 50 (jumps known) the slow mode's MAPE falls from 10.7 to 7.2 %, the
+        fast mode's rises from 0.9 to 1.2 % (each restart costs it a transient; docs/subspace.md).
     validation_start : float, optional
         Time (s from the first sample) where the validation simulation starts; default (and at the
         earliest) the settled time. The initial state there is fitted by least squares.
@@ -471,6 +477,6 @@ def closed_loop_subspace(
         modes=summary, fit_percent=fit, simulated_output=ysim, measured_output=Y,
         residuals=resid, feedback=F, open_loop=open_loop, feedback_estimated=F_est,
         info={"n_references": nr, "n_outputs": m, "n_samples": N},
-        warnings=_diagnose(summary, fit, int(np.sum(np.abs(poles[settle:]).max(axis=1) > 1.0)), M, dt,
+        warnings=_diagnose(summary, fit, int(np.sum(np.abs(poles[v0:]).max(axis=1) > 1.0)), N - v0, M, dt,
                            settle, N),
     )

@@ -534,6 +534,15 @@ def test_warnings_say_what_makes_the_estimates_doubtful():
     rec = ex.spring_mass(0, snr=50)
     res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=10, forgetting=0.98)
     assert any(w.startswith("mode 1 has no estimate on 75 %") for w in res.warnings), res.warnings
+    # the fit rules alone (no unstable samples), a diverged (non-finite) fit included
+    from sysid.subspace import _diagnose
+
+    mode = {"mode": 1, "mean_frequency_hz": 1.0, "tracked_fraction": 1.0}
+    assert _diagnose([mode], np.array([90.0, 80.0]), 0, 100, 10, 0.01, 10, 1000) == ()
+    (note,) = _diagnose([mode], np.array([90.0, 30.0]), 0, 100, 10, 0.01, 10, 1000)
+    assert note.startswith("the identified model reproduces outputs [1] poorly"), note
+    (note,) = _diagnose([mode], np.array([-np.inf, np.nan]), 5, 100, 10, 0.01, 10, 1000)
+    assert "on 5 samples of the validation run (5.0 %)" in note and "outputs [0, 1]" in note, note
     # a record too short for the memory: settling eats most of it
     dt, r, y, *_ = _lti_arm(N=1200)
     res = closed_loop_subspace(r, y, dt=dt, order=4, hankel_rows=10, forgetting=0.995)
