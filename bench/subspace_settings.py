@@ -1,7 +1,9 @@
 """Accuracy of closed_loop_subspace settings on the two-link arm: 20-trial MAPE against the 5x target.
 
-Each argument is a JSON object of keyword arguments for ``sysid.closed_loop_subspace`` (M = 20 and
-order 4 are fixed; ``forgetting`` defaults to 0.98). For each setting and SNR (none, 100, 50, 30) it
+Each argument is a JSON object of keyword arguments for ``sysid.closed_loop_subspace`` (order 4 is fixed;
+``hankel_rows`` defaults to 20, ``forgetting`` to 0.98). With ``--average`` the settings form one ensemble:
+the tracked modes of their runs are averaged sample by sample before the MAPE (docs/subspace.md,
+"Session 3": M = 15 / 20 / 25). For each setting and SNR (none, 100, 50, 30) it
 prints the mean MAPE % of w_d1, zeta1, w_d2, zeta2 over the trials (after the first 5 % of samples) and
 the ratio to the target (the paper's Table 2 / 5; a ratio above 1 misses). This is the grid of
 docs/subspace.md ("Session 2"); the acceptance test (sysid/tests/test_subspace.py) checks three settings.
@@ -16,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import warnings
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -28,12 +31,17 @@ from sysid.subspace import examples as ex  # noqa: E402
 TUNED = {"tracker": "trend", "forgetting": 0.9875, "projection_forgetting": 0.97, "horizon": 21}
 
 
-def trial_errors(seed: int, snr: float | None, setting: dict) -> np.ndarray:
-    """MAPE % (w_d1, zeta1, w_d2, zeta2) of one seeded arm record after its first 5 % of samples."""
+def trial_errors(seed: int, snr: float | None, *settings: dict) -> np.ndarray:
+    """MAPE % (w_d1, zeta1, w_d2, zeta2) of one seeded arm record after its first 5 % of samples; with
+    several settings, of their modes averaged sample by sample."""
     rec = ex.two_link_arm(seed, snr=snr)
-    res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=20,
-                               **({"forgetting": 0.98} | setting))
-    return rec.modal_mape(res.frequency_hz, res.damping_ratio)
+    runs = [closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, **({"hankel_rows": 20, "forgetting": 0.98}
+                                                                         | setting)) for setting in settings]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a pair lost in every run: NaN stays NaN
+        fd = np.nanmean([res.frequency_hz for res in runs], axis=0)
+        zeta = np.nanmean([res.damping_ratio for res in runs], axis=0)
+    return rec.modal_mape(fd, zeta)
 
 
 def main() -> None:
@@ -41,12 +49,14 @@ def main() -> None:
     parser.add_argument("settings", nargs="*", type=json.loads, default=[TUNED],
                         help="JSON keyword arguments (default: the tuned trend setting)")
     parser.add_argument("--trials", type=int, default=20)
+    parser.add_argument("--average", action="store_true", help="average the modes of all the settings")
     args = parser.parse_args()
-    for setting in args.settings:
-        print(json.dumps(setting))
+    groups = [args.settings] if args.average else [[setting] for setting in args.settings]
+    for group in groups:
+        print(" + ".join(json.dumps(setting) for setting in group))
         worst = 0.0
         for snr in (None, 100, 50, 30):
-            errs = np.array([trial_errors(seed, snr, setting) for seed in range(args.trials)])
+            errs = np.array([trial_errors(seed, snr, *group) for seed in range(args.trials)])
             mean = errs.mean(axis=0)
             ratio = mean / (np.array(ex.PAPER_TABLE2[snr]) / 5)
             worst = max(worst, float(ratio.max()))
