@@ -78,6 +78,10 @@ Order selection (``criterion``, section 3): with ``V_n`` the loss, ``p = 2n`` pa
 
 ``"aic"``, ``"fpe"``, ``"bic"`` pick the minimiser; ``"ftest"`` picks the smallest order n for which one
 more order is not significant (p-value of n vs n+1 >= ``alpha``), or the largest order if every step is.
+The criteria see each loss floored at ``LOSS_ROUNDING_FLOOR`` x the output's mean square: on a noise-free
+record every order from the true one fits to rounding, and without the floor the pick among them was
+whichever rounded lowest (7 of 20 seeds off); with it the smallest exact order wins, and a warning says the
+record looks noise-free (the residual whiteness tests, run on rounding noise, are then not reported).
 """
 
 from __future__ import annotations
@@ -120,6 +124,8 @@ ESTIMATORS = ("ls", "fmls")
 _LEVINSON_BREAKDOWN_RISE = 0.01
 LEVINSON_TAPER = 0.05  # Tukey taper fraction of the record (2.5 % cosine ramp at each end) for levinson
 _MAX_ABS_VALUE = 1e150  # larger samples would overflow their squared sums
+# relative loss (x output RMS^2) below which a fit is exact to rounding: (1e-12 x the output RMS)^2
+LOSS_ROUNDING_FLOOR = 1e-24
 _QR_WORK_LIMIT = 2e7  # M (2 n_max + 1)^2 up to which "exact" uses Householder QR of the regressor
 _GRAM_ILL_CONDITIONED = 1e-4  # smallest relative Cholesky pivot below which "exact" redoes the factor by QR
 _QR_FALLBACK_LIMIT = 2e9  # ... if the QR costs at most this much (M (2 n_max + 1)^2; ~10 s on one core)
@@ -748,7 +754,10 @@ def order_sweep(
     orders = np.arange(min_order, max_order + 1)
     all_loss = fits.loss * s_y**2
     loss = all_loss[orders - 1]
-    criteria = _criteria(loss, orders, fits.n_equations, extra=m)
+    # a loss at the rounding level is no fit difference: the criteria see at least the floor, so on a
+    # noise-free record the smallest order that fits it exactly wins (not whichever rounds lowest)
+    floor = LOSS_ROUNDING_FLOOR * s_y**2
+    criteria = _criteria(np.maximum(loss, floor), orders, fits.n_equations, extra=m)
     selected = _select(criteria, orders, criterion, alpha)
     if fmls_models is not None:  # keep the noise model C (and the white residual definition)
         models = [_rescale_fmls(fmls_models[n - 1], s_u, s_y) for n in orders]
@@ -778,6 +787,10 @@ def order_sweep(
     )
     deficient = tuple(n for n in fits.rank_deficient if min_order <= n <= max_order)
     notes = []
+    noise_free = bool(loss[selected - min_order] <= floor)
+    if noise_free:
+        notes.append(f"the record looks noise-free: order {selected} fits it to rounding (loss "
+                     f"{loss[selected - min_order]:.3g}), and higher orders cannot fit it better")
     if selected == max_order and max_order > min_order:
         notes.append(f"the selected order is max_order={max_order}: the {criterion} criterion may still "
                      "improve at higher orders (raise max_order, or suspect coloured noise)")
@@ -798,9 +811,10 @@ def order_sweep(
     if not fit.is_stable:
         notes.append("the selected model is unstable (a pole on or outside the unit circle): its free-run "
                      "simulation and fit are not meaningful")
-    if not fit.whiteness["passed"]:
+    # residual tests on rounding noise say nothing about the model
+    if not fit.whiteness["passed"] and not noise_free:
         notes.append("the residuals are not white (Ljung-Box): the ARX noise model does not fit the data")
-    if not fit.cross_correlation["passed"]:
+    if not fit.cross_correlation["passed"] and not noise_free:
         notes.append("the residuals are correlated with past inputs: unmodelled input dynamics")
     return OrderSweepResult(
         orders=orders,

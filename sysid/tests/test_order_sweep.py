@@ -478,3 +478,20 @@ def test_daisy_flutter_record():
     ref, *_ = np.linalg.lstsq(Phi, (y - y.mean())[t0:], rcond=None)
     resid_ref = np.sum(((y - y.mean())[t0:] - Phi @ ref) ** 2) / (y.size - t0)
     assert m.loss == pytest.approx(resid_ref, rel=1e-6)
+
+
+def test_noise_free_record_selects_the_smallest_exact_order():
+    # orders at or above the true one fit a noise-free record to rounding; which of them rounds lowest is
+    # chance (7 of these 20 seeds picked a higher order before the loss floor), so the criteria see the
+    # floor and the smallest exact order wins, with a note saying so
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        u = rng.standard_normal(1000)
+        y = scipy.signal.lfilter([0.0, 1.0, 0.5], [1.0, -1.5, 0.7], u)
+        for criterion in ("bic", "aic", "fpe", "ftest"):
+            r = sysid.order_sweep(u, y, max_order=6, method="exact", detrend="none", criterion=criterion)
+            assert r.selected_order == 2, (seed, criterion, r.loss)
+        assert r.warnings[0].startswith("the record looks noise-free: order 2 fits it to rounding")
+        assert not any("not white" in w for w in r.warnings)
+    noisy = y + 1e-3 * rng.standard_normal(y.size)
+    assert not any("noise-free" in w for w in sysid.order_sweep(u, noisy, max_order=6).warnings)
