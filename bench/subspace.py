@@ -89,29 +89,6 @@ def main() -> None:
           f"(ratio {growth / per_sample:.2f}: the rest is transient per-sample work arrays, eigenvalues)")
 
 
-def _arm_ramp(n: int = 5000, seed: int = 0):
-    """The arm with the end force ramped 20 -> 10 N over 10-40 s: a constant rate of change, so the lag of
-    an estimate is ``(truth - estimate) / d truth / dk`` in samples. Returns the record and ``A_cl(k)``."""
-    dt = 0.01
-    _, _, _, C, F, _, _ = ex._arm_system(200, dt)
-    k = np.arange(n)
-    f = np.clip(20.0 - 10.0 * (k - 1000) / 3000, 10.0, 20.0)
-    Ad = np.empty((n, 4, 4))
-    Bd = np.empty((n, 4, 2))
-    cache: dict = {}
-    for i, fi in enumerate(f):
-        key = round(float(fi), 12)
-        if key not in cache:
-            cache[key] = ex._zoh(*ex._arm_continuous(fi), dt)
-        Ad[i], Bd[i] = cache[key]
-    Acl = Ad - Bd @ F
-    r = np.random.default_rng(seed).standard_normal((n, 2))
-    y = ex._simulate(Acl, Bd, C, r)
-    rec = ex.ClosedLoopRecord(dt=dt, r=r, y=y, u=r - y @ F.T, y_clean=y, feedback=F,
-                              poles=np.linalg.eigvals(Acl), open_loop_poles=np.linalg.eigvals(Ad))
-    return rec, Acl
-
-
 def _ramp_lag(rec, fd: np.ndarray, a: int = 2000, b: int = 3500) -> np.ndarray:
     tf, _ = rec.true_modes()
     return np.array([np.mean((tf[a:b, j] - fd[a:b, j]) / np.gradient(tf[:, j])[a:b]) for j in (0, 1)])
@@ -127,7 +104,7 @@ def _modes_of(A: np.ndarray, dt: float, start: int) -> np.ndarray:
 
 def lag() -> None:
     """Decompose the tracking lag on a ramp (noise-free): pipeline, perfect projection, shift invariance."""
-    rec, Acl = _arm_ramp()
+    rec, Acl = ex.two_link_arm_ramp()  # force ramped 20 -> 10 N over 10-40 s: a constant drift rate
     N = rec.r.shape[0]
     print("ramp lag in samples (mode 1, mode 2); arm, force ramp 20 -> 10 N over 10-40 s, noise-free")
     print("1) the full pipeline (closed_loop_subspace), tracker forgetting beta, projection forgetting lam:")

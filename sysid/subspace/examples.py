@@ -43,7 +43,8 @@ import numpy as np
 from scipy.linalg import expm, solve_discrete_are, solve_discrete_lyapunov
 from scipy.optimize import minimize
 
-__all__ = ["PAPER_TABLE2", "ClosedLoopRecord", "spring_mass", "two_link_arm", "two_link_arm_ensemble"]
+__all__ = ["PAPER_TABLE2", "ClosedLoopRecord", "spring_mass", "two_link_arm", "two_link_arm_ensemble",
+           "two_link_arm_ramp"]
 
 G_ACC = 9.81
 
@@ -215,10 +216,16 @@ def _arm_continuous(f: float) -> tuple[np.ndarray, np.ndarray]:
     return Ac, Bc
 
 
+def arm_ramp_force(t: np.ndarray) -> np.ndarray:
+    """End force ramped 20 -> 10 N at a constant rate over 10-40 s, N: a drift whose tracking lag is
+    ``(truth - estimate) / (d truth / dk)`` samples (``bench/subspace.py lag``, the ramp tests)."""
+    return np.clip(20.0 - 10.0 * (np.asarray(t, dtype=float) - 10.0) / 30.0, 10.0, 20.0)
+
+
 @lru_cache(maxsize=4)
-def _arm_system(n_samples: int, dt: float):
+def _arm_system(n_samples: int, dt: float, ramp: bool = False):
     t = np.arange(n_samples) * dt
-    f = arm_force(t)
+    f = arm_ramp_force(t) if ramp else arm_force(t)
     Ad = np.empty((n_samples, 4, 4))
     Bd = np.empty((n_samples, 4, 2))
     cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
@@ -256,6 +263,29 @@ def two_link_arm(seed: int = 0, *, snr: float | None = None, n_samples: int = 10
     """
     system = _arm_system(int(n_samples), float(dt))
     return _closed_loop_record(system, "two_link_arm", seed, snr, n_samples, dt)
+
+
+def two_link_arm_ramp(seed: int = 0, *, n_samples: int = 5000,
+                      dt: float = 0.01) -> tuple[ClosedLoopRecord, np.ndarray]:
+    """The arm noise-free under the ramped end force (:func:`arm_ramp_force`), the same LQR gain.
+
+    Parameters
+    ----------
+    seed : int
+        Seed of the reference.
+    n_samples : int
+        Number of samples (5000 = 50 s: the ramp and 10 s on either side).
+    dt : float
+        Sample time, s.
+
+    Returns
+    -------
+    record : ClosedLoopRecord
+    A_cl : ndarray, shape (n_samples, 4, 4)
+        The frozen closed-loop matrices per sample (read-only).
+    """
+    system = _arm_system(int(n_samples), float(dt), True)
+    return _closed_loop_record(system, "two_link_arm_ramp", seed, None, n_samples, dt), system[2]
 
 
 def two_link_arm_ensemble(n_experiments: int, seed: int = 0, *, snr: float | None = None,

@@ -189,31 +189,13 @@ def test_arm_w_d1_five_times_below_paper():
     assert errs[:, 0].mean() <= TABLE2[None][0] / 5
 
 
-def _arm_ramp(n=5000, seed=0):
-    """The arm with the end force ramped 20 -> 10 N over 10-40 s (a constant rate of change)."""
-    dt = 0.01
-    _, _, _, C, F, _, _ = ex._arm_system(200, dt)
-    f = np.clip(20.0 - 10.0 * (np.arange(n) - 1000) / 3000, 10.0, 20.0)
-    Ad, Bd = np.empty((n, 4, 4)), np.empty((n, 4, 2))
-    cache = {}
-    for i, fi in enumerate(f):
-        if fi not in cache:
-            cache[fi] = ex._zoh(*ex._arm_continuous(fi), dt)
-        Ad[i], Bd[i] = cache[fi]
-    Acl = Ad - Bd @ F
-    r = np.random.default_rng(seed).standard_normal((n, 2))
-    y = ex._simulate(Acl, Bd, C, r)
-    fd, _, _ = pole_modes(np.linalg.eigvals(Acl), dt)
-    fd = np.sort(np.where(np.linalg.eigvals(Acl).imag > 0, fd, np.inf), axis=1)[:, :2]
-    return dt, r, y, fd
-
-
 def test_trend_tracker_removes_the_window_lag():
     # on a constant-rate drift the lag of an estimate is (truth - estimate) / (d truth / dk) samples; API's
     # is beta/(1-beta) = 49 plus ~45 of the pipeline (docs/subspace.md), the trend tracker's basis is
     # the one at sample k, so only the pipeline's part remains (~37), and a horizon of h samples takes
     # about h off that
-    dt, r, y, fd = _arm_ramp()
+    rec, _ = ex.two_link_arm_ramp()  # force ramped 20 -> 10 N over 10-40 s: a constant drift rate
+    dt, r, y, (fd, _) = rec.dt, rec.r, rec.y, rec.true_modes()
     slope = np.gradient(fd[:, 0])
     lags = {}
     for tracker, horizon in (("api", 0), ("trend", 0), ("trend", 20)):
