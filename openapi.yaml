@@ -947,11 +947,11 @@ paths:
             maximum: 10000000
             minimum: 4
           - type: 'null'
-          description: Thin to at most max(max_points, 2 x number of series) points, keeping each bucket's minimum and maximum
-            of every series (peaks survive).
+          description: 'Thin to max_points points (at least 2 x number of series + 2 are allowed): the first and last samples,
+            each bucket''s minimum and maximum of every series (peaks survive), and evenly spaced samples up to the budget.'
           title: Max Points
-        description: Thin to at most max(max_points, 2 x number of series) points, keeping each bucket's minimum and maximum
-          of every series (peaks survive).
+        description: 'Thin to max_points points (at least 2 x number of series + 2 are allowed): the first and last samples,
+          each bucket''s minimum and maximum of every series (peaks survive), and evenly spaced samples up to the budget.'
       responses:
         '200':
           description: Successful Response

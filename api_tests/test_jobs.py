@@ -305,13 +305,14 @@ def test_curve_thinning_keeps_bucket_extremes(api, good_record):
     full = api.get(f"/v1/jobs/{job['id']}/curves/output").json()
     assert full["n_points"] == n
     thin = api.get(f"/v1/jobs/{job['id']}/curves/output", params={"max_points": 200}).json()
-    assert thin["n_points"] <= 200 and thin["n_points_total"] == n
+    assert thin["n_points"] == 200 and thin["n_points_total"] == n
+    assert thin["x"][0] == full["x"][0] and thin["x"][-1] == full["x"][-1]  # the end points stay
     ty = np.array(thin["series"]["y"])
     assert ty.max() == y.max() and ty.min() == y.min()
     tx = np.array(thin["x"])
     assert np.all(np.diff(tx) > 0)
-    # every bucket's min and max survive (100 buckets of 100 samples)
-    edges = np.linspace(0, n, 101).round().astype(int)
+    # every bucket's min and max survive (99 buckets: the end points take two of the 200)
+    edges = np.linspace(0, n, 100).round().astype(int)
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         seg = y[lo:hi]
         assert seg.max() in ty and seg.min() in ty

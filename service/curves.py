@@ -15,22 +15,25 @@ from service.kinds.base import Curve
 
 
 def thin(series: dict[str, np.ndarray], max_points: int) -> np.ndarray | None:
-    """Indices of the points to keep so that a curve has at most ``max_points`` points.
+    """Indices of the points to keep so that a curve has ``max_points`` points.
 
-    The samples are split into ``max(1, max_points // (2 * n_series))`` contiguous buckets; from each
-    bucket the index of the minimum and of the maximum of every series is kept (NaNs ignored), in
-    order. Peaks and troughs therefore survive thinning. Returns ``None`` when no thinning is needed.
+    The first and last samples are always kept (the curve spans the same range). The samples are split
+    into ``max(1, (max_points - 2) // (2 * n_series))`` contiguous buckets; from each bucket the index of
+    the minimum and of the maximum of every series is kept (NaNs ignored), so peaks and troughs survive
+    thinning. The budget left over (buckets whose extremes coincide) is filled with evenly spaced samples,
+    so exactly ``max_points`` points come back. Returns ``None`` when no thinning is needed.
 
     Parameters
     ----------
     series : dict of str -> ndarray
         The curve's series (same length).
     max_points : int
-        Upper bound on the points returned (at least ``2 * n_series`` are always allowed).
+        Number of points wanted (at least ``2 * n_series + 2`` are always allowed).
 
     Returns
     -------
     ndarray of int or None
+        Increasing indices, ``max(max_points, 2 * n_series + 2)`` of them at most.
     """
     arrays = [np.asarray(v, dtype=np.float64) for v in series.values()]
     if not arrays:
@@ -38,9 +41,9 @@ def thin(series: dict[str, np.ndarray], max_points: int) -> np.ndarray | None:
     n = len(arrays[0])
     if n <= max_points:
         return None
-    n_buckets = max(1, max_points // (2 * len(arrays)))
+    n_buckets = max(1, (max_points - 2) // (2 * len(arrays)))
     edges = np.linspace(0, n, n_buckets + 1).round().astype(np.int64)
-    keep = []
+    keep = [0, n - 1]
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         if hi <= lo:
             continue
@@ -52,7 +55,12 @@ def thin(series: dict[str, np.ndarray], max_points: int) -> np.ndarray | None:
                 continue
             keep.append(lo + int(np.nanargmin(np.where(finite, seg, np.nan))))
             keep.append(lo + int(np.nanargmax(np.where(finite, seg, np.nan))))
-    return np.unique(np.asarray(keep, dtype=np.int64))
+    kept = np.unique(np.asarray(keep, dtype=np.int64))
+    room = max_points - len(kept)
+    if room > 0:  # fill the budget with evenly spaced samples of those not kept yet
+        rest = np.setdiff1d(np.arange(n, dtype=np.int64), kept, assume_unique=True)
+        kept = np.union1d(kept, rest[np.linspace(0, len(rest) - 1, room).round().astype(np.int64)])
+    return kept
 
 
 def thinned(curve: Curve, max_points: int | None) -> Curve:

@@ -235,8 +235,9 @@ def get_curve(
             ge=4,
             le=10_000_000,
             description=(
-                "Thin to at most max(max_points, 2 x number of series) points, keeping each bucket's "
-                "minimum and maximum of every series (peaks survive)."
+                "Thin to max_points points (at least 2 x number of series + 2 are allowed): the first "
+                "and last samples, each bucket's minimum and maximum of every series (peaks survive), "
+                "and evenly spaced samples up to the budget."
             ),
         ),
     ] = None,

@@ -13,8 +13,8 @@ def test_thin_keeps_each_bucket_min_and_max_of_every_series():
     b = rng.standard_normal(10_001)
     b[5000] = 40.0
     idx = thin({"a": a, "b": b}, 400)
-    assert len(idx) <= 400 and np.all(np.diff(idx) > 0)
-    edges = np.linspace(0, len(a), 400 // 4 + 1).round().astype(int)
+    assert len(idx) == 400 and np.all(np.diff(idx) > 0)
+    edges = np.linspace(0, len(a), (400 - 2) // 4 + 1).round().astype(int)
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         for s in (a, b):
             kept = s[idx[(idx >= lo) & (idx < hi)]]
@@ -27,4 +27,14 @@ def test_thin_short_curves_untouched_and_nan_tolerated():
     x = np.sin(np.arange(1000.0))
     x[:300] = np.nan
     idx = thin({"a": x}, 50)
-    assert len(idx) <= 50 and np.nanmax(x[idx]) == np.nanmax(x)
+    assert len(idx) == 50 and np.nanmax(x[idx]) == np.nanmax(x)
+
+
+def test_thin_keeps_the_end_points_and_returns_as_many_points_as_asked():
+    x = np.sin(0.01 * np.arange(2000.0))  # smooth: most buckets' extremes are their own end points
+    for max_points in (4, 7, 51, 100, 999, 1999):
+        idx = thin({"a": x}, max_points)
+        assert idx[0] == 0 and idx[-1] == 1999 and len(idx) == max_points, max_points
+        assert np.all(np.diff(idx) > 0)
+    idx = thin({"a": x, "b": -x, "c": x**2}, 4)  # fewer than 2 x series + 2: that many are allowed
+    assert idx[0] == 0 and idx[-1] == 1999 and len(idx) <= 8
