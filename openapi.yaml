@@ -672,6 +672,20 @@ paths:
         schema:
           type: string
           title: Job Id
+      - name: wait
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: number
+            maximum: 60
+            minimum: 0
+          - type: 'null'
+          description: Answer as soon as the job is terminal (succeeded, failed, canceled), or after this many seconds with
+            the job as it is then (no polling needed).
+          title: Wait
+        description: Answer as soon as the job is terminal (succeeded, failed, canceled), or after this many seconds with
+          the job as it is then (no polling needed).
       responses:
         '200':
           description: Successful Response

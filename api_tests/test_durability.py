@@ -29,10 +29,12 @@ def _doc(stack: Stack, job_id: str) -> dict:
 
 
 def _wait_runner(stack: Stack, api, job_id: str, timeout: float = 30) -> dict:
+    """The runner (pids) of the job once it is running and has reported progress (kept in the broker)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
+        j = api.get(f"/v1/jobs/{job_id}").json()
         d = _doc(stack, job_id)
-        if d["status"] == "running" and d["runner"] and d["progress"]["fraction"] > 0:
+        if j["status"] == "running" and d["runner"] and j["progress"]["fraction"] > 0:
             return d["runner"]
         time.sleep(0.05)
     raise AssertionError(f"job {job_id} never ran: {_doc(stack, job_id)}")

@@ -360,3 +360,30 @@ def test_daisy_flutter_record(api):
     loss = np.asarray(res["loss"])
     assert loss.size == 12 and np.all(loss[1:] <= 1.01 * loss[:-1])
     assert {c["name"] for c in api.get(f"/v1/jobs/{job['id']}/curves").json()["curves"]} == ORDER_SWEEP_CURVES
+
+
+def test_wait_answers_when_the_job_ends_or_the_time_is_up(api, stack, good_record):
+    from concurrent.futures import ThreadPoolExecutor
+
+    job = submit(api, good_record["id"], kind="sleep", params={"seconds": 1.0, "steps": 5})
+    t = time.monotonic()
+    r = api.get(f"/v1/jobs/{job['id']}", params={"wait": 30})
+    assert r.status_code == 200 and r.json()["status"] == "succeeded", r.text
+    assert time.monotonic() - t < 15  # answered when the job ended, not when the 30 s were up
+    slow = submit(api, good_record["id"], kind="sleep", params={"seconds": 30, "steps": 300})
+    t = time.monotonic()
+    r = api.get(f"/v1/jobs/{slow['id']}", params={"wait": 0.5})
+    assert r.json()["status"] in ("queued", "running") and 0.4 < time.monotonic() - t < 10
+    # a cancel wakes a waiter at once
+    with stack.client() as other, ThreadPoolExecutor(1) as pool:
+        t = time.monotonic()
+        waiting = pool.submit(lambda: other.get(f"/v1/jobs/{slow['id']}", params={"wait": 30}))
+        time.sleep(0.5)
+        assert api.post(f"/v1/jobs/{slow['id']}/cancel").status_code == 202
+        r = waiting.result(timeout=30)
+        assert r.json()["status"] == "canceled" and time.monotonic() - t < 10
+    done = api.get(f"/v1/jobs/{job['id']}", params={"wait": 5}).json()  # terminal: answered at once
+    assert done["status"] == "succeeded"
+    assert_problem(api.get(f"/v1/jobs/{job['id']}", params={"wait": -1}), 422, "wait")
+    assert_problem(api.get(f"/v1/jobs/{job['id']}", params={"wait": 61}), 422, "wait")
+    assert_problem(api.get("/v1/jobs/job_nothere", params={"wait": 1}), 404)

@@ -28,6 +28,7 @@ from rq.job import JobStatus
 from rq.serializers import JSONSerializer
 from rq.worker import Worker
 
+from service import notify
 from service import queue as q
 from service.jobs import is_current, is_terminal, job_problem, now_iso, timeout_problem
 from service.settings import Settings, get_settings
@@ -179,13 +180,15 @@ class Reaper:
             outcome["requeued"] = True
             return doc
 
-        self.storage.update_job(job_id, change)
+        doc = self.storage.update_job(job_id, change)
         if outcome.get("requeued"):
             q.enqueue(job_id, attempt + 1, self.settings, at_front=True)
+            notify.publish(self.conn, notify.JobEvent.from_doc(doc))
             log.warning("reaper: job %s re-queued as attempt %d: %s", job_id, attempt + 1, reason)
             return 1
         if outcome.get("failed"):
             q.deactivate(job_id, self.conn)
+            notify.finish(self.conn, doc)
             log.warning("reaper: job %s failed after %d attempts: %s", job_id, attempt, reason)
             return 1
         return 0
@@ -200,8 +203,10 @@ class Reaper:
             doc.update(status="failed", finished_at=ts, updated_at=ts, error=error)
             return doc
 
-        self.storage.update_job(job_id, change)
+        doc = self.storage.update_job(job_id, change)
         q.deactivate(job_id, self.conn)
+        if is_terminal(doc):
+            notify.finish(self.conn, doc)
         return 1
 
     def reconcile(self) -> int:

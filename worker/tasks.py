@@ -20,9 +20,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import redis
 from pydantic import BaseModel
 from rq.timeouts import JobTimeoutException
 
+from service import notify
 from service import queue as q
 from service.jobs import is_current, job_problem, now_iso, timeout_problem
 from service.kinds import Curve, JobCanceled, JobContext, get_kind
@@ -65,13 +67,14 @@ def run_job(job_id: str, attempt: int) -> dict[str, Any]:
         doc = st.update_job(job_id, lambda d: _mark_running(d, attempt), fsync=False)
     except (_Superseded, NotFound):
         return _outcome(job_id, attempt, "superseded")
-    report = _ProgressReport(st, job_id, attempt)
+    _announce(doc)
+    report = _ProgressReport(st, doc, attempt)
     try:
         kind = get_kind(doc["kind"])
         if kind is None:
             raise LookupError(f"this worker does not know job kind {doc['kind']!r}")
         ctx = _context(st, doc, kind.params_model, report)
-        report(0.05, "computing", force=True)
+        report(0.05, "computing")
         result = kind.compute(ctx)
         report(0.8, "building curves")
         body = kind.document(result)
@@ -153,38 +156,43 @@ def _mark_running(doc: dict[str, Any], attempt: int) -> dict[str, Any]:
 
 
 class _ProgressReport:
-    """``JobContext.report``: writes progress at most every 0.2 s and checks for cancel every 0.05 s.
+    """``JobContext.report``: progress to the broker at most every 0.2 s, a cancel check every 0.05 s.
 
-    Raises ``JobCanceled`` once the client canceled, ``_Superseded`` once the attempt is no longer current.
+    Progress is kept in the broker (``service.notify``), not in the job document; a job shorter than
+    0.2 s publishes none. Raises ``JobCanceled`` once the client canceled, ``_Superseded`` once the
+    attempt is no longer current (both read from the job document).
     """
 
-    def __init__(self, st: Storage, job_id: str, attempt: int) -> None:
+    def __init__(self, st: Storage, doc: dict[str, Any], attempt: int) -> None:
         self.st = st
-        self.job_id = job_id
+        self.job_id = doc["id"]
+        self.tenant = doc.get("tenant")
         self.attempt = attempt
-        self.last_write = 0.0
-        self.last_check = 0.0
+        self.last_write = self.last_check = time.monotonic()
 
     def __call__(self, fraction: float, stage: str, *, force: bool = False) -> None:
         now = time.monotonic()
-        if not force and now - self.last_write < 0.2:
-            if now - self.last_check < 0.05:
-                return
-            self.last_check = now
-            if _canceled_quick(self.st, self.job_id):
-                raise JobCanceled
+        if not force and now - self.last_check < 0.05:
+            return
+        self.last_check = now
+        self._check()
+        if now - self.last_write < 0.2:
             return
         self.last_write = now
+        with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
+            notify.report_progress(
+                q.connection(), self.job_id, self.attempt, fraction, stage, tenant=self.tenant
+            )
 
-        def change(d: dict[str, Any]) -> dict[str, Any] | None:
-            if d["status"] == "canceled":
-                raise JobCanceled
-            if not is_current(d, self.attempt):
-                raise _Superseded
-            d.update(progress={"fraction": round(fraction, 4), "stage": stage}, updated_at=now_iso())
-            return d
-
-        self.st.update_job(self.job_id, change, fsync=False)
+    def _check(self) -> None:
+        try:
+            doc = self.st.load_job(self.job_id)
+        except (NotFound, ValueError):
+            raise _Superseded from None
+        if doc["status"] == "canceled":
+            raise JobCanceled
+        if not is_current(doc, self.attempt):
+            raise _Superseded
 
 
 def _context(
@@ -242,11 +250,14 @@ def _write_outputs(
     _fsync_tree(tmp)
 
 
-def _canceled_quick(st: Storage, job_id: str) -> bool:
-    try:
-        return st.load_job(job_id)["status"] == "canceled"
-    except (NotFound, ValueError):
-        return False
+def _announce(doc: dict[str, Any], *, terminal: bool = False) -> None:
+    """Publish the stored state of the job (best effort: waiters fall back to reading the document)."""
+    with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
+        conn = q.connection()
+        if terminal:
+            notify.finish(conn, doc)
+        else:
+            notify.publish(conn, notify.JobEvent.from_doc(doc))
 
 
 def _fsync_tree(root: Path) -> None:
@@ -295,8 +306,10 @@ def _finish(
         return doc
 
     try:
-        st.update_job(job_id, change)
+        doc = st.update_job(job_id, change)
     except NotFound:
         return
+    if doc["status"] == status:
+        _announce(doc, terminal=True)
     with contextlib.suppress(Exception):  # the reaper also drops terminal jobs from the set
         q.deactivate(job_id)

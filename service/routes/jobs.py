@@ -8,9 +8,10 @@ from typing import Annotated, Any, Literal
 
 import redis
 from fastapi import APIRouter, Depends, Header, Query, Response
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse
 
-from service import curves, pagination, submission
+from service import curves, notify, pagination, submission
 from service import queue as q
 from service.dependencies import SettingsDep, StorageDep
 from service.jobs import is_terminal, now_iso, public_view
@@ -112,7 +113,34 @@ def list_jobs(
 
 
 @router.get("/{job_id}", response_model=JobView, summary="A job's status and progress", responses={404: {}})
-def get_job(doc: JobDoc) -> dict[str, Any]:
+async def get_job(
+    storage: StorageDep,
+    settings: SettingsDep,
+    doc: JobDoc,
+    wait: Annotated[
+        float | None,
+        Query(
+            ge=0,
+            le=60,
+            description="Answer as soon as the job is terminal (succeeded, failed, canceled), or after "
+            "this many seconds with the job as it is then (no polling needed).",
+        ),
+    ] = None,
+) -> dict[str, Any]:
+    client = notify.async_client(settings.redis_url) if settings.redis_url else None
+    job_id = doc["id"]
+    if wait and not is_terminal(doc):
+
+        async def load() -> dict[str, Any]:
+            try:
+                return await run_in_threadpool(storage.load_job, job_id)
+            except NotFound:
+                raise _job_not_found(job_id) from None
+
+        doc = await notify.wait_for_job(client, job_id, wait, load)
+    if client is not None and doc["status"] == "running":
+        with contextlib.suppress(redis.RedisError, OSError):
+            doc = notify.with_live_progress(doc, await notify.async_live_progress(client, job_id))
     return public_view(doc)
 
 
@@ -153,6 +181,7 @@ def _cancel(storage: Storage, settings: Settings, job_id: str) -> dict[str, Any]
 
     doc = storage.update_job(job_id, change)
     try:
+        notify.finish(q.connection(settings), doc)
         q.cancel(job_id, doc["attempt"], settings)
     except redis.RedisError as exc:  # the worker notices the canceled document at its next progress step
         log.warning("cancel of %s: broker unreachable (%s); relying on the job's own check", job_id, exc)

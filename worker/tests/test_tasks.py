@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -99,6 +100,7 @@ def test_stale_attempt_writes_nothing(st, monkeypatch):
 def test_cancel_is_noticed_at_a_progress_step(st, monkeypatch):
     def cancel_midway(ctx):
         st.update_job("job_1", lambda d: {**d, "status": "canceled"})
+        time.sleep(0.06)  # the cancel check runs at most every 0.05 s
         ctx.progress(0.5, "half")
         raise AssertionError("progress() should have raised JobCanceled")
 

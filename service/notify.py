@@ -1,0 +1,301 @@
+"""Job events and live progress through the broker: Redis pub/sub channels and one progress key per job.
+
+Whoever changes a job (the worker running it, the API canceling it, the reaper re-queuing it) publishes a
+:class:`JobEvent` *after* the change is stored; whoever waits for a job subscribes *before* it reads the
+job, so no change falls between the read and the subscription. An event is a hint to look again, the
+job document stays the truth: a subscriber that sees a terminal event re-reads the document.
+
+Channels (an event goes to all that apply)::
+
+    sysid:events:job:<job_id>        one job's events (``GET /v1/jobs/{id}?wait=S``, a job's SSE stream)
+    sysid:events:tenant:<tenant>     every event of one tenant's jobs (a tenant's SSE stream)
+    sysid:events:all                 every event (an admin's or the open API's stream)
+
+Live progress is kept in the broker, not in the job document: ``sysid:progress:<job_id>`` holds the latest
+``{"attempt", "fraction", "stage", "updated_at"}`` of the running attempt (expires after a day); the
+outcome written with the job document carries the final progress.
+
+Use from synchronous code (worker, API handlers in the threadpool)::
+
+    notify.publish(conn, notify.JobEvent.from_doc(doc))
+    notify.report_progress(conn, job_id, attempt, 0.5, "sweeping orders")
+    notify.live_progress(conn, job_id)           # -> {"attempt", "fraction", "stage", ...} | None
+
+and from ``async`` code (SSE, ``?wait=``), with a ``redis.asyncio`` client (:func:`async_client`)::
+
+    async with notify.subscription(client, jobs=[job_id]) as sub:
+        doc = load()                              # read after subscribing
+        event = await sub.next_event(timeout=5)   # -> JobEvent | None (timeout)
+
+    doc = await notify.wait_for_job(client, job_id, timeout=10, load=load)   # terminal or timed out
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import time
+import weakref
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import redis
+import redis.asyncio as aioredis
+
+from service.jobs import TERMINAL, now_iso
+
+ALL_CHANNEL = "sysid:events:all"
+PROGRESS_TTL_S = 86400
+POLL_FALLBACK_S = 0.25  # when the broker cannot be subscribed to, waiting polls the document this often
+
+
+def job_channel(job_id: str) -> str:
+    """The channel of one job's events."""
+    return f"sysid:events:job:{job_id}"
+
+
+def tenant_channel(tenant: str) -> str:
+    """The channel of every event of one tenant's jobs."""
+    return f"sysid:events:tenant:{tenant}"
+
+
+def progress_key(job_id: str) -> str:
+    return f"sysid:progress:{job_id}"
+
+
+@dataclass(frozen=True)
+class JobEvent:
+    """One change of a job: its status, attempt and progress as they are now.
+
+    Attributes
+    ----------
+    job_id, status, attempt : the job, its status (``queued|running|succeeded|failed|canceled``) and the
+        attempt the event is about.
+    progress : ``{"fraction": 0..1, "stage": str}``.
+    tenant : the job's tenant (``None`` in open mode).
+    at : ISO 8601 time of the change.
+    """
+
+    job_id: str
+    status: str
+    attempt: int
+    progress: dict[str, Any] = field(default_factory=dict)
+    tenant: str | None = None
+    at: str = field(default_factory=now_iso)
+
+    @property
+    def terminal(self) -> bool:
+        return self.status in TERMINAL
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), separators=(",", ":"))
+
+    @classmethod
+    def from_json(cls, data: bytes | str) -> JobEvent:
+        d = json.loads(data)
+        return cls(
+            job_id=d["job_id"],
+            status=d["status"],
+            attempt=int(d["attempt"]),
+            progress=d.get("progress") or {},
+            tenant=d.get("tenant"),
+            at=d.get("at") or now_iso(),
+        )
+
+    @classmethod
+    def from_doc(cls, doc: dict[str, Any]) -> JobEvent:
+        """The event announcing the job document ``doc`` as stored."""
+        return cls(
+            job_id=doc["id"],
+            status=doc["status"],
+            attempt=int(doc.get("attempt") or 1),
+            progress=dict(doc.get("progress") or {}),
+            tenant=doc.get("tenant"),
+            at=doc.get("updated_at") or now_iso(),
+        )
+
+    def channels(self) -> list[str]:
+        out = [job_channel(self.job_id), ALL_CHANNEL]
+        if self.tenant:
+            out.append(tenant_channel(self.tenant))
+        return out
+
+
+# ----------------------------------------------------------------------------- publishing (sync)
+def publish(conn: redis.Redis, event: JobEvent, *, pipeline: Any = None) -> None:
+    """Publish ``event`` on its channels (one round trip; or queued on ``pipeline`` if given)."""
+    pipe = pipeline if pipeline is not None else conn.pipeline(transaction=False)
+    data = event.to_json()
+    for ch in event.channels():
+        pipe.publish(ch, data)
+    if pipeline is None:
+        pipe.execute()
+
+
+def report_progress(
+    conn: redis.Redis,
+    job_id: str,
+    attempt: int,
+    fraction: float,
+    stage: str,
+    *,
+    tenant: str | None = None,
+) -> None:
+    """Store the running attempt's progress in the broker and publish it (one round trip)."""
+    progress = {"fraction": round(float(fraction), 4), "stage": stage}
+    event = JobEvent(job_id, "running", attempt, progress, tenant)
+    with conn.pipeline(transaction=False) as pipe:
+        pipe.set(
+            progress_key(job_id),
+            json.dumps({"attempt": attempt, **progress, "updated_at": event.at}),
+            ex=PROGRESS_TTL_S,
+        )
+        publish(conn, event, pipeline=pipe)
+        pipe.execute()
+
+
+def finish(conn: redis.Redis, doc: dict[str, Any]) -> None:
+    """After a job's outcome is stored: drop its live progress and publish the terminal event."""
+    with conn.pipeline(transaction=False) as pipe:
+        pipe.delete(progress_key(doc["id"]))
+        publish(conn, JobEvent.from_doc(doc), pipeline=pipe)
+        pipe.execute()
+
+
+def _parse_progress(raw: bytes | str | None) -> dict[str, Any] | None:
+    if raw is None:
+        return None
+    try:
+        value = json.loads(raw)
+    except ValueError:
+        return None
+    return value if isinstance(value, dict) else None
+
+
+def live_progress(conn: redis.Redis, job_id: str) -> dict[str, Any] | None:
+    """The latest progress of the job's running attempt, ``None`` if there is none."""
+    return _parse_progress(conn.get(progress_key(job_id)))
+
+
+def with_live_progress(doc: dict[str, Any], live: dict[str, Any] | None) -> dict[str, Any]:
+    """``doc`` with the broker's progress of its current attempt, if the job is running and there is one."""
+    if live is None or doc.get("status") != "running" or live.get("attempt") != doc.get("attempt"):
+        return doc
+    out = dict(doc)
+    out["progress"] = {"fraction": live["fraction"], "stage": live["stage"]}
+    if live.get("updated_at") and live["updated_at"] > (doc.get("updated_at") or ""):
+        out["updated_at"] = live["updated_at"]
+    return out
+
+
+# ----------------------------------------------------------------------------- subscribing (async)
+_clients: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, dict[str, aioredis.Redis]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def async_client(url: str) -> aioredis.Redis:
+    """A ``redis.asyncio`` client for ``url``, shared by the coroutines of the running event loop."""
+    loop = asyncio.get_running_loop()
+    per_loop = _clients.setdefault(loop, {})
+    if url not in per_loop:
+        per_loop[url] = aioredis.Redis.from_url(
+            url, socket_connect_timeout=2, socket_timeout=None, health_check_interval=30
+        )
+    return per_loop[url]
+
+
+async def async_live_progress(client: aioredis.Redis, job_id: str) -> dict[str, Any] | None:
+    """:func:`live_progress` for ``async`` code."""
+    return _parse_progress(await client.get(progress_key(job_id)))
+
+
+class Subscription:
+    """Events of the subscribed channels, in order (see :func:`subscription`)."""
+
+    def __init__(self, pubsub: aioredis.client.PubSub) -> None:
+        self._pubsub = pubsub
+
+    async def next_event(self, timeout: float) -> JobEvent | None:
+        """The next event, or ``None`` if none came within ``timeout`` seconds."""
+        deadline = time.monotonic() + max(timeout, 0.0)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            msg = await self._pubsub.get_message(ignore_subscribe_messages=True, timeout=left)
+            if msg is None or msg.get("type") not in ("message", "pmessage"):
+                continue
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                return JobEvent.from_json(msg["data"])
+
+    async def events(self, timeout: float) -> AsyncIterator[JobEvent]:
+        """Every event until none came for ``timeout`` seconds."""
+        while (event := await self.next_event(timeout)) is not None:
+            yield event
+
+
+@contextlib.asynccontextmanager
+async def subscription(
+    client: aioredis.Redis,
+    *,
+    jobs: Iterable[str] = (),
+    tenants: Iterable[str] = (),
+    everything: bool = False,
+) -> AsyncIterator[Subscription]:
+    """Subscribe to the events of ``jobs``, of ``tenants``' jobs, and (``everything``) of all jobs.
+
+    Raises ``redis.RedisError`` if the broker cannot be reached.
+    """
+    channels = [job_channel(j) for j in jobs] + [tenant_channel(t) for t in tenants]
+    if everything:
+        channels.append(ALL_CHANNEL)
+    if not channels:
+        raise ValueError("subscription() needs at least one job, tenant or everything=True")
+    pubsub = client.pubsub()
+    try:
+        await pubsub.subscribe(*channels)
+        yield Subscription(pubsub)
+    finally:
+        with contextlib.suppress(Exception):
+            await pubsub.unsubscribe()
+        with contextlib.suppress(Exception):
+            await pubsub.aclose()
+
+
+async def wait_for_job(
+    client: aioredis.Redis | None,
+    job_id: str,
+    timeout: float,
+    load: Callable[[], Awaitable[dict[str, Any]]],
+) -> dict[str, Any]:
+    """The job document once the job is terminal, or as it is after ``timeout`` seconds.
+
+    ``load`` reads the document (it may raise, e.g. when the job is deleted meanwhile). Events only wake
+    the waiter up; the answer is always a fresh ``load()``. Without a broker (``client`` ``None``, or
+    unreachable) it polls ``load`` every 0.25 s instead.
+    """
+    deadline = time.monotonic() + timeout
+    if client is not None:
+        try:
+            async with subscription(client, jobs=[job_id]) as sub:
+                doc = await load()
+                while doc["status"] not in TERMINAL:
+                    event = await sub.next_event(deadline - time.monotonic())
+                    if event is None:
+                        return await load()
+                    if event.terminal:
+                        doc = await load()
+                return doc
+        except (redis.RedisError, OSError):
+            pass
+    doc = await load()
+    while doc["status"] not in TERMINAL and time.monotonic() < deadline:
+        await asyncio.sleep(min(POLL_FALLBACK_S, max(deadline - time.monotonic(), 0.0)))
+        doc = await load()
+    return doc
