@@ -195,7 +195,7 @@ REFUSED = {
     "unknown input channel": ({"inputs": ["volts"]}, ["'volts'", "not in record"]),
     "unknown output channel": ({"outputs": ["speed"]}, ["'speed'"]),
     "two outputs": ({"outputs": ["y", "u"]}, ["exactly 1 outputs"]),
-    "no input": ({"inputs": []}, ["exactly 1 inputs"]),
+    "no input": ({"inputs": []}, ["at least 1 inputs"]),
     "unknown param": ({"params": {"max_order": 3, "order": 2}}, ["order", "extra"]),
     "bad param type": ({"params": {"max_order": "ten"}}, ["max_order"]),
     "boolean or whole float for an integer param": (

@@ -1,14 +1,20 @@
-"""The SISO ARX model shape shared by the order sweep and FMLS.
+"""The ARX model shape shared by the order sweep and FMLS: one output, one or several inputs (MISO).
 
-``A(q^-1) y(t) = B(q^-1) u(t - delay) + e(t)`` with (DESIGN.md conventions)
+``A(q^-1) y(t) = sum_i B_i(q^-1) u_i(t - nk_i) + e(t)`` with (DESIGN.md conventions)
 
 - ``a = [1, a1, ..., an]`` for ``A(q^-1) = 1 + a1 q^-1 + ... + an q^-n``,
-- ``b = [b0, ..., b_{nb-1}]`` for ``B(q^-1) = b0 + b1 q^-1 + ...``, with an explicit input ``delay``
-  in samples (paper 000 uses ``delay = 1`` and ``nb = n``).
+- ``b = [b0, ..., b_{nb-1}]`` for ``B(q^-1) = b0 + b1 q^-1 + ...`` of a single input, or an
+  ``(n_inputs, nb)`` array (row ``i`` is ``B_i``; a shorter ``B_i`` ends in zeros), with an explicit input
+  ``delay`` in samples (``nk``: an int, or one per input; paper 000 uses ``delay = 1`` and ``nb = n``),
+- operating point ``u_offset`` (one per input) and ``y_offset``: the model relates the deviations
+  ``u - u_offset`` and ``y - y_offset`` (what ``detrend="mean"`` removed), and every method that takes a
+  record (:meth:`ArxModel.simulate`, :meth:`ArxModel.predict`, :meth:`ArxModel.one_step_residuals`) takes
+  it in record units and puts the offsets back.
 
-Everything here is a pure function of the coefficients: poles, zeros, DC gain, modes, one-step
-residuals, free-run simulation and frequency response; and of the record: the explicit regressor
-matrix (:func:`regressor_matrix`, used by the LS baselines and the LP check's discrete fit).
+Everything here is a pure function of the coefficients: poles, zeros, DC gain, modes, one-step residuals,
+k-step prediction, free-run simulation, step/impulse and frequency response, export (``to_dict`` /
+``from_dict``, ``to_scipy``, ``to_ss``); and of the record: the explicit regressor matrix
+(:func:`regressor_matrix`, used by the LS baselines and the LP check's discrete fit).
 """
 
 from __future__ import annotations
@@ -36,30 +42,36 @@ __all__ = [
 
 @dataclass(frozen=True, eq=False)
 class ArxModel:
-    """A SISO ARX model ``A(q^-1) y(t) = B(q^-1) u(t - delay) + e(t)``.
+    """An ARX model ``A(q^-1) y(t) = sum_i B_i(q^-1) u_i(t - nk_i) + e(t)`` around an operating point.
 
     Parameters
     ----------
     order : int
         Model order ``n`` (the degree of ``A``).
-    a : ndarray
+    a : array_like
         ``[1, a1, ..., an]``.
-    b : ndarray
-        ``[b0, ..., b_{nb-1}]`` (``nb = n`` in the order sweep).
-    delay : int
-        Input delay in samples (``>= 0``).
+    b : array_like
+        ``[b0, ..., b_{nb-1}]`` (one input; ``nb = n`` in the order sweep) or ``(n_inputs, nb)``.
+    delay : int or sequence of int
+        Input delay ``nk`` in samples (``>= 0``), one for all inputs or one per input.
     loss : float
         Mean squared one-step prediction error of the fit (``nan`` if unknown).
     dt : float
         Sample time in seconds.
+    u_offset : float or sequence of float
+        Input operating point (one per input), subtracted from ``u`` before the model sees it.
+    y_offset : float
+        Output operating point, added to what the model produces.
     """
 
     order: int
     a: np.ndarray
     b: np.ndarray
-    delay: int
+    delay: int | tuple
     loss: float = float("nan")
     dt: float = 1.0
+    u_offset: float | np.ndarray = 0.0
+    y_offset: float = 0.0
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -67,9 +79,24 @@ class ArxModel:
         b = np.atleast_1d(np.asarray(self.b, dtype=float)).copy()
         if a.ndim != 1 or a.size < 1 or a[0] != 1.0:
             raise ValueError("ArxModel.a must be a 1-D array starting with 1: [1, a1, ..., an]")
-        if b.ndim != 1:
-            raise ValueError("ArxModel.b must be a 1-D array [b0, ..., b_{nb-1}]")
-        delay = integer("ArxModel.delay", self.delay, minimum=0)
+        if b.ndim not in (1, 2) or (b.ndim == 2 and b.shape[0] < 1):
+            raise ValueError("ArxModel.b must be [b0, ..., b_{nb-1}] or an (n_inputs, nb) array")
+        n_in = 1 if b.ndim == 1 else b.shape[0]
+        if np.ndim(self.delay) == 0:
+            delay = integer("ArxModel.delay", self.delay, minimum=0)
+        else:
+            delays = [integer("ArxModel.delay", d, minimum=0) for d in np.asarray(self.delay).ravel()]
+            if len(delays) != n_in:
+                raise ValueError(f"ArxModel.delay has {len(delays)} entries for {n_in} input(s)")
+            delay = delays[0] if b.ndim == 1 else tuple(delays)
+        u_off = np.asarray(self.u_offset, dtype=float)
+        if b.ndim == 1:
+            if u_off.size != 1:
+                raise ValueError("ArxModel.u_offset must be one number for a single-input model")
+            u_off = float(u_off.ravel()[0])
+        else:
+            u_off = np.broadcast_to(u_off.ravel() if u_off.size > 1 else u_off.reshape(()), (n_in,)).copy()
+            u_off.flags.writeable = False
         number("ArxModel.dt", self.dt, minimum=0, open_low=True)
         a.flags.writeable = False
         b.flags.writeable = False
@@ -79,9 +106,16 @@ class ArxModel:
         object.__setattr__(self, "delay", delay)
         object.__setattr__(self, "loss", float(self.loss))
         object.__setattr__(self, "dt", float(self.dt))
+        object.__setattr__(self, "u_offset", u_off)
+        object.__setattr__(self, "y_offset", float(self.y_offset))
 
     # ----------------------------------------------------------------------------------------------
-    # derived quantities
+    # structure
+    @property
+    def n_inputs(self) -> int:
+        """Number of inputs (rows of a 2-D ``b``)."""
+        return 1 if self.b.ndim == 1 else int(self.b.shape[0])
+
     @property
     def na(self) -> int:
         """Number of ``a`` coefficients after the leading 1."""
@@ -89,18 +123,36 @@ class ArxModel:
 
     @property
     def nb(self) -> int:
-        """Number of ``b`` coefficients."""
-        return self.b.size
+        """Number of ``b`` coefficients (per input)."""
+        return int(self.b.shape[-1])
+
+    @property
+    def delays(self) -> tuple[int, ...]:
+        """Input delay ``nk`` of each input."""
+        d = self.delay
+        return tuple(d) if isinstance(d, tuple) else (int(d),) * self.n_inputs
+
+    @property
+    def b_rows(self) -> np.ndarray:
+        """``b`` as an ``(n_inputs, nb)`` array (a single-input ``b`` as one row)."""
+        return self.b.reshape(self.n_inputs, -1)
 
     @property
     def b_delayed(self) -> np.ndarray:
-        """Numerator in powers of ``q^-1`` including the delay: ``[0]*delay + b``."""
-        return np.concatenate([np.zeros(self.delay), self.b])
+        """Numerator in powers of ``q^-1`` including the delay: ``[0]*delay + b`` (one row per input for
+        several inputs, padded with trailing zeros to one length)."""
+        rows = [np.concatenate([np.zeros(d), r]) for d, r in zip(self.delays, self.b_rows, strict=True)]
+        if self.b.ndim == 1:
+            return rows[0]
+        out = np.zeros((len(rows), max(r.size for r in rows)))
+        for i, r in enumerate(rows):
+            out[i, : r.size] = r
+        return out
 
     @property
     def initial_samples(self) -> int:
         """First sample index at which the one-step prediction uses measured data only."""
-        return max(self.na, self.delay + self.nb - 1, 0)
+        return max(self.na, max(d + self.nb - 1 for d in self.delays), 0)
 
     @property
     def poles(self) -> np.ndarray:
@@ -110,21 +162,26 @@ class ArxModel:
         return self._cache["poles"].astype(complex)
 
     @property
-    def zeros(self) -> np.ndarray:
-        """Finite nonzero-degree roots of ``B`` (the delay's zeros at the origin are not listed)."""
+    def zeros(self) -> np.ndarray | list[np.ndarray]:
+        """Finite nonzero-degree roots of ``B`` (the delay's zeros at the origin are not listed); a list of
+        one array per input for several inputs."""
         if "zeros" not in self._cache:
-            bt = np.trim_zeros(self.b, "f")
-            self._cache["zeros"] = np.roots(bt) if bt.size > 1 else np.zeros(0, complex)
-        return self._cache["zeros"].astype(complex)
+            out = []
+            for r in self.b_rows:
+                bt = np.trim_zeros(np.trim_zeros(r, "f"), "b")
+                out.append(np.roots(bt) if bt.size > 1 else np.zeros(0, complex))
+            self._cache["zeros"] = out
+        z = [x.astype(complex) for x in self._cache["zeros"]]
+        return z[0] if self.b.ndim == 1 else z
 
     @property
-    def dc_gain(self) -> float:
-        """Steady-state gain ``B(1) / A(1)`` (``inf`` if ``A(1) == 0``)."""
+    def dc_gain(self) -> float | np.ndarray:
+        """Steady-state gain ``B_i(1) / A(1)`` (``inf`` if ``A(1) == 0``); one per input for several."""
         den = float(np.sum(self.a))
-        num = float(np.sum(self.b))
-        if den == 0.0:
-            return float("inf") if num != 0.0 else float("nan")
-        return num / den
+        num = np.sum(self.b_rows, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g = np.where(den != 0.0, num / (den if den != 0.0 else 1.0), np.where(num != 0, np.inf, np.nan))
+        return float(g[0]) if self.b.ndim == 1 else g
 
     @property
     def modes(self) -> list[Mode]:
@@ -138,14 +195,41 @@ class ArxModel:
         return bool(p.size == 0 or np.max(np.abs(p)) < 1.0)
 
     # ----------------------------------------------------------------------------------------------
-    # time and frequency domain
+    # records in, deviations out
+    def _inputs(self, u: np.ndarray) -> np.ndarray:
+        """``u - u_offset`` as an ``(n_inputs, N)`` array (``u`` is ``(N,)`` or ``(N, n_inputs)``)."""
+        u = np.asarray(u, dtype=float)
+        if u.ndim == 1 and self.n_inputs == 1:
+            u = u[None, :]
+        elif u.ndim == 2 and u.shape[1] == self.n_inputs:
+            u = u.T
+        else:
+            raise ValueError(f"u must have shape (N,) or (N, {self.n_inputs}) for a model of "
+                             f"{self.n_inputs} input(s); got {u.shape}")
+        return u - np.reshape(self.u_offset, (-1, 1))
+
+    def _forced(self, du: np.ndarray) -> np.ndarray:
+        """``sum_i q^-nk_i B_i(q^-1) du_i(t)`` (past inputs taken as zero deviation)."""
+        bd = np.atleast_2d(self.b_delayed)
+        return sum(scipy.signal.lfilter(bd[i], [1.0], du[i]) for i in range(du.shape[0]))
+
+    def _equation_error(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """``A(q^-1) dy(t) - sum_i B_i(q^-1) du_i(t - nk_i)`` over the whole record (earlier samples 0)."""
+        du = self._inputs(u)
+        y = np.asarray(y, dtype=float)
+        if y.ndim != 1 or y.size != du.shape[1]:
+            raise ValueError(f"y must be a 1-D array as long as u ({du.shape[1]}); got shape {y.shape}")
+        return scipy.signal.lfilter(self.a, [1.0], y - self.y_offset) - self._forced(du)
+
     def one_step_residuals(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """One-step prediction errors ``e(t) = A(q^-1) y(t) - B(q^-1) u(t - delay)``.
+        """One-step prediction errors ``e(t) = A(q^-1) y(t) - sum_i B_i(q^-1) u_i(t - nk_i)``.
 
         Parameters
         ----------
-        u, y : array_like
-            Input and output records of equal length ``N``.
+        u : array_like, shape (N,) or (N, n_inputs)
+            Input record (record units; ``u_offset`` is removed).
+        y : array_like, shape (N,)
+            Output record.
 
         Returns
         -------
@@ -155,68 +239,132 @@ class ArxModel:
         """
         return self._equation_error(u, y)[self.initial_samples :]
 
-    def _equation_error(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """``A(q^-1) y(t) - B(q^-1) u(t - delay)`` over the whole record (samples before it taken as 0)."""
-        u = np.asarray(u, dtype=float)
-        y = np.asarray(y, dtype=float)
-        if u.shape != y.shape or u.ndim != 1:
-            raise ValueError("u and y must be 1-D arrays of the same length")
-        return scipy.signal.lfilter(self.a, [1.0], y) - scipy.signal.lfilter(self.b_delayed, [1.0], u)
+    def predict(self, u: np.ndarray, y: np.ndarray, k: int = 1) -> np.ndarray:
+        """``k``-step-ahead predicted output ``y_hat(t | t - k)`` (MATLAB's ``predict``).
 
-    def predict(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """One-step-ahead predicted output ``y(t) - e(t)`` for ``t >= initial_samples``.
+        The prediction of ``y(t)`` uses measured outputs up to ``t - k`` and inputs up to ``t``; later
+        outputs are replaced by their own predictions (``k = 1``: ``y(t) - e(t)``). Samples before the
+        record count as the operating point.
 
         Parameters
         ----------
-        u, y : array_like
-            Input and output records of equal length.
+        u : array_like, shape (N,) or (N, n_inputs)
+            Input record.
+        y : array_like, shape (N,)
+            Measured output.
+        k : int
+            Prediction horizon ``>= 1``.
 
         Returns
         -------
         ndarray
-            Predictions, length ``N - initial_samples``.
+            Predictions, length ``N`` (the first ``initial_samples + k - 1`` start from the operating point).
         """
-        y = np.asarray(y, dtype=float)
-        return y[self.initial_samples :] - self.one_step_residuals(u, y)
+        k = integer("k", k, minimum=1)
+        du = self._inputs(u)
+        dy = np.asarray(y, dtype=float) - self.y_offset
+        if dy.ndim != 1 or dy.size != du.shape[1]:
+            raise ValueError(f"y must be a 1-D array as long as u ({du.shape[1]}); got shape {dy.shape}")
+        forced = self._forced(du)
+        a = self.a[1:]
+
+        def shifted(x: np.ndarray, i: int) -> np.ndarray:
+            return np.concatenate([np.zeros(i), x[: x.size - i]]) if i else x
+
+        # P[j][t] = prediction of y(t) from outputs up to t - j: P_j = forced - sum_i a_i z_{j,i}(t - i),
+        # z_{j,i} = P_{j-i} if i < j else the measured y
+        preds: list[np.ndarray] = []
+        for j in range(1, k + 1):
+            p = forced.copy()
+            for i, ai in enumerate(a, start=1):
+                if ai != 0.0:
+                    p -= ai * shifted(preds[j - i - 1] if i < j else dy, i)
+            preds.append(p)
+        return preds[-1] + self.y_offset
 
     def simulate(self, u: np.ndarray, y0: np.ndarray | None = None) -> np.ndarray:
-        """Free-run (simulated) output ``y_sim = q^-delay B / A u`` (``scipy.signal.lfilter``).
+        """Free-run (simulated) output ``y_sim = y_offset + sum_i q^-nk_i B_i / A (u_i - u_offset_i)``.
 
         Parameters
         ----------
-        u : array_like
-            Input record, length ``N``.
+        u : array_like, shape (N,) or (N, n_inputs)
+            Input record (record units).
         y0 : array_like, optional
-            Initial outputs ``y(0), ..., y(k-1)`` (``k <= N``; normally ``k = order``): they are copied into
-            the result and act as the initial condition of the recursion from ``t = k`` on; earlier samples
-            (``t < 0``) of input and output are taken as zero. Without ``y0`` the run starts from rest.
+            Initial outputs ``y(0), ..., y(k-1)`` (record units, ``k <= N``; normally ``k = order``): they
+            are copied into the result and act as the initial condition of the recursion from ``t = k`` on;
+            earlier samples (``t < 0``) are taken at the operating point. Without ``y0`` the run starts
+            from rest at the operating point.
 
         Returns
         -------
         ndarray
             Simulated output, length ``N``.
         """
-        u = np.asarray(u, dtype=float)
-        bd = self.b_delayed
+        du = self._inputs(u)
+        bd = np.atleast_2d(self.b_delayed)
+        N = du.shape[1]
         if y0 is None or np.size(y0) == 0:
-            return scipy.signal.lfilter(bd, self.a, u)
-        y0 = np.atleast_1d(np.asarray(y0, dtype=float))
-        k = y0.size
-        if k > u.size:
-            raise ValueError(f"y0 has {k} samples but u only {u.size}")
-        out = np.empty(u.size)
-        out[:k] = y0
-        if k == u.size:
-            return out
-        # Past values as lfiltic wants them: most recent first.
-        y_past = y0[::-1][: self.na]
-        u_past = u[:k][::-1][: max(bd.size - 1, 0)]
-        zi = scipy.signal.lfiltic(bd, self.a, y_past, u_past)
-        out[k:], _ = scipy.signal.lfilter(bd, self.a, u[k:], zi=zi)
-        return out
+            return sum(scipy.signal.lfilter(bd[i], self.a, du[i]) for i in range(du.shape[0])) + self.y_offset
+        dy0 = np.atleast_1d(np.asarray(y0, dtype=float)) - self.y_offset
+        k = dy0.size
+        if k > N:
+            raise ValueError(f"y0 has {k} samples but u only {N}")
+        out = np.empty(N)
+        out[:k] = dy0
+        if k < N:
+            # y(t) for t >= k: the ARX recursion with the measured y0 as past outputs. With
+            # w = A dy - B du the recursion is A dy = B du for t >= k, i.e. dy = (B du + w_init) / A with
+            # the initial condition carried by lfiltic (past values most recent first).
+            y_past = dy0[::-1][: self.na]
+            sims = np.zeros(N - k)
+            for i in range(du.shape[0]):
+                u_past = du[i, :k][::-1][: max(bd.shape[1] - 1, 0)]
+                zi = scipy.signal.lfiltic(bd[i], self.a, y_past if i == 0 else np.zeros(0), u_past)
+                sims += scipy.signal.lfilter(bd[i], self.a, du[i, k:], zi=zi)[0]
+            out[k:] = sims
+        return out + self.y_offset
+
+    def step_response(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Response to a unit step of each input from rest (deviations, no offsets), ``n`` samples.
+
+        Parameters
+        ----------
+        n : int
+            Number of samples.
+
+        Returns
+        -------
+        t, y : ndarray
+            Times ``k dt`` and the response, shape ``(n,)`` (one input) or ``(n, n_inputs)``.
+        """
+        return self._unit_response(n, np.ones(integer("n", n, minimum=1)))
+
+    def impulse_response(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Response to a unit pulse ``u(0) = 1`` of each input from rest, ``n`` samples (the Markov
+        parameters ``h(0), h(1), ...``).
+
+        Parameters
+        ----------
+        n : int
+            Number of samples.
+
+        Returns
+        -------
+        t, y : ndarray
+            Times ``k dt`` and the response, shape ``(n,)`` or ``(n, n_inputs)``.
+        """
+        u = np.zeros(integer("n", n, minimum=1))
+        u[0] = 1.0
+        return self._unit_response(n, u)
+
+    def _unit_response(self, n: int, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        bd = np.atleast_2d(self.b_delayed)
+        with np.errstate(over="ignore", invalid="ignore"):
+            ys = np.column_stack([scipy.signal.lfilter(r, self.a, u) for r in bd])
+        return self.dt * np.arange(n), ys[:, 0] if self.b.ndim == 1 else ys
 
     def frequency_response(self, freq_hz: np.ndarray) -> np.ndarray:
-        """Model frequency response ``H(e^{jw}) = e^{-jw delay} B(e^{-jw}) / A(e^{-jw})``, ``w = 2 pi f dt``.
+        """Frequency response ``H_i(e^{jw}) = e^{-jw nk_i} B_i(e^{-jw}) / A(e^{-jw})``, ``w = 2 pi f dt``.
 
         Parameters
         ----------
@@ -226,25 +374,100 @@ class ArxModel:
         Returns
         -------
         ndarray of complex
-            ``H`` at each frequency (``scipy.signal.freqz``).
+            ``H`` at each frequency (``scipy.signal.freqz``), shape ``(F,)`` or ``(F, n_inputs)``.
         """
         f = np.atleast_1d(np.asarray(freq_hz, dtype=float))
         w = 2.0 * np.pi * f * self.dt
-        _, h = scipy.signal.freqz(self.b_delayed, self.a, worN=w)
-        return np.asarray(h, dtype=complex)
+        hs = [scipy.signal.freqz(r, self.a, worN=w)[1] for r in np.atleast_2d(self.b_delayed)]
+        h = np.column_stack(hs).astype(complex)
+        return h[:, 0] if self.b.ndim == 1 else h
 
     # ----------------------------------------------------------------------------------------------
+    # export
+    def to_scipy(self) -> scipy.signal.dlti | list[scipy.signal.dlti]:
+        """The model as ``scipy.signal.dlti`` transfer function(s) in ``z`` (of the deviations).
+
+        Returns
+        -------
+        scipy.signal.dlti or list of them
+            ``z^-nk B(z^-1) / A(z^-1)`` written in positive powers of ``z``; one per input for several.
+        """
+        out = []
+        for r in np.atleast_2d(self.b_delayed):
+            L = max(r.size, self.a.size)
+            num = np.trim_zeros(np.concatenate([r, np.zeros(L - r.size)]), "f")  # z^-nk: lower degree
+            num = num if num.size else np.zeros(1)
+            den = np.concatenate([self.a, np.zeros(L - self.a.size)])
+            out.append(scipy.signal.dlti(num, den, dt=self.dt))
+        return out[0] if self.b.ndim == 1 else out
+
+    def to_ss(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """A discrete state-space form ``x(t+1) = A x(t) + B du(t)``, ``dy(t) = C x(t) + D du(t)``.
+
+        Observer canonical form of the common denominator, so several inputs share one state of dimension
+        ``max(n, nk_i + nb - 1)``; with ``x(0) = 0`` it reproduces :meth:`simulate` from rest
+        (``scipy.signal.dlsim`` on ``u - u_offset``, plus ``y_offset``).
+
+        Returns
+        -------
+        A, B, C, D : ndarray
+            Shapes ``(nx, nx)``, ``(nx, n_inputs)``, ``(1, nx)``, ``(1, n_inputs)``.
+        """
+        bd = np.atleast_2d(self.b_delayed)
+        L = max(bd.shape[1], self.a.size)
+        a = np.concatenate([self.a, np.zeros(L - self.a.size)])
+        bp = np.zeros((bd.shape[0], L))
+        bp[:, : bd.shape[1]] = bd
+        nx = L - 1
+        A = np.zeros((nx, nx))
+        A[:, 0] = -a[1:]
+        A[: nx - 1, 1:] = np.eye(nx - 1)
+        B = (bp[:, 1:] - np.outer(bp[:, 0], a[1:])).T
+        C = np.zeros((1, nx))
+        if nx:
+            C[0, 0] = 1.0
+        D = bp[:, 0][None, :]
+        return A, B, C, D
+
     def to_dict(self) -> dict:
-        """JSON-ready summary: coefficients, delay, loss, dt (NaN -> None)."""
+        """JSON-ready model: coefficients, delay, offsets, loss, dt (NaN -> None) (:meth:`from_dict`)."""
         return jsonable(
             {
                 "order": self.order,
                 "a": self.a,
                 "b": self.b,
-                "delay": self.delay,
+                "delay": list(self.delay) if isinstance(self.delay, tuple) else self.delay,
                 "loss": self.loss,
                 "dt": self.dt,
+                "n_inputs": self.n_inputs,
+                "u_offset": self.u_offset,
+                "y_offset": self.y_offset,
             }
+        )
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ArxModel:
+        """The plain model back from :meth:`to_dict` (or from any document holding its keys).
+
+        Parameters
+        ----------
+        d : dict
+            ``order``, ``a``, ``b``, ``delay`` and optionally ``loss``, ``dt``, ``u_offset``, ``y_offset``.
+
+        Returns
+        -------
+        ArxModel
+        """
+        loss = d.get("loss")
+        return ArxModel(
+            order=int(d["order"]),
+            a=np.asarray(d["a"], dtype=float),
+            b=np.asarray(d["b"], dtype=float),
+            delay=tuple(d["delay"]) if isinstance(d["delay"], list) else int(d["delay"]),
+            loss=float("nan") if loss is None else float(loss),
+            dt=float(d.get("dt", 1.0)),
+            u_offset=d.get("u_offset", 0.0),
+            y_offset=float(d.get("y_offset", 0.0)),
         )
 
 
@@ -277,8 +500,9 @@ class FrequencyResponse:
     def to_dict(self) -> dict:
         """Scalars only (the arrays are served as a curve): grid size, segment length, peaks."""
         f = self.frequency_hz
-        mm = np.abs(self.model)
-        me = np.abs(self.empirical)
+        mm = np.abs(self.model).reshape(f.size, -1).max(axis=1)
+        me = np.abs(self.empirical).reshape(f.size, -1)
+        me = np.where(np.all(np.isnan(me), axis=1), np.nan, np.nanmax(np.nan_to_num(me, nan=-1.0), axis=1))
         return jsonable(
             {
                 "n_points": int(f.size),
@@ -299,18 +523,22 @@ class ArxFit(ArxModel):
     """An ``ArxModel`` with its standard errors, validation tests and the arrays behind its curves.
 
     Built by :func:`fit_diagnostics`. Beyond the ``ArxModel`` fields and properties (``poles``, ``zeros``,
-    ``dc_gain``, ``modes``):
+    ``dc_gain``, ``modes``, and the methods ``simulate``, ``predict``, ``frequency_response``, ...):
 
     Parameters
     ----------
     std_errors : dict
-        ``{"a": [se(a1)..se(an)], "b": [se(b0)..]}`` (``sigma^2 (Phi^T Phi)^-1``; ``a0 = 1`` has none).
+        ``{"a": [se(a1)..se(an)], "b": [se(b0)..]}`` (``sigma^2 (Phi^T Phi)^-1``; ``a0 = 1`` has none);
+        ``b`` has the shape of the model's ``b``.
+    covariance : ndarray or None
+        Covariance of ``[a1..an, b (row by row)]`` (the band of :meth:`frequency_band`).
     fit_percent : float
-        ``100 (1 - ||y - y_sim|| / ||y - mean(y)||)`` of the free-run simulation.
+        ``100 (1 - ||y - y_sim|| / ||y - mean(y)||)`` of the free-run simulation; ``nan`` when the
+        simulation diverges (an unstable model), not a meaningless ``-1e115``.
     time : ndarray
         Sample times in s (``t0 + k dt``), length N.
     measured_output : ndarray
-        ``y`` as fitted (after detrending), length N.
+        ``y`` in record units (offsets included), length N.
     simulated_output : ndarray
         Free-run simulation started from the first ``order`` measured outputs, length N.
     residual_time, residuals : ndarray
@@ -323,14 +551,16 @@ class ArxFit(ArxModel):
         Ljung-Box test: ``statistic``, ``p_value``, ``lags``, ``df``, ``alpha``, ``passed``.
     cross_correlation : dict
         Residual / input test: ``statistic``, ``p_value``, ``lags``, ``df``, ``alpha``, ``passed``,
-        ``max_abs_correlation``.
+        ``max_abs_correlation`` (several inputs: the input with the smallest p-value, ``input`` its index).
     residual_input_ccf, ccf_lags : ndarray
-        Normalised residual / past-input cross-correlation at lags ``0..L``.
-    frequency_response : FrequencyResponse
-        Model and empirical (Welch H1) responses on one grid.
+        Normalised residual / past-input cross-correlation at lags ``0..L`` (of that input).
+    frequency_data : FrequencyResponse
+        Model and empirical (Welch H1, per input) responses on one grid (the model's own response at any
+        frequency is the method :meth:`frequency_response`).
     """
 
     std_errors: dict
+    covariance: np.ndarray | None = None
     fit_percent: float
     time: np.ndarray
     measured_output: np.ndarray
@@ -344,12 +574,61 @@ class ArxFit(ArxModel):
     cross_correlation: dict
     residual_input_ccf: np.ndarray
     ccf_lags: np.ndarray
-    frequency_response: FrequencyResponse
+    frequency_data: FrequencyResponse
 
     @property
     def arx_model(self) -> ArxModel:
-        """The plain model (coefficients only)."""
-        return ArxModel(self.order, self.a, self.b, self.delay, self.loss, self.dt)
+        """The plain model (coefficients and operating point only)."""
+        return ArxModel(self.order, self.a, self.b, self.delay, self.loss, self.dt, self.u_offset,
+                        self.y_offset)
+
+    def frequency_band(self, freq_hz: np.ndarray, z: float = 2.0) -> dict:
+        """Magnitude and phase of :meth:`frequency_response` with a ``+- z sigma`` band from ``covariance``.
+
+        First-order (delta-method) propagation: with ``g = d|H|/d theta`` and ``h = d arg H/d theta``
+        (``dH/da_k = -H e^{-jwk} / A``, ``dH/db_ij = e^{-jw(nk_i + j)} / A``), ``sigma_|H|^2 = g^T P g`` and
+        ``sigma_phase^2 = h^T P h``.
+
+        Parameters
+        ----------
+        freq_hz : array_like
+            Frequencies in Hz.
+        z : float
+            Band half-width in standard deviations.
+
+        Returns
+        -------
+        dict
+            ``magnitude``, ``magnitude_std``, ``phase_rad``, ``phase_std_rad``: arrays ``(F,)`` or
+            ``(F, n_inputs)`` (NaN std without a covariance), and ``z``.
+        """
+        f = np.atleast_1d(np.asarray(freq_hz, dtype=float))
+        w = 2.0 * np.pi * f * self.dt
+        zinv = np.exp(-1j * w)
+        Aw = np.polyval(self.a[::-1], zinv)  # A(e^{-jw}) = sum a_k z^-k
+        H = np.atleast_2d(self.frequency_response(f).T).T.reshape(f.size, self.n_inputs)
+        mag = np.abs(H)
+        ph = np.unwrap(np.angle(H), axis=0)
+        s_mag = np.full_like(mag, np.nan)
+        s_ph = np.full_like(mag, np.nan)
+        P = self.covariance
+        if P is not None and np.all(np.isfinite(P)):
+            na, nb = self.na, self.nb
+            dA = -(zinv[:, None] ** np.arange(1, na + 1)[None, :]) / Aw[:, None]  # times H below
+            for i, d in enumerate(self.delays):
+                J = np.zeros((f.size, na + self.n_inputs * nb), dtype=complex)
+                J[:, :na] = dA * H[:, i : i + 1]
+                cols = na + i * nb + np.arange(nb)
+                J[:, cols] = zinv[:, None] ** (d + np.arange(nb))[None, :] / Aw[:, None]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    g = np.real(np.conj(H[:, i : i + 1]) / mag[:, i : i + 1] * J)
+                    h = np.imag(J / H[:, i : i + 1])
+                s_mag[:, i] = np.sqrt(np.clip(np.einsum("fi,ij,fj->f", g, P, g), 0, None))
+                s_ph[:, i] = np.sqrt(np.clip(np.einsum("fi,ij,fj->f", h, P, h), 0, None))
+        one = self.b.ndim == 1
+        pick = (lambda x: x[:, 0]) if one else (lambda x: x)
+        return {"magnitude": pick(mag), "magnitude_std": pick(s_mag), "phase_rad": pick(ph),
+                "phase_std_rad": pick(s_ph), "z": float(z)}
 
     def to_dict(self) -> dict:
         """JSON-ready summary: coefficients, std errors, poles, modes, fit and tests (no N-length arrays)."""
@@ -359,7 +638,7 @@ class ArxFit(ArxModel):
                 {
                     "std_errors": self.std_errors,
                     "poles": list(self.poles),
-                    "zeros": list(self.zeros),
+                    "zeros": self.zeros,
                     "dc_gain": self.dc_gain,
                     "stable": self.is_stable,
                     "modes": self.modes,
@@ -372,11 +651,17 @@ class ArxFit(ArxModel):
                     "whiteness": self.whiteness,
                     "cross_correlation": self.cross_correlation,
                     "residual_input_ccf": self.residual_input_ccf,
-                    "frequency_response": self.frequency_response,
+                    "frequency_response": self.frequency_data,
                 }
             )
         )
         return d
+
+    def response_length(self) -> int:
+        """Samples of the step/impulse curves: about 8 time constants of the slowest pole (50..4096)."""
+        r = float(np.max(np.abs(self.poles))) if self.na else 0.0
+        tau = -1.0 / np.log(r) if 0.0 < r < 1.0 else (1.0 if r == 0.0 else 25.0)
+        return int(np.clip(8.0 * tau + max(self.delays) + self.nb, 50, 4096))
 
     def curves(self) -> dict:
         """The model's curves in the service's shape (``name``, ``x_label``, ``x``, ``series``, ``units``).
@@ -384,15 +669,44 @@ class ArxFit(ArxModel):
         Returns
         -------
         dict
-            ``simulation``, ``residuals``, ``residual_acf``, ``residual_input_ccf``, ``frequency_response``.
+            ``simulation``, ``residuals``, ``residual_acf``, ``residual_input_ccf``, ``frequency_response``
+            (with the model's ``+-2 sigma`` band), ``step_response``, ``impulse_response``.
         """
-        fr = self.frequency_response
+        fr = self.frequency_data
         n = self.acf_lags.size
         band = np.full(n, self.acf_confidence)
         cband = band[: self.ccf_lags.size]
-        with np.errstate(divide="ignore"):
-            mag_m = 20 * np.log10(np.abs(fr.model))
-            mag_e = 20 * np.log10(np.abs(fr.empirical))
+        names = [""] if self.n_inputs == 1 else [f"_u{i}" for i in range(self.n_inputs)]
+        freq: dict = {}
+        units = {"frequency_hz": "Hz"}
+        b = self.frequency_band(fr.frequency_hz)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for i, s in enumerate(names):
+                def col(x: np.ndarray, i: int = i) -> np.ndarray:
+                    return x if x.ndim == 1 else x[:, i]
+
+                mag, sd = col(b["magnitude"]), col(b["magnitude_std"])
+                ph, sp = np.degrees(col(b["phase_rad"])), np.degrees(col(b["phase_std_rad"]))
+                freq.update({
+                    f"model_magnitude_db{s}": 20 * np.log10(mag),
+                    f"model_magnitude_db_upper{s}": 20 * np.log10(mag + 2 * sd),
+                    f"model_magnitude_db_lower{s}": 20 * np.log10(np.clip(mag - 2 * sd, 0, None)),
+                    f"empirical_magnitude_db{s}": 20 * np.log10(np.abs(col(fr.empirical))),
+                    f"model_phase_deg{s}": ph,
+                    f"model_phase_deg_upper{s}": ph + 2 * sp,
+                    f"model_phase_deg_lower{s}": ph - 2 * sp,
+                    f"empirical_phase_deg{s}": np.degrees(np.angle(col(fr.empirical))),
+                    f"coherence{s}": col(fr.coherence),
+                })
+        for k in freq:
+            if "magnitude" in k:
+                units[k] = "dB"
+            elif "phase" in k:
+                units[k] = "deg"
+        n_resp = self.response_length()
+        t, step = self.step_response(n_resp)
+        _, imp = self.impulse_response(n_resp)
+        step2, imp2 = np.reshape(step, (n_resp, -1)), np.reshape(imp, (n_resp, -1))
         return {
             "simulation": {"name": "simulation", "x_label": "time", "x": self.time,
                            "series": {"measured": self.measured_output, "simulated": self.simulated_output},
@@ -406,14 +720,14 @@ class ArxFit(ArxModel):
                                    "series": {"ccf": self.residual_input_ccf, "upper": cband,
                                               "lower": -cband},
                                    "units": {"lag": "samples"}},
-            "frequency_response": {
-                "name": "frequency_response", "x_label": "frequency_hz", "x": fr.frequency_hz,
-                "series": {"model_magnitude_db": mag_m, "empirical_magnitude_db": mag_e,
-                           "model_phase_deg": np.degrees(np.unwrap(np.angle(fr.model))),
-                           "empirical_phase_deg": np.degrees(np.angle(fr.empirical)),
-                           "coherence": fr.coherence},
-                "units": {"frequency_hz": "Hz", "model_magnitude_db": "dB", "empirical_magnitude_db": "dB",
-                          "model_phase_deg": "deg", "empirical_phase_deg": "deg"}},
+            "frequency_response": {"name": "frequency_response", "x_label": "frequency_hz",
+                                   "x": fr.frequency_hz, "series": freq, "units": units},
+            "step_response": {"name": "step_response", "x_label": "time", "x": t,
+                              "series": {f"step{s}": step2[:, i] for i, s in enumerate(names)},
+                              "units": {"time": "s"}},
+            "impulse_response": {"name": "impulse_response", "x_label": "time", "x": t,
+                                 "series": {f"impulse{s}": imp2[:, i] for i, s in enumerate(names)},
+                                 "units": {"time": "s"}},
         }
 
 
@@ -442,8 +756,10 @@ def regressor_matrix(u: np.ndarray, y: np.ndarray, na: int, nb: int, delay: int,
     return np.column_stack(cols)
 
 
-def simulation_fit_percent(y: np.ndarray, y_sim: np.ndarray) -> float:
+def simulation_fit_percent(y: np.ndarray, y_sim: np.ndarray, *, diverged_as_nan: bool = False) -> float:
     """Normalised fit of a simulated output, ``100 (1 - ||y - y_sim|| / ||y - mean(y)||)`` in %.
+
+    MATLAB's ``compare`` (NRMSE) fit.
 
     Parameters
     ----------
@@ -451,14 +767,24 @@ def simulation_fit_percent(y: np.ndarray, y_sim: np.ndarray) -> float:
         Measured output.
     y_sim : ndarray
         Simulated output, same length.
+    diverged_as_nan : bool
+        Report a diverged simulation (non-finite, or an error beyond ``1e6`` times the output's spread)
+        as ``nan`` instead of a meaningless large negative number.
 
     Returns
     -------
     float
         100 for a perfect simulation, 0 for one no better than the mean, ``nan`` for a constant ``y``.
     """
+    y = np.asarray(y, dtype=float)
     den = np.linalg.norm(y - y.mean())
-    return float(100.0 * (1.0 - np.linalg.norm(y - y_sim) / den)) if den > 0 else float("nan")
+    if not den > 0:
+        return float("nan")
+    with np.errstate(over="ignore", invalid="ignore"):
+        err = np.linalg.norm(y - np.asarray(y_sim, dtype=float))
+    if diverged_as_nan and (not np.isfinite(err) or err > 1e6 * den):
+        return float("nan")
+    return float(100.0 * (1.0 - err / den))
 
 
 def _welch_segment(n: int) -> int:
@@ -475,6 +801,7 @@ def fit_diagnostics(
     y: np.ndarray,
     *,
     std_errors: dict | None = None,
+    covariance: np.ndarray | None = None,
     lags: int = 25,
     alpha: float = 0.01,
     t0: float = 0.0,
@@ -486,10 +813,14 @@ def fit_diagnostics(
     ----------
     model : ArxModel
         The model (``dt`` sets the time and frequency axes).
-    u, y : array_like
-        Input and output as fitted (already detrended), equal length ``N``.
+    u : array_like, shape (N,) or (N, n_inputs)
+        Input, in the units the model takes (its ``u_offset`` is removed).
+    y : array_like, shape (N,)
+        Output, in the same units.
     std_errors : dict, optional
         ``{"a": ..., "b": ...}`` from the estimator (NaN arrays if not given).
+    covariance : ndarray, optional
+        Parameter covariance (see :class:`ArxFit`).
     lags : int
         Lags of the residual autocorrelation / Ljung-Box test and of the residual/input test.
     alpha : float
@@ -503,8 +834,9 @@ def fit_diagnostics(
     -------
     ArxFit
     """
-    u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float)
+    du = model._inputs(u)  # (n_inputs, N) deviations
+    dy = y - model.y_offset
     n_samples = y.size
     dt = model.dt
     k0 = model.initial_samples
@@ -512,27 +844,36 @@ def fit_diagnostics(
     n_e = e.size
     L = int(max(1, min(lags, n_e - 2)))
     # whiteness, and residual e(t) against input u(t - tau), tau = 0..L (u aligned with e)
-    tests = residual_tests(e, u[k0:], L, alpha=alpha)
-    acf, white, cc, ccf = tests["acf"], tests["whiteness"], tests["cross_correlation"], tests["ccf"]
+    tests = [residual_tests(e, du[i, k0:], L, alpha=alpha) for i in range(du.shape[0])]
+    worst = int(np.argmin([t["cross_correlation"]["p_value"] for t in tests]))
+    acf, white = tests[0]["acf"], tests[0]["whiteness"]
+    cc, ccf = dict(tests[worst]["cross_correlation"]), tests[worst]["ccf"]
+    if du.shape[0] > 1:
+        cc["input"] = worst
+        cc["passed"] = all(t["cross_correlation"]["passed"] for t in tests)
     with np.errstate(over="ignore", invalid="ignore"):
         y_sim = model.simulate(u, y[: model.na])
-        fit = simulation_fit_percent(y, y_sim)
-    if not np.isfinite(fit):
-        fit = float("-inf")
+        fit = simulation_fit_percent(y, y_sim, diverged_as_nan=True)
     seg = nperseg or _welch_segment(n_samples)
-    f, Puu, Pyy, Puy = welch_spectra(u, y, seg, dt)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        h1 = np.where(Puu > 0, Puy / Puu, np.nan + 0j)
-        coh = np.where((Puu > 0) & (Pyy > 0), np.abs(Puy) ** 2 / (Puu * Pyy), np.nan)
-    fr = FrequencyResponse(frequency_hz=f, model=model.frequency_response(f), empirical=h1, coherence=coh,
-                           nperseg=seg)
+    h1s, cohs = [], []
+    for i in range(du.shape[0]):
+        f, Puu, Pyy, Puy = welch_spectra(du[i], dy, seg, dt)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h1s.append(np.where(Puu > 0, Puy / Puu, np.nan + 0j))
+            cohs.append(np.where((Puu > 0) & (Pyy > 0), np.abs(Puy) ** 2 / (Puu * Pyy), np.nan))
+    one = du.shape[0] == 1
+    fr = FrequencyResponse(frequency_hz=f, model=model.frequency_response(f),
+                           empirical=h1s[0] if one else np.column_stack(h1s),
+                           coherence=cohs[0] if one else np.column_stack(cohs), nperseg=seg)
     if std_errors is None:
-        std_errors = {"a": np.full(model.na, np.nan), "b": np.full(model.nb, np.nan)}
+        std_errors = {"a": np.full(model.na, np.nan), "b": np.full(model.b.shape, np.nan)}
     time = t0 + dt * np.arange(n_samples)
     z = float(scipy.stats.norm.ppf(1.0 - alpha / 2.0))
     return ArxFit(
         order=model.order, a=model.a, b=model.b, delay=model.delay, loss=model.loss, dt=dt,
+        u_offset=model.u_offset, y_offset=model.y_offset,
         std_errors={k: np.asarray(v, dtype=float) for k, v in std_errors.items()},
+        covariance=None if covariance is None else np.asarray(covariance, dtype=float),
         fit_percent=float(fit),
         time=time,
         measured_output=y,
@@ -546,5 +887,5 @@ def fit_diagnostics(
         cross_correlation=cc,
         residual_input_ccf=ccf,
         ccf_lags=np.arange(L + 1),
-        frequency_response=fr,
+        frequency_data=fr,
     )

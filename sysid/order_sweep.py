@@ -96,9 +96,10 @@ import scipy.stats
 from numpy.typing import ArrayLike
 
 from sysid._jsonable import jsonable
-from sysid._validation import choice, integer, number, siso_record, varying
+from sysid._validation import choice, integer, number, signal, signal_2d, siso_record, varying
 from sysid.arx import ArxFit, ArxModel, fit_diagnostics
 from sysid.correlation import lagged_products
+from sysid.delay import DelayEstimate, estimate_delay
 from sysid.fmls import FmlsModel, fmls_orders
 from sysid.fmls import required_samples as fmls_required_samples
 
@@ -107,6 +108,7 @@ __all__ = [
     "DETRENDS",
     "LEVINSON_TAPER",
     "MAX_ORDER_LIMIT",
+    "AUTO_MAX_DELAY",
     "METHODS",
     "OrderSweepResult",
     "order_sweep",
@@ -114,8 +116,9 @@ __all__ = [
 ]
 
 MAX_ORDER_LIMIT = 100
-METHODS = ("levinson", "exact")
-CRITERIA = ("aic", "fpe", "bic", "ftest")
+METHODS = ("exact", "levinson")
+CRITERIA = ("aic", "fpe", "bic", "ftest", "validation")
+AUTO_MAX_DELAY = 30  # candidates 0..30 samples of delay="auto"
 DETRENDS = ("mean", "linear", "none")
 ESTIMATORS = ("ls", "fmls")
 
@@ -203,6 +206,7 @@ class OrderSweepResult:
     warnings: tuple = field(default=())
     estimator: str = "ls"
     noise_order: int | None = None
+    delay_estimate: DelayEstimate | None = None
 
     def to_dict(self) -> dict:
         """The JSON result document (no per-sample or frequency-response arrays: those are curves)."""
@@ -226,6 +230,7 @@ class OrderSweepResult:
                 "warnings": list(self.warnings),
                 "estimator": self.estimator,
                 "noise_order": self.noise_order,
+                "delay_estimate": self.delay_estimate,
                 "models": [m.to_dict() for m in self.models],
                 "model": self.model.to_dict(),
             }
@@ -311,34 +316,63 @@ class _Fits:
     n_equations: int
     sample_range: tuple
     solver: str
-    std_errors: object  # callable(n) -> ndarray of the 2n standard errors of theta_n
+    covariance: object  # callable(n) -> (m n, m n) covariance of theta_n (m = 1 + inputs)
     rank_deficient: tuple = ()
     recursion_loss: np.ndarray | None = None  # levinson: the recursion's own J (tapered, windowed record)
 
 
-def _two_channel(y: np.ndarray, u: np.ndarray, delay: int, *, pad_last: bool) -> tuple[np.ndarray, int]:
-    """``X = [y(s), v(s)]`` with ``v(s) = u(s - d + 1)`` from sample ``s_off = max(d - 1, 0)`` on.
+def _as_inputs(u: np.ndarray, delay) -> tuple[np.ndarray, tuple[int, ...]]:
+    """``u`` as ``(k, N)`` rows and ``delay`` as one int per input (a single input may come as ``(N,)``)."""
+    U = np.atleast_2d(u)
+    return U, tuple(int(d) for d in np.broadcast_to(np.asarray(delay), (U.shape[0],)))
 
-    For ``d = 0`` the last ``v`` would be ``u(N)``: it is zero-padded (``pad_last``, exact: it is never used)
-    or the last sample is dropped (levinson).
+
+def _channels(y: np.ndarray, U: np.ndarray, delays: tuple, *, pad_last: bool) -> tuple[np.ndarray, int]:
+    """``X = [y(s), v_1(s), .., v_k(s)]``, ``v_i(s) = u_i(s - d_i + 1)``, from ``s_off = max(d_i - 1, 0)`` on.
+
+    Block ``k`` of the regressor is ``x(t - k)``. For ``d_i = 0`` the last ``v_i`` would be ``u_i(N)``: it is
+    zero-padded (``pad_last``, exact: it is never used) or the last sample is dropped (levinson).
     """
     n = y.size
-    s_off = max(delay - 1, 0)
-    if delay >= 1:
-        return np.vstack([y[s_off:], u[: n - s_off]]), s_off
-    if pad_last:
-        return np.vstack([y, np.append(u[1:], 0.0)]), 0
-    return np.vstack([y[:-1], u[1:]]), 0
+    s_off = max(max(d - 1 for d in delays), 0)
+    L = n - s_off
+    X = np.zeros((1 + U.shape[0], L))
+    X[0] = y[s_off:]
+    for i, d in enumerate(delays):
+        seg = U[i, s_off - d + 1 : s_off - d + 1 + L]
+        X[1 + i, : seg.size] = seg
+    if not pad_last and min(delays) == 0:
+        X = X[:, :-1].copy()
+    return X, s_off
 
 
-def _theta_to_model(theta: np.ndarray, n: int, delay: int, loss: float, dt: float) -> ArxModel:
-    a = np.concatenate([[1.0], -theta[0::2]])
-    return ArxModel(order=n, a=a, b=theta[1::2].copy(), delay=delay, loss=float(loss), dt=dt)
+def _theta_to_model(theta: np.ndarray, n: int, delay, loss: float, dt: float, n_inputs: int = 1,
+                    offsets: tuple = (0.0, 0.0)) -> ArxModel:
+    """``theta = [-a1, b_1(0), .., b_k(0), -a2, ...]`` (interleaved by lag) as an ``ArxModel``."""
+    m = 1 + n_inputs
+    blocks = np.reshape(theta, (n, m))
+    a = np.concatenate([[1.0], -blocks[:, 0]])
+    b = blocks[:, 1:].T.copy()
+    return ArxModel(order=n, a=a, b=b[0] if n_inputs == 1 else b, delay=delay, loss=float(loss), dt=dt,
+                    u_offset=offsets[0], y_offset=offsets[1])
 
 
-def _levinson_fits(y: np.ndarray, u: np.ndarray, n_max: int, delay: int) -> _Fits:
-    """Block-Levinson (Whittle) recursion on windowed correlations of tapered data: paper 000, eqs 4-9."""
-    X, s_off = _two_channel(y, u, delay, pad_last=False)
+def _ab_covariance(cov_theta: np.ndarray, n: int, n_inputs: int) -> np.ndarray:
+    """Covariance of ``[a1..an, b_1(0..n-1), .., b_k(0..n-1)]`` from that of the interleaved ``theta``."""
+    m = 1 + n_inputs
+    order = [j * m for j in range(n)] + [j * m + 1 + i for i in range(n_inputs) for j in range(n)]
+    sign = np.r_[-np.ones(n), np.ones(n * n_inputs)]  # theta holds -a
+    return cov_theta[np.ix_(order, order)] * sign[:, None] * sign[None, :]
+
+
+def _levinson_fits(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple) -> _Fits:
+    """Block-Levinson (Whittle) recursion on windowed correlations of tapered data: paper 000, eqs 4-9.
+
+    With ``k`` inputs the blocks are ``(1 + k) x (1 + k)`` (the multichannel Whittle recursion).
+    """
+    U, delays = _as_inputs(U, delays)
+    X, s_off = _channels(y, U, delays, pad_last=False)
+    mc = X.shape[0]
     L = X.shape[1]
     # Split-cosine taper of the record ends (see LEVINSON_TAPER): the windowed normal equations include
     # n pseudo-equations at each end that predict zero-padded samples; untapered, their large residuals
@@ -346,7 +380,7 @@ def _levinson_fits(y: np.ndarray, u: np.ndarray, n_max: int, delay: int) -> _Fit
     # scipy.signal.windows.tukey(L, LEVINSON_TAPER), applied in place to the two ramps only
     r = int(np.floor(LEVINSON_TAPER * (L - 1) / 2.0)) + 1 if LEVINSON_TAPER > 0 else 0
     ramp = 0.5 * (1.0 + np.cos(np.pi * (-1.0 + 2.0 * np.arange(r) / (LEVINSON_TAPER * (L - 1)))))
-    X[:, :r] *= ramp  # X is a fresh copy (_two_channel)
+    X[:, :r] *= ramp  # X is a fresh copy (_channels)
     X[:, L - r :] *= ramp[::-1]
     w2 = (L - 2 * r) + 2.0 * float(np.sum(ramp**2))
     w4 = (L - 2 * r) + 2.0 * float(np.sum(ramp**4))
@@ -356,8 +390,8 @@ def _levinson_fits(y: np.ndarray, u: np.ndarray, n_max: int, delay: int) -> _Fit
 
     # Forward predictor x(t) = sum_k A_k x(t-k) + f(t)   (paper: R_{T,n}, eq 9 takes its first row)
     # Backward predictor x(t) = sum_k B_k x(t+k) + b(t)  (paper: R_{S,n})
-    A = np.zeros((0, 2, 2))
-    Bk = np.zeros((0, 2, 2))
+    A = np.zeros((0, mc, mc))
+    Bk = np.zeros((0, mc, mc))
     Pf = R[0].copy()  # forward error covariance  R_1 - T_n^T R_{T,n}  (section 3: its (1,1) is the loss)
     Pb = R[0].copy()  # backward error covariance R_1 - S_n^T R_{S,n}
     theta: list[np.ndarray] = []
@@ -376,10 +410,10 @@ def _levinson_fits(y: np.ndarray, u: np.ndarray, n_max: int, delay: int) -> _Fit
         if not _still_positive(Pf_next, Pb_next, Pf, R[0]):
             # Rounding has overtaken the recursion (an ill-conditioned record: the error covariances are
             # no longer positive, or the loss rose). The remaining orders repeat the last reliable one.
-            for m in range(n, n_max):
-                theta.append(np.concatenate([theta[-1], np.zeros(2 * (m + 1) - theta[-1].size)])
-                             if theta else np.zeros(2 * (m + 1)))
-                loss[m] = loss[m - 1] if m else R[0][0, 0]
+            for j in range(n, n_max):
+                theta.append(np.concatenate([theta[-1], np.zeros(mc * (j + 1) - theta[-1].size)])
+                             if theta else np.zeros(mc * (j + 1)))
+                loss[j] = loss[j - 1] if j else R[0][0, 0]
             unreliable = tuple(range(n + 1, n_max + 1))
             break
         A, Bk, Pf, Pb = A_next, B_next, Pf_next, Pb_next
@@ -393,12 +427,12 @@ def _levinson_fits(y: np.ndarray, u: np.ndarray, n_max: int, delay: int) -> _Fit
     # common range t0..N-1 with the exact Gram matrix (same correlation sums, O(N n_max) + O(n^2) per
     # order, no regressor): loss_n = (y^T y - 2 theta^T Phi^T y + theta^T Phi^T Phi theta) / M.
     N = y.size
-    t0 = n_max + max(delay - 1, 0)
+    t0 = n_max + s_off
     M = N - t0
-    Ga = _exact_gram(y, u, n_max, delay)
+    Ga = _exact_gram(y, U, n_max, delays)
     data_loss = np.empty(n_max)
     for n, th in enumerate(theta, start=1):
-        k = 2 * n
+        k = mc * n
         data_loss[n - 1] = (Ga[-1, -1] - 2.0 * th @ Ga[:k, -1] + th @ Ga[:k, :k] @ th) / M
     rising = np.flatnonzero(data_loss[1:] > data_loss[:-1] * (1 + _LEVINSON_BREAKDOWN_RISE))
     if rising.size and (not unreliable or rising[0] + 2 < unreliable[0]):
@@ -406,19 +440,18 @@ def _levinson_fits(y: np.ndarray, u: np.ndarray, n_max: int, delay: int) -> _Fit
         # ill-conditioned record) has overtaken the recursion. Later orders repeat the last good one.
         unreliable = tuple(range(int(rising[0]) + 2, n_max + 1))
     for n in unreliable:
-        theta[n - 1] = np.concatenate([theta[n - 2], np.zeros(2)])
+        theta[n - 1] = np.concatenate([theta[n - 2], np.zeros(mc)])
         data_loss[n - 1] = data_loss[n - 2]
 
-    def std_errors(n: int) -> np.ndarray:
+    def covariance(n: int) -> np.ndarray:
         # cov(theta) = sigma^2 (Phi^T Phi)^-1, Phi^T Phi ~ n_eff T_n (block Toeplitz),
-        # sigma^2 ~ V n_eff / (n_eff - 2n)
+        # sigma^2 ~ V n_eff / (n_eff - m n)
         blocks = [[R[j - i] if j >= i else R[i - j].T for j in range(n)] for i in range(n)]
         T = np.block(blocks)
-        cov = loss[n - 1] / (n_eff - 2 * n) * np.linalg.inv(T)
-        return np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        return loss[n - 1] / (n_eff - mc * n) * np.linalg.inv(T)
 
     return _Fits(theta=theta, loss=np.clip(data_loss, 0.0, None), n_equations=M,
-                 sample_range=(t0, N - 1), solver="levinson", std_errors=std_errors,
+                 sample_range=(t0, N - 1), solver="levinson", covariance=covariance,
                  rank_deficient=unreliable, recursion_loss=np.clip(loss, 0.0, None))
 
 
@@ -432,7 +465,7 @@ def _still_positive(Pf: np.ndarray, Pb: np.ndarray, Pf_old: np.ndarray, R0: np.n
     return bool(Pf[0, 0] <= Pf_old[0, 0] * (1 + 1e-9))
 
 
-def _exact_gram(y: np.ndarray, u: np.ndarray, n_max: int, delay: int) -> np.ndarray:
+def _exact_gram(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple) -> np.ndarray:
     """Exact ``[Phi y]^T [Phi y]`` on the common range from correlation sums plus end corrections.
 
     Block ``G(j, k) = sum_{t=t0}^{N-1} x(t-j) x(t-k)^T`` (j, k = 0..n_max). The first block row is the
@@ -440,11 +473,13 @@ def _exact_gram(y: np.ndarray, u: np.ndarray, n_max: int, delay: int) -> np.ndar
     ``G(j+1, k+1) = G(j, k) + x(t0-j-1) x(t0-k-1)^T - x(N-1-j) x(N-1-k)^T``. Returns the augmented
     matrix in the order ``[phi_{n_max}(t), y(t)]``.
     """
-    X, _ = _two_channel(y, u, delay, pad_last=True)
+    U, delays = _as_inputs(U, delays)
+    X, _ = _channels(y, U, delays, pad_last=True)
     L = X.shape[1]  # sample s of X is time s + s_off; the common range starts at s = n_max
     K = n_max
+    mc = X.shape[0]
     C = lagged_products(X, K)
-    G = np.empty((K + 1, K + 1, 2, 2))
+    G = np.empty((K + 1, K + 1, mc, mc))
     for lag in range(K + 1):
         head = X[:, lag:K] @ X[:, : K - lag].T  # terms s = lag..K-1, before the common range
         G[0, lag] = C[:, :, lag] - head
@@ -456,22 +491,24 @@ def _exact_gram(y: np.ndarray, u: np.ndarray, n_max: int, delay: int) -> np.ndar
         diag = G[0, lag][None] + np.cumsum(d, axis=0)
         j = np.arange(1, K - lag + 1)
         G[j, j + lag] = diag
-    full = np.empty((2 * (K + 1), 2 * (K + 1)))
+    full = np.empty((mc * (K + 1), mc * (K + 1)))
     for j in range(K + 1):
         for k in range(j, K + 1):
-            full[2 * j : 2 * j + 2, 2 * k : 2 * k + 2] = G[j, k]
-            full[2 * k : 2 * k + 2, 2 * j : 2 * j + 2] = G[j, k].T
-    idx = np.r_[2 : 2 * (K + 1), 0]  # regressor blocks x(t-1..t-K), then the target y(t)
+            full[mc * j : mc * j + mc, mc * k : mc * k + mc] = G[j, k]
+            full[mc * k : mc * k + mc, mc * j : mc * j + mc] = G[j, k].T
+    idx = np.r_[mc : mc * (K + 1), 0]  # regressor blocks x(t-1..t-K), then the target y(t)
     return full[np.ix_(idx, idx)]
 
 
-def _regressor(y: np.ndarray, u: np.ndarray, n_max: int, delay: int, t0: int) -> np.ndarray:
+def _regressor(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, t0: int) -> np.ndarray:
     """``[Phi_{n_max}, y]`` on rows ``t0..N-1`` (interleaved columns), for the QR path and the tests."""
+    U, delays = _as_inputs(U, delays)
     N = y.size
     cols = []
     for k in range(1, n_max + 1):
         cols.append(y[t0 - k : N - k])
-        cols.append(u[t0 - delay - k + 1 : N - delay - k + 1])
+        for u, d in zip(U, delays, strict=True):
+            cols.append(u[t0 - d - k + 1 : N - d - k + 1])
     cols.append(y[t0:])
     return np.column_stack(cols)
 
@@ -492,17 +529,19 @@ def _r_factor_from_gram(Ga: np.ndarray) -> np.ndarray:
     return Rs * s[None, :]
 
 
-def _exact_fits(y: np.ndarray, u: np.ndarray, n_max: int, delay: int, solver: str = "auto") -> _Fits:
+def _exact_fits(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, solver: str = "auto") -> _Fits:
     """Exact nested least squares of orders 1..n_max on one common range, from one triangular factor."""
+    U, delays = _as_inputs(U, delays)
     N = y.size
-    t0 = n_max + max(delay - 1, 0)
+    mc = 1 + U.shape[0]
+    t0 = n_max + max(max(d - 1 for d in delays), 0)
     M = N - t0
-    p = 2 * n_max
+    p = mc * n_max
     work = M * (p + 1) ** 2
     if solver == "auto":
         solver = "qr" if work <= _QR_WORK_LIMIT else "gram"
     if solver == "gram":
-        Ga = _exact_gram(y, u, n_max, delay)
+        Ga = _exact_gram(y, U, n_max, delays)
         col_norm = np.sqrt(np.clip(np.diag(Ga), 0.0, None))
         R = _r_factor_from_gram(Ga)
         solver_name = "gram-cholesky"
@@ -512,7 +551,7 @@ def _exact_fits(y: np.ndarray, u: np.ndarray, n_max: int, delay: int, solver: st
             # regressor columns) it would lose the digits that QR keeps, so pay for the QR.
             solver = "qr"
     if solver == "qr":
-        Z = _regressor(y, u, n_max, delay, t0)
+        Z = _regressor(y, U, n_max, delays, t0)
         col_norm = np.linalg.norm(Z, axis=0)
         R = scipy.linalg.qr(np.asfortranarray(Z), mode="r", overwrite_a=True, check_finite=False)[0]
         R = R[: p + 1]
@@ -529,7 +568,7 @@ def _exact_fits(y: np.ndarray, u: np.ndarray, n_max: int, delay: int, solver: st
     loss = np.empty(n_max)
     deficient = []
     for n in range(1, n_max + 1):
-        k = 2 * n
+        k = mc * n
         if k <= first_bad:
             th = scipy.linalg.solve_triangular(R[:k, :k], z[:k], check_finite=False)
             sse = tail[k]
@@ -540,29 +579,34 @@ def _exact_fits(y: np.ndarray, u: np.ndarray, n_max: int, delay: int, solver: st
         theta.append(th)
         loss[n - 1] = sse / M
 
-    def std_errors(n: int) -> np.ndarray:
-        k = 2 * n
+    def covariance(n: int) -> np.ndarray:
+        k = mc * n
         sigma2 = loss[n - 1] * M / (M - k)
         Rinv = scipy.linalg.pinv(R[:k, :k]) if n in deficient else scipy.linalg.solve_triangular(
             R[:k, :k], np.eye(k), check_finite=False)
-        return np.sqrt(sigma2 * np.sum(Rinv**2, axis=1))
+        return sigma2 * (Rinv @ Rinv.T)
 
     return _Fits(theta=theta, loss=loss, n_equations=M, sample_range=(t0, N - 1), solver=solver_name,
-                 std_errors=std_errors, rank_deficient=tuple(deficient))
+                 covariance=covariance, rank_deficient=tuple(deficient))
 
 
-def _fit_all_orders(y: np.ndarray, u: np.ndarray, n_max: int, delay: int, method: str) -> _Fits:
-    """Parameters and losses of every order 1..n_max (the sweep without selection or diagnostics)."""
+def _fit_all_orders(y: np.ndarray, u: np.ndarray, n_max: int, delay, method: str) -> _Fits:
+    """Parameters and losses of every order 1..n_max (the sweep without selection or diagnostics).
+
+    ``u`` is ``(N,)`` or ``(k, N)`` (one row per input), ``delay`` an int or one per input.
+    """
+    U, delays = _as_inputs(u, delay)
     if method == "levinson":
-        return _levinson_fits(y, u, n_max, delay)
-    return _exact_fits(y, u, n_max, delay)
+        return _levinson_fits(y, U, n_max, delays)
+    return _exact_fits(y, U, n_max, delays)
 
 
 # ==================================================================================================
 # criteria and selection
-def _criteria(loss: np.ndarray, orders: np.ndarray, M: int, extra: int = 0) -> dict:
-    """FPE/AIC/BIC/F-test over ``orders``; ``extra`` parameters per order beyond ``2n`` (FMLS: ``m``)."""
-    p = 2 * orders.astype(float) + extra
+def _criteria(loss: np.ndarray, orders: np.ndarray, M: int, extra: int = 0, per_order: int = 2) -> dict:
+    """FPE/AIC/BIC/F-test over ``orders``: ``per_order`` parameters per order (``1 + inputs``) plus
+    ``extra`` (FMLS: ``m``)."""
+    p = per_order * orders.astype(float) + extra
     with np.errstate(divide="ignore", invalid="ignore"):
         logv = np.log(loss)
         fpe = loss * (M + p) / (M - p)
@@ -571,8 +615,8 @@ def _criteria(loss: np.ndarray, orders: np.ndarray, M: int, extra: int = 0) -> d
         ftest = np.full(orders.size, np.nan)
         for i in range(orders.size - 1):
             v0, v1 = loss[i], loss[i + 1]
-            df1 = 2.0 * (orders[i + 1] - orders[i])
-            df2 = M - 2.0 * orders[i + 1] - extra
+            df1 = float(per_order) * (orders[i + 1] - orders[i])
+            df2 = M - float(per_order) * orders[i + 1] - extra
             if df2 <= 0:
                 continue
             if v1 <= 0:
@@ -596,7 +640,7 @@ def _select(criteria: dict, orders: np.ndarray, criterion: str, alpha: float) ->
 
 # ==================================================================================================
 # validation
-def _check_options(dt, min_order, max_order, delay, method, criterion, alpha, detrend, lags) -> tuple:
+def _check_options(dt, min_order, max_order, method, criterion, alpha, detrend, lags) -> tuple:
     choice("method", method, METHODS)
     choice("criterion", criterion, CRITERIA)
     choice("detrend", detrend, DETRENDS)
@@ -604,52 +648,82 @@ def _check_options(dt, min_order, max_order, delay, method, criterion, alpha, de
     max_order = integer("max_order", max_order, minimum=1, maximum=MAX_ORDER_LIMIT)
     if min_order > max_order:
         raise ValueError(f"min_order ({min_order}) must not exceed max_order ({max_order})")
-    delay = integer("delay", delay, minimum=0)
     lags = integer("lags", lags, minimum=1)
     dt = number("dt", dt, minimum=0, open_low=True)
     alpha = number("alpha", alpha, minimum=0, maximum=1, open_low=True, open_high=True)
-    return dt, min_order, max_order, delay, alpha, lags
+    return dt, min_order, max_order, alpha, lags
 
 
-def required_samples(max_order: int, delay: int = 1, noise_order: int = 0) -> int:
-    """Shortest record the sweep accepts: ``t0 + 4 p + 1`` samples (two equations per parameter).
+def _check_delay(delay, n_inputs: int) -> tuple[int, ...] | str:
+    """``delay`` as one int per input, or ``"auto"``."""
+    if isinstance(delay, str):
+        if delay != "auto":
+            raise ValueError(f"delay must be a number of samples, one per input, or 'auto'; got {delay!r}")
+        return "auto"
+    if np.ndim(delay) == 0:
+        return (integer("delay", delay, minimum=0),) * n_inputs
+    ds = [integer("delay", d, minimum=0) for d in list(delay)]
+    if len(ds) != n_inputs:
+        raise ValueError(f"delay has {len(ds)} entries for {n_inputs} input(s)")
+    return tuple(ds)
+
+
+def required_samples(max_order: int, delay=1, noise_order: int = 0, n_inputs: int = 1) -> int:
+    """Shortest record the sweep accepts: start-up plus two equations per parameter (plus one).
 
     Parameters
     ----------
     max_order : int
         Largest order of the sweep.
-    delay : int
-        Input delay in samples.
+    delay : int or sequence of int
+        Input delay(s) in samples (``"auto"`` counts as the largest candidate, ``AUTO_MAX_DELAY``).
     noise_order : int
         ``m`` of ``estimator="fmls"`` (0 for least squares): the auxiliary model has order
         ``p = max_order + m``.
+    n_inputs : int
+        Number of inputs (each adds ``max_order`` parameters).
 
     Returns
     -------
     int
-        ``p + max(delay - 1, 0)`` samples of start-up plus ``4 p + 1`` equations, ``p = max_order + m``
-        (the requirement of :func:`sysid.fmls.required_samples` for the largest order).
+        One input: ``p + max(delay - 1, 0)`` samples of start-up plus ``4 p + 1`` equations,
+        ``p = max_order + m`` (:func:`sysid.fmls.required_samples` for the largest order); ``k`` inputs:
+        ``max_order + max(d_i - 1, 0)`` plus ``2 (1 + k) max_order + 1``.
     """
-    return fmls_required_samples(max_order, noise_order, delay)
+    if isinstance(delay, str):
+        delay = AUTO_MAX_DELAY
+    d = int(np.max(delay))
+    if n_inputs == 1:
+        return fmls_required_samples(max_order, noise_order, d)
+    return max_order + max(d - 1, 0) + 2 * (1 + n_inputs) * max_order + 1
 
 
-def _check_signals(u, y, max_order: int, delay: int, noise_order: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    u, y = siso_record(u, y)
-    for name, a in (("u", u), ("y", y)):
+def _check_signals(u, y, max_order: int, delays: tuple, noise_order: int = 0) -> tuple[np.ndarray, ...]:
+    if np.ndim(u) == 2:
+        y = signal("y", y)
+        if np.shape(u)[0] != y.size:
+            raise ValueError(f"u must have as many samples as y ({y.size}); got {np.shape(u)[0]}")
+        U = signal_2d("u", u, y.size)
+    else:
+        u1, y = siso_record(u, y)
+        U = u1[:, None]
+    for name, a in (("u", U), ("y", y)):
         big = float(np.max(np.abs(a)))
         if big > _MAX_ABS_VALUE:
             raise ValueError(
                 f"channel {name} has values up to {big:.3g}: rescale the record "
                 f"(|values| <= {_MAX_ABS_VALUE:g}), its squares would overflow"
             )
-    need = required_samples(max_order, delay, noise_order)
+    need = required_samples(max_order, delays, noise_order, U.shape[1])
     if y.size < need:
         with_m = f" and noise_order={noise_order}" if noise_order else ""
+        dl = delays[0] if len(set(delays)) == 1 else list(delays)
         raise ValueError(
-            f"the record is too short: {y.size} samples, but max_order={max_order} with delay={delay}"
+            f"the record is too short: {y.size} samples, but max_order={max_order} with delay={dl}"
             f"{with_m} needs at least {need} samples; lower max_order or supply a longer record"
         )
-    return varying("u", u), varying("y", y)
+    U = varying("u", U) if U.shape[1] > 1 else varying("u", U[:, 0])[:, None]
+    return U, varying("y", y)
 
 
 def _rms(x: np.ndarray) -> float:
@@ -659,11 +733,47 @@ def _rms(x: np.ndarray) -> float:
 
 
 def _detrend(x: np.ndarray, how: str) -> np.ndarray:
+    """``x`` (``(N,)`` or ``(N, k)``, along axis 0) with its mean, linear trend or nothing removed."""
     if how == "mean":
-        return x - x.mean()
+        return x - x.mean(axis=0)
     if how == "linear":
-        return scipy.signal.detrend(x, type="linear")
+        return scipy.signal.detrend(x, type="linear", axis=0)
     return x.copy()
+
+
+def _validation_losses(models: list[ArxModel], validation, n_inputs: int) -> np.ndarray:
+    """Mean squared one-step error of every model on the validation record (record units)."""
+    u_val, y_val = validation
+    y_val = signal("validation y", y_val)
+    u_val = signal_2d("validation u", u_val, y_val.size)
+    if u_val.shape[1] != n_inputs:
+        raise ValueError(f"the validation record has {u_val.shape[1]} input(s), the estimation {n_inputs}")
+    u_arg = u_val[:, 0] if n_inputs == 1 else u_val
+    out = []
+    for mod in models:
+        if y_val.size <= mod.initial_samples + 1:
+            raise ValueError(f"the validation record is too short ({y_val.size} samples) for order "
+                             f"{mod.order}")
+        with np.errstate(over="ignore", invalid="ignore"):
+            e = mod.one_step_residuals(u_arg, y_val)
+            out.append(float(np.mean(e**2)))
+    return np.array(out)
+
+
+def _delay_hints(fit: ArxFit, names: list[str]) -> list[str]:
+    """Warnings for inputs whose ``b`` starts with coefficients zero within two standard errors."""
+    notes = []
+    se_rows = np.reshape(fit.std_errors["b"], fit.b_rows.shape)
+    for i, (b, se, d) in enumerate(zip(fit.b_rows, se_rows, fit.delays, strict=True)):
+        if not np.all(np.isfinite(se)) or b.size < 2:
+            continue
+        small = np.abs(b) <= 2.0 * se
+        lead = int(np.argmin(small)) if not small.all() else 0
+        if lead >= 1:
+            notes.append(f"the first {lead} coefficient(s) of B for input {names[i]} are zero within two "
+                         f"standard errors: the input delay is likely {d + lead} samples, not {d} (set "
+                         f"delay={d + lead} or delay='auto')")
+    return notes
 
 
 # ==================================================================================================
@@ -674,49 +784,60 @@ def order_sweep(
     dt: float = 1.0,
     min_order: int = 1,
     max_order: int = 10,
-    delay: int = 1,
-    method: str = "levinson",
+    delay: int | list | str = 1,
+    method: str = "exact",
     criterion: str = "bic",
     alpha: float = 0.01,
     detrend: str = "mean",
     lags: int = 25,
     estimator: str = "ls",
     noise_order: int = 1,
+    validation: tuple | None = None,
 ) -> OrderSweepResult:
-    """Fit SISO ARX models of every order ``min_order..max_order`` and select one (paper 000).
+    """Fit ARX models of every order ``min_order..max_order`` and select one (paper 000).
 
     Parameters
     ----------
-    u, y : array_like
-        Input and output records of equal length N, uniformly sampled.
+    u : array_like, shape (N,) or (N, n_inputs)
+        Input record(s), uniformly sampled (several inputs: multi-input single-output ARX, every ``B_i``
+        with ``n`` coefficients).
+    y : array_like, shape (N,)
+        Output record.
     dt : float
         Sample time in s (sets the modes' Hz and the frequency grid).
     min_order, max_order : int
-        Orders ``n`` of ``A`` (``B`` has ``n`` coefficients too); ``1 <= min_order <= max_order <= 100``.
-    delay : int
-        Input delay ``d >= 0`` in samples: ``y(t)`` depends on ``u(t-d), ..., u(t-d-n+1)``.
-    method : {"levinson", "exact"}
-        ``"levinson"``: windowed correlations and the block-Levinson order recursion (fast; for long
-        records). ``"exact"``: exact least squares of all orders on a common sample range (the reference;
-        for short records). See the module notes.
-    criterion : {"bic", "aic", "fpe", "ftest"}
-        Order-selection rule.
+        Orders ``n`` of ``A`` (each ``B_i`` has ``n`` coefficients); ``1 <= min_order <= max_order <= 100``.
+    delay : int, sequence of int, or "auto"
+        Input delay ``nk >= 0`` in samples (one for all inputs or one per input): ``y(t)`` depends on
+        ``u(t-nk), ..., u(t-nk-n+1)``. ``"auto"`` estimates it first (:func:`sysid.delay.estimate_delay`,
+        MATLAB's ``delayest`` rule, candidates ``0..AUTO_MAX_DELAY``); the result's ``delay_estimate`` says
+        what was found.
+    method : {"exact", "levinson"}
+        ``"exact"`` (default): exact least squares of all orders on a common sample range (the loss per
+        order is numpy's lstsq's to rounding). ``"levinson"``: windowed correlations and the block-Levinson
+        order recursion (paper 000; for long records). See the module notes.
+    criterion : {"bic", "aic", "fpe", "ftest", "validation"}
+        Order-selection rule; ``"validation"`` picks the smallest one-step loss on ``validation``.
     alpha : float
         Significance level of the F-test rule and of the residual tests (``0 < alpha < 1``).
     detrend : {"mean", "linear", "none"}
-        What is removed from ``u`` and ``y`` before fitting (the model is of the detrended signals).
+        What is removed from ``u`` and ``y`` before fitting. The models carry the removed means as their
+        operating point (``u_offset``, ``y_offset``), so they simulate and predict in record units.
     lags : int
         Lags of the residual whiteness (Ljung-Box) and residual/input tests.
     estimator : {"ls", "fmls"}
         ``"ls"``: least squares (``method``). ``"fmls"``: fast multi-step least squares (paper 001,
-        :func:`sysid.fmls`), consistent under coloured noise ``A y = B u + e / C``: every order is fitted
-        with an AR noise model ``C`` of order ``noise_order`` and one prewhitened LS step, on one common
-        sample range, and its loss is the *white* one-step error ``mean (C (A y - B u))^2``, so the
+        :func:`sysid.fmls`, one input), consistent under coloured noise ``A y = B u + e / C``: every order is
+        fitted with an AR noise model ``C`` of order ``noise_order`` and one prewhitened LS step, on one
+        common sample range, and its loss is the *white* one-step error ``mean (C (A y - B u))^2``, so the
         criteria compare like with like (``method`` is not used; the criteria count ``2n + m``
         parameters; standard errors are the prewhitened-LS ones, a little optimistic on short records:
         docs/fmls.md).
     noise_order : int
         ``m >= 0``, the order of ``C`` under ``estimator="fmls"`` (ignored under ``"ls"``).
+    validation : (u_val, y_val), optional
+        A validation record in the same units and channels: each order's one-step loss on it is
+        ``criteria["validation"]`` (required by ``criterion="validation"``).
 
     Returns
     -------
@@ -728,62 +849,94 @@ def order_sweep(
         For inputs that cannot work: lengths differ, NaN/Inf, a record too short for ``max_order`` (the
         message says how many samples are needed), a constant input or output, or a bad option.
     """
-    dt, min_order, max_order, delay, alpha, lags = _check_options(
-        dt, min_order, max_order, delay, method, criterion, alpha, detrend, lags
+    dt, min_order, max_order, alpha, lags = _check_options(
+        dt, min_order, max_order, method, criterion, alpha, detrend, lags
     )
     estimator = choice("estimator", estimator, ESTIMATORS)
+    n_inputs = int(np.shape(u)[1]) if np.ndim(u) == 2 else 1
+    delays = _check_delay(delay, n_inputs)
+    if estimator == "fmls" and n_inputs > 1:
+        raise ValueError(f"estimator='fmls' takes one input; this record has {n_inputs} (use estimator='ls' "
+                         "for several inputs)")
+    if criterion == "validation" and validation is None:
+        raise ValueError("criterion='validation' needs a validation record (validation=(u_val, y_val))")
     m = integer("noise_order", noise_order, minimum=0) if estimator == "fmls" else 0
-    u, y = _check_signals(u, y, max_order, delay, m)
-    ud = _detrend(u, detrend)
+    delay_estimate = None
+    if delays == "auto":
+        U0, y0 = _check_signals(u, y, max_order, (AUTO_MAX_DELAY,) * n_inputs, m)
+        delay_estimate = estimate_delay(U0, y0, max_delay=AUTO_MAX_DELAY)
+        delays = delay_estimate.delays
+    U, y = _check_signals(u, y, max_order, delays, m)
+    Ud = _detrend(U, detrend)
     yd = _detrend(y, detrend)
-    if not np.any(ud):
-        raise ValueError(f"input u is zero after detrend={detrend!r}: it does not excite the system")
+    names = ["u"] if n_inputs == 1 else [f"u{i}" for i in range(n_inputs)]
+    for i in range(n_inputs):
+        if not np.any(Ud[:, i]):
+            raise ValueError(f"input {names[i]} is zero after detrend={detrend!r}: it does not excite the "
+                             "system")
     if not np.any(yd):
         raise ValueError(f"output y is zero after detrend={detrend!r}: there is no response to identify")
+    # the operating point the models carry (the removed means; under "linear" the means, the trend is not
+    # part of the model)
+    u_off = U.mean(axis=0) if detrend != "none" else np.zeros(n_inputs)
+    y_off = float(y.mean()) if detrend != "none" else 0.0
+    offsets = (float(u_off[0]) if n_inputs == 1 else u_off, y_off)
+    delay_arg = delays[0] if n_inputs == 1 else delays
 
     # Fit in units of each channel's RMS (any record scale works), then map back:
-    # y = s_y y~, u = s_u u~  =>  a unchanged, b = b~ s_y / s_u, loss = loss~ s_y^2.
-    s_u, s_y = _rms(ud), _rms(yd)
-    us, ys = ud / s_u, yd / s_y
+    # y = s_y y~, u_i = s_i u_i~  =>  a unchanged, b_i = b_i~ s_y / s_i, loss = loss~ s_y^2.
+    s_u = np.array([_rms(Ud[:, i]) for i in range(n_inputs)])
+    s_y = _rms(yd)
+    Us, ys = (Ud / s_u).T, yd / s_y  # Us: (k, N)
     fmls_models = None
     if estimator == "fmls":
-        fmls_models, fits = _fmls_fits(us, ys, max_order, m, delay, dt)
+        fmls_models, fits = _fmls_fits(Us[0], ys, max_order, m, delays[0], dt)
     else:
-        fits = _fit_all_orders(ys, us, max_order, delay, method)
-    gain = np.tile([1.0, s_y / s_u], max_order)
+        fits = _fit_all_orders(ys, Us, max_order, delays, method)
+    mc = 1 + n_inputs
+    gain = np.tile(np.r_[1.0, s_y / s_u], max_order)
     orders = np.arange(min_order, max_order + 1)
     all_loss = fits.loss * s_y**2
     loss = all_loss[orders - 1]
     # a loss at the rounding level is no fit difference: the criteria see at least the floor, so on a
     # noise-free record the smallest order that fits it exactly wins (not whichever rounds lowest)
     floor = LOSS_ROUNDING_FLOOR * s_y**2
-    criteria = _criteria(np.maximum(loss, floor), orders, fits.n_equations, extra=m)
-    selected = _select(criteria, orders, criterion, alpha)
+    criteria = _criteria(np.maximum(loss, floor), orders, fits.n_equations, extra=m, per_order=mc)
     if fmls_models is not None:  # keep the noise model C (and the white residual definition)
-        models = [_rescale_fmls(fmls_models[n - 1], s_u, s_y) for n in orders]
+        models = [_rescale_fmls(fmls_models[n - 1], float(s_u[0]), s_y, offsets) for n in orders]
     else:
-        models = [_theta_to_model(fits.theta[n - 1] * gain[: 2 * n], int(n), delay, all_loss[n - 1], dt)
-                  for n in orders]
+        models = [_theta_to_model(fits.theta[n - 1] * gain[: mc * n], int(n), delay_arg, all_loss[n - 1], dt,
+                                  n_inputs, offsets) for n in orders]
+    if validation is not None:
+        criteria["validation"] = _validation_losses(models, validation, n_inputs)
+    selected = _select(criteria, orders, criterion, alpha)
 
     chosen = models[selected - min_order]
-    se = fits.std_errors(selected) * gain[: 2 * selected]
+    g_sel = gain[: mc * selected]
+    cov = fits.covariance(selected) * g_sel[:, None] * g_sel[None, :]
+    se = np.sqrt(np.clip(np.diag(cov), 0.0, None)).reshape(selected, mc)
     # diagnostics in the scaled units too (no overflow on extreme scales), then mapped back exactly
     if fmls_models is not None:  # diagnostics on the white residuals C (A y - B u)
         scaled = fmls_models[selected - 1]
     else:
-        scaled = _theta_to_model(fits.theta[selected - 1], selected, delay, fits.loss[selected - 1], dt)
-    fit_s = fit_diagnostics(scaled, us, ys, lags=lags, alpha=alpha)
+        scaled = _theta_to_model(fits.theta[selected - 1], selected, delay_arg, fits.loss[selected - 1], dt,
+                                 n_inputs)
+    fit_s = fit_diagnostics(scaled, Us[0] if n_inputs == 1 else Us.T, ys, lags=lags, alpha=alpha)
     g = s_y / s_u
-    fr = fit_s.frequency_response
+    fr = fit_s.frequency_data
     fit = dataclasses.replace(
         fit_s,
         b=chosen.b,
         loss=chosen.loss,
-        std_errors={"a": se[0::2], "b": se[1::2]},
-        measured_output=yd,
-        simulated_output=fit_s.simulated_output * s_y,
+        u_offset=chosen.u_offset,
+        y_offset=chosen.y_offset,
+        std_errors={"a": se[:, 0], "b": se[:, 1] if n_inputs == 1 else se[:, 1:].T},
+        covariance=_ab_covariance(cov, selected, n_inputs),
+        measured_output=yd + y_off,
+        simulated_output=fit_s.simulated_output * s_y + y_off,
         residuals=fit_s.residuals * s_y,
-        frequency_response=dataclasses.replace(fr, model=fr.model * g, empirical=fr.empirical * g),
+        frequency_data=dataclasses.replace(fr, model=fr.model * (g[0] if n_inputs == 1 else g),
+                                           empirical=fr.empirical * (g[0] if n_inputs == 1 else g)),
     )
     deficient = tuple(n for n in fits.rank_deficient if min_order <= n <= max_order)
     notes = []
@@ -811,6 +964,10 @@ def order_sweep(
     if not fit.is_stable:
         notes.append("the selected model is unstable (a pole on or outside the unit circle): its free-run "
                      "simulation and fit are not meaningful")
+    if not np.isfinite(fit.fit_percent):
+        notes.append("the selected model's free-run simulation diverges: fit_percent is not reported")
+    if not noise_free and estimator == "ls":
+        notes.extend(_delay_hints(fit, names))
     # residual tests on rounding noise say nothing about the model
     if not fit.whiteness["passed"] and not noise_free:
         notes.append("the residuals are not white (Ljung-Box): the ARX noise model does not fit the data")
@@ -826,7 +983,7 @@ def order_sweep(
         detrend=detrend,
         n_samples=int(y.size),
         dt=dt,
-        delay=delay,
+        delay=delay_arg,
         alpha=alpha,
         n_equations=int(fits.n_equations),
         sample_range=tuple(int(s) for s in fits.sample_range),
@@ -837,6 +994,7 @@ def order_sweep(
         warnings=tuple(notes),
         estimator=estimator,
         noise_order=m if estimator == "fmls" else None,
+        delay_estimate=delay_estimate,
     )
 
 
@@ -853,7 +1011,7 @@ def _fmls_fits(
         theta.append(th)
     loss = np.array([mod.loss for mod in models])
 
-    def std_errors(n: int) -> np.ndarray:
+    def covariance(n: int) -> np.ndarray:
         # FMLS (refined) is the least squares of A (C y) = B (C u) + eps with C its noise model: the
         # prewhitened-LS covariance sigma_eps^2 (Phi_f^T Phi_f)^-1, Phi_f the regressors of the
         # C-filtered record (its Gram from correlation sums, as the exact method's)
@@ -867,16 +1025,17 @@ def _fmls_fits(
         R = _r_factor_from_gram(_exact_gram(yf, uf, n, delay))[:k, :k]
         sigma2 = float(np.sum(eps**2)) / (eps.size - k - m_c)
         Rinv = scipy.linalg.pinv(R)
-        return np.sqrt(sigma2 * np.sum(Rinv**2, axis=1))
+        return sigma2 * (Rinv @ Rinv.T)
 
     return models, _Fits(theta=theta, loss=loss, n_equations=M, sample_range=srange, solver="fmls",
-                         std_errors=std_errors)
+                         covariance=covariance)
 
 
-def _rescale_fmls(model: FmlsModel, s_u: float, s_y: float) -> FmlsModel:
-    """An FMLS model fitted in RMS units, in record units (``b``, ``F`` times ``s_y/s_u``, loss ``s_y^2``)."""
+def _rescale_fmls(model: FmlsModel, s_u: float, s_y: float, offsets: tuple = (0.0, 0.0)) -> FmlsModel:
+    """An FMLS model fitted in RMS units, in record units (``b``, ``F`` times ``s_y/s_u``, loss ``s_y^2``),
+    around the operating point ``offsets = (u_offset, y_offset)``."""
     g = s_y / s_u
     aux = model.auxiliary
     aux = dataclasses.replace(aux, b=aux.b * g, loss=aux.loss * s_y**2) if aux is not None else None
     return dataclasses.replace(model, b=model.b * g, loss=model.loss * s_y**2, auxiliary=aux,
-                               residuals=model.residuals * s_y)
+                               residuals=model.residuals * s_y, u_offset=offsets[0], y_offset=offsets[1])

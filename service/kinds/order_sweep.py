@@ -16,13 +16,23 @@ class OrderSweepParams(KindParams):
 
     min_order: int = Field(1, ge=1, description="Smallest ARX order n tried.")
     max_order: int = Field(10, ge=1, description="Largest ARX order n tried.")
-    delay: int = Field(1, ge=0, description="Input delay in samples.")
-    method: Literal["levinson", "exact"] = Field(
-        "levinson",
-        description="levinson: windowed correlations and the block-Levinson order recursion "
-        "(paper 000; fast, for long records); exact: exact least squares of every order on a common range.",
+    delay: int | list[int] | Literal["auto"] = Field(
+        1,
+        description="Input delay nk in samples: one for every input, one per input, or \"auto\" (estimated "
+        "as MATLAB's delayest does: the smallest ARX(2,2,nk) least-squares loss over nk = 0..30; the "
+        "result's delay_estimate says what was found).",
     )
-    criterion: Literal["aic", "fpe", "bic", "ftest"] = Field("bic", description="Order-selection criterion.")
+    method: Literal["exact", "levinson"] = Field(
+        "exact",
+        description="exact: exact least squares of every order on a common range (the loss per order is "
+        "lstsq's to rounding); levinson: windowed correlations and the block-Levinson order recursion "
+        "(paper 000; for long records).",
+    )
+    criterion: Literal["aic", "fpe", "bic", "ftest", "validation"] = Field(
+        "bic",
+        description="Order-selection criterion; validation: the smallest one-step loss on the job's "
+        "validation data (validation or validation_record_id).",
+    )
     alpha: float = Field(0.01, gt=0, lt=1, description="Significance level of the F-test.")
     detrend: Literal["mean", "linear", "none"] = Field(
         "mean", description="Removed from u and y before fitting."
@@ -59,6 +69,16 @@ class OrderSweepParams(KindParams):
             )
         return max_order
 
+    @field_validator("delay")
+    @classmethod
+    def _delays(cls, delay: int | list[int] | str) -> int | list[int] | str:
+        for d in [delay] if not isinstance(delay, list) else delay:
+            if isinstance(d, int) and d < 0:
+                raise ValueError(f"a delay must be >= 0 samples; got {d}")
+        if isinstance(delay, list) and not delay:
+            raise ValueError("delay must list one delay per input; got an empty list")
+        return delay
+
     @model_validator(mode="after")
     def _orders(self) -> OrderSweepParams:
         if self.min_order > self.max_order:
@@ -71,8 +91,19 @@ def check(
 ) -> None:
     from sysid.order_sweep import required_samples
 
+    k = len(inputs)
+    if isinstance(params.delay, list) and len(params.delay) != k:
+        raise SubmissionError(
+            f"delay lists {len(params.delay)} delays for {k} input(s)",
+            [{"loc": ["params", "delay"], "msg": f"give one delay per input ({k})", "type": "delay_count"}],
+        )
+    if params.estimator == "fmls" and k > 1:
+        raise SubmissionError(
+            f"estimator=fmls takes one input; this job has {k} (use estimator=ls for several inputs)",
+            [{"loc": ["params", "estimator"], "msg": "fmls takes one input", "type": "fmls_single_input"}],
+        )
     m = params.noise_order if params.estimator == "fmls" else 0
-    need = required_samples(params.max_order, params.delay, m)
+    need = required_samples(params.max_order, params.delay, m, k)
     if record.n_samples < need:
         with_m = f" and estimator=fmls with noise_order={m}" if params.estimator == "fmls" else ""
         raise SubmissionError(
@@ -93,7 +124,8 @@ def compute(ctx: JobContext) -> Any:
 
     p: OrderSweepParams = ctx.params  # type: ignore[assignment]
     ctx.progress(0.1, "sweeping orders")
-    return order_sweep(ctx.u[:, 0], ctx.y[:, 0], dt=ctx.dt, **p.model_dump())
+    u = ctx.u[:, 0] if len(ctx.inputs) == 1 else ctx.u
+    return order_sweep(u, ctx.y[:, 0], dt=ctx.dt, **p.model_dump())
 
 
 def _db(h: np.ndarray) -> np.ndarray:
@@ -111,7 +143,7 @@ def curves(result: Any, ctx: JobContext) -> list[Curve]:
     orders = np.asarray(result.orders, dtype=float)
     bound = float(m.acf_confidence)
     lags = np.asarray(m.acf_lags, dtype=float)
-    fr = m.frequency_response
+    fr = m.frequency_data
     out = [
         Curve(
             "residuals",
@@ -181,7 +213,7 @@ KIND = JobKind(
     name="order_sweep",
     summary="ARX order sweep (order-recursive least squares) with AIC/FPE/BIC/F-test order selection.",
     params_model=OrderSweepParams,
-    inputs=(1, 1),
+    inputs=(1, None),
     outputs=(1, 1),
     references=(0, 0),
     check=check,

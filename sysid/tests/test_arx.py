@@ -52,7 +52,7 @@ def test_residuals_of_noise_free_data_vanish_and_equal_equation_error():
         y[t] += 0.5 * u[t - 4] if t >= 4 else 0.0
     assert m.initial_samples == 4
     np.testing.assert_allclose(m.one_step_residuals(u, y), e[4:], atol=1e-12)
-    np.testing.assert_allclose(m.predict(u, y), y[4:] - e[4:], atol=1e-12)
+    np.testing.assert_allclose(m.predict(u, y)[4:], y[4:] - e[4:], atol=1e-12)
 
 
 def test_simulate_from_rest_and_from_initial_outputs():
@@ -81,7 +81,8 @@ def test_to_dict_is_json_and_model_is_immutable():
     m = ArxModel(order=1, a=[1.0, -0.5], b=[2.0], delay=1)
     d = m.to_dict()
     assert json.loads(json.dumps(d)) == {"order": 1, "a": [1.0, -0.5], "b": [2.0], "delay": 1,
-                                         "loss": None, "dt": 1.0}
+                                         "loss": None, "dt": 1.0, "n_inputs": 1, "u_offset": 0.0,
+                                         "y_offset": 0.0}
     with pytest.raises(ValueError):
         m.a[0] = 3.0
     with pytest.raises(AttributeError):
@@ -147,8 +148,110 @@ def test_fit_diagnostics_of_the_true_model():
     fit = fit_diagnostics(m, u, y)
     np.testing.assert_allclose(fit.residuals, e[2:], atol=1e-10)
     assert fit.whiteness["passed"] and fit.cross_correlation["passed"]
-    assert fit.frequency_response.frequency_hz[-1] == pytest.approx(5.0)
+    assert fit.frequency_data.frequency_hz[-1] == pytest.approx(5.0)
     assert fit.arx_model.to_dict() == m.to_dict()
     d = fit.to_dict()
     json.dumps(d, allow_nan=False)
     assert "residuals" not in d and d["fit_percent"] == pytest.approx(fit.fit_percent)
+
+
+# --------------------------------------------------------------------------------------------------
+# several inputs, operating point, k-step prediction, export
+def _miso() -> ArxModel:
+    # y(t) = 1.5 y(t-1) - 0.7 y(t-2) + u1(t-1) + 0.5 u1(t-2) - 0.8 u2(t-3) + 0.3 u2(t-4), around (2, -1; 5)
+    return ArxModel(order=2, a=[1.0, -1.5, 0.7], b=[[1.0, 0.5], [-0.8, 0.3]], delay=(1, 3), dt=0.1,
+                    u_offset=[2.0, -1.0], y_offset=5.0)
+
+
+def _miso_loop(u: np.ndarray, e: np.ndarray) -> np.ndarray:
+    du = u - np.array([2.0, -1.0])
+    dy = np.zeros(len(u))
+    for t in range(len(u)):
+        def past(x: np.ndarray, k: int, t: int = t) -> float:
+            return x[t - k] if t >= k else 0.0
+        dy[t] = (1.5 * past(dy, 1) - 0.7 * past(dy, 2) + past(du[:, 0], 1) + 0.5 * past(du[:, 0], 2)
+                 - 0.8 * past(du[:, 1], 3) + 0.3 * past(du[:, 1], 4) + e[t])
+    return dy + 5.0
+
+
+def test_miso_model_simulates_predicts_and_keeps_offsets():
+    rng = np.random.default_rng(11)
+    m = _miso()
+    u = rng.standard_normal((500, 2)) + [2.0, -1.0]
+    e = 0.05 * rng.standard_normal(500)
+    y_free = _miso_loop(u, np.zeros(500))
+    np.testing.assert_allclose(m.simulate(u), y_free, atol=1e-10)
+    y = _miso_loop(u, e)
+    assert m.initial_samples == 4
+    np.testing.assert_allclose(m.one_step_residuals(u, y), e[4:], atol=1e-12)
+    np.testing.assert_allclose(m.predict(u, y)[4:], y[4:] - e[4:], atol=1e-12)
+    # simulated from measured initial outputs: the noise-free trajectory continues exactly
+    np.testing.assert_allclose(m.simulate(u[200:], y0=y_free[200:204]), y_free[200:], atol=1e-9)
+    assert m.n_inputs == 2 and m.delays == (1, 3) and m.nb == 2
+    np.testing.assert_allclose(m.dc_gain, [1.5 / 0.2, -0.5 / 0.2])
+    assert m.frequency_response([0.0, 1.0]).shape == (2, 2)
+
+
+def test_k_step_prediction_matches_a_brute_force_recursion():
+    rng = np.random.default_rng(12)
+    m = _miso()
+    u = rng.standard_normal((300, 2)) + [2.0, -1.0]
+    y = _miso_loop(u, 0.3 * rng.standard_normal(300))
+    dy, du = y - 5.0, u - [2.0, -1.0]
+    for k in (1, 2, 5):
+        p = m.predict(u, y, k)
+        for t in (40, 120, 299):
+            # iterate the model from measured outputs up to t - k
+            z = dy.copy()
+            for s in range(t - k + 1, t + 1):
+                z[s] = (1.5 * z[s - 1] - 0.7 * z[s - 2] + du[s - 1, 0] + 0.5 * du[s - 2, 0]
+                        - 0.8 * du[s - 3, 1] + 0.3 * du[s - 4, 1])
+            assert p[t] == pytest.approx(z[t] + 5.0, abs=1e-10)
+    # a long horizon is the simulation (the memory of the measured start decays)
+    np.testing.assert_allclose(m.predict(u, y, 150)[200:], m.simulate(u)[200:], atol=1e-6)
+
+
+def test_export_state_space_scipy_and_dict_round_trip():
+    rng = np.random.default_rng(13)
+    m = _miso()
+    u = rng.standard_normal((400, 2)) + [2.0, -1.0]
+    A, B, C, D = m.to_ss()
+    _, yss, _ = scipy.signal.dlsim((A, B, C, D, m.dt), u - [2.0, -1.0])
+    np.testing.assert_allclose(yss[:, 0] + 5.0, m.simulate(u), atol=1e-9)
+    tfs = m.to_scipy()
+    ysum = sum(scipy.signal.dlsim(tf, u[:, i] - [2.0, -1.0][i])[1][:, 0] for i, tf in enumerate(tfs))
+    np.testing.assert_allclose(ysum + 5.0, m.simulate(u), atol=1e-9)
+    back = ArxModel.from_dict(json.loads(json.dumps(m.to_dict())))
+    np.testing.assert_allclose(back.simulate(u), m.simulate(u), rtol=1e-15)
+    assert back.delays == m.delays and back.y_offset == 5.0
+    s = _second_order()
+    (_, st), (_, im) = s.step_response(200), s.impulse_response(200)
+    assert st[-1] == pytest.approx(s.dc_gain, rel=1e-6) and im[0] == 0.0 and im[1] == 1.0
+    np.testing.assert_allclose(np.cumsum(im), st, atol=1e-12)
+    _, ys1 = scipy.signal.dlsim(s.to_scipy(), np.ones(200))
+    np.testing.assert_allclose(ys1[:, 0], st, atol=1e-10)
+
+
+def test_frequency_band_matches_monte_carlo_of_the_parameters():
+    rng = np.random.default_rng(14)
+    m = _second_order(dt=0.1)
+    u = rng.standard_normal(4000)
+    y = m.simulate(u) + scipy.signal.lfilter([1.0], m.a, 0.5 * rng.standard_normal(4000))
+    P = np.diag([1e-4, 1e-4, 4e-4, 4e-4])
+    fit = fit_diagnostics(m, u, y, covariance=P)
+    f = np.array([0.2, 1.0, 3.0])
+    band = fit.frequency_band(f)
+    draws = rng.multivariate_normal(np.r_[m.a[1:], m.b], P, 4000)
+    mags = np.array([np.abs(ArxModel(order=2, a=np.r_[1.0, d[:2]], b=d[2:], delay=1, dt=0.1)
+                            .frequency_response(f)) for d in draws])
+    np.testing.assert_allclose(band["magnitude_std"], mags.std(axis=0), rtol=0.1)
+    assert set(fit.curves()) >= {"step_response", "impulse_response", "frequency_response"}
+    assert "model_magnitude_db_upper" in fit.curves()["frequency_response"]["series"]
+
+
+def test_diverging_simulation_gives_no_fit_number():
+    rng = np.random.default_rng(15)
+    m = ArxModel(order=1, a=[1.0, -1.2], b=[1.0], delay=1)
+    u = rng.standard_normal(5000)
+    fit = fit_diagnostics(m, u, rng.standard_normal(5000))
+    assert np.isnan(fit.fit_percent) and fit.to_dict()["fit_percent"] is None

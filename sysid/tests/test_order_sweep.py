@@ -262,14 +262,14 @@ def test_selected_model_diagnostics_against_truth():
     assert m.time.size == m.measured_output.size == m.simulated_output.size == N
     assert m.time[1] == pytest.approx(0.01)
     assert m.residual_time.size == m.residuals.size == N - 4
-    np.testing.assert_allclose(m.measured_output, y - y.mean())
+    np.testing.assert_allclose(m.measured_output, y)  # record units: the operating point is the model's
     # fit: the simulation error is the noise part of y (SNR 10 -> about 100 (1 - 1/sqrt(11)) = 69.8 %)
     fit = 100 * (1 - np.linalg.norm(m.measured_output - m.simulated_output)
                  / np.linalg.norm(m.measured_output - m.measured_output.mean()))
     assert m.fit_percent == pytest.approx(fit)
     assert 60 < m.fit_percent < 75
     # frequency responses: model vs the true system; empirical H1 vs truth where coherent
-    fr = m.frequency_response
+    fr = m.frequency_data
     assert fr.frequency_hz[0] == 0 and fr.frequency_hz[-1] == pytest.approx(50.0)
     a, b, d = SYSTEMS["flutter4"]
     _, h_true = scipy.signal.freqz(np.r_[np.zeros(d), b], a, worN=2 * np.pi * fr.frequency_hz * 0.01)
@@ -315,7 +315,7 @@ def test_noise_free_fit_is_100_percent_and_responses_match():
     y = simulate(a, b, d, u)
     r = sysid.order_sweep(u, y, min_order=2, max_order=2, method="exact", detrend="none")
     assert r.model.fit_percent == pytest.approx(100.0, abs=1e-6)
-    fr = r.model.frequency_response
+    fr = r.model.frequency_data
     _, h = scipy.signal.freqz(np.r_[0.0, b], a, worN=2 * np.pi * fr.frequency_hz)
     np.testing.assert_allclose(fr.model, h, rtol=1e-7)
     assert np.median(np.abs(fr.empirical - h) / np.abs(h)) < 0.05
@@ -337,7 +337,7 @@ def test_record_scale_does_not_matter():
             np.testing.assert_allclose(se, se0 * cy / cu, rtol=1e-9)
             e, e0 = r.model.residuals, base.model.residuals
             np.testing.assert_allclose(e, e0 * cy, rtol=1e-7, atol=1e-12 * cy)
-            fr, fb = r.model.frequency_response, base.model.frequency_response
+            fr, fb = r.model.frequency_data, base.model.frequency_data
             np.testing.assert_allclose(fr.model, fb.model * cy / cu, rtol=1e-8)
             np.testing.assert_allclose(fr.empirical, fb.empirical * cy / cu, rtol=1e-8)
             assert r.model.fit_percent == pytest.approx(base.model.fit_percent, rel=1e-9)
@@ -366,7 +366,7 @@ def test_result_document_and_summary():
     for key in ("orders", "loss", "criteria", "selected_order", "criterion", "method", "detrend", "n_samples",
                 "dt", "models", "model"):
         assert key in d
-    assert d["orders"] == list(range(1, 9)) and d["criterion"] == "ftest" and d["method"] == "levinson"
+    assert d["orders"] == list(range(1, 9)) and d["criterion"] == "ftest" and d["method"] == "exact"
     assert set(d["criteria"]) == {"aic", "fpe", "bic", "ftest_p"}
     assert d["criteria"]["ftest_p"][-1] is None and np.isnan(r.criteria["ftest_p"][-1])
     assert len(d["models"]) == 8 and d["models"][3]["a"][0] == 1.0
@@ -387,7 +387,7 @@ def test_result_document_and_summary():
 
     assert longest_list(d) < 100  # no per-sample or frequency-grid arrays
     assert isinstance(r.model, sysid.ArxFit)
-    assert isinstance(r.model.frequency_response, sysid.FrequencyResponse)
+    assert isinstance(r.model.frequency_data, sysid.FrequencyResponse)
     curves = r.curves()
     assert set(curves) >= {"order_criteria", "simulation", "residuals", "residual_acf", "frequency_response"}
     assert len(curves["simulation"]["x"]) == 5000
@@ -413,7 +413,7 @@ GOOD_Y = simulate(*SYSTEMS["order2_fmls"][:2], 1, GOOD_U)
         (GOOD_U[:100], GOOD_Y[:100], {"max_order": 20, "delay": 4}, "needs at least 104 samples"),
         (np.full(500, 2.0), GOOD_Y, {}, "u must vary.*every sample at 2"),
         (GOOD_U, np.zeros(500), {}, "y must vary.*every sample at 0"),
-        (GOOD_U, GOOD_Y, {"method": "burg"}, "method must be one of 'levinson', 'exact'; got 'burg'"),
+        (GOOD_U, GOOD_Y, {"method": "burg"}, "method must be one of 'exact', 'levinson'; got 'burg'"),
         (GOOD_U, GOOD_Y, {"criterion": "mdl"}, "criterion must be one of"),
         (GOOD_U, GOOD_Y, {"detrend": "quadratic"}, "detrend must be one of"),
         (GOOD_U, GOOD_Y, {"alpha": 1.5}, r"alpha must be a number in \(0, 1\); got 1.5"),
