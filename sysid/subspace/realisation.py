@@ -128,37 +128,88 @@ def markov_b(W: np.ndarray, G: np.ndarray, m: int, r: int, M: int, B: np.ndarray
     With forgetting, ``G = H + Gamma E`` (``E = R_xu R_uu^-1``, the finite-memory correlation of the state
     with the future inputs), so block column ``j`` of ``G`` is ``S_j B + W E_j`` with ``S_j`` the basis
     ``W`` shifted down by ``j + 1`` block rows. Projecting every block column off ``W`` removes the ``E``
-    term exactly: ``B = argmin sum_j |Pi_perp(W) (G_j - S_j B)|^2``.
+    term exactly: ``B = argmin sum_j |Pi_perp(W) (G_j - S_j B)|^2`` over all ``M - 1`` block columns
+    (measured: the first few columns alone give validation fits of -100 % and worse where all give 50-85 %).
+
+    The normal equations ``sum_j S_j^T Pi S_j B = sum_j S_j^T Pi G_j`` are summed without forming a
+    block twice: ``S_j^T S_j`` is a partial sum of the block rows' Gram matrices ``W_l^T W_l``,
+    ``sum_j S_j^T G_j = sum_l W_l^T D_(l+1)`` with ``D_d`` the sum of the ``d``-th block diagonal of ``G``
+    (``O(M^2 m r)`` additions), and the ``E`` correction needs ``W^T S_j`` (the lag-``j + 1`` block
+    autocorrelation of ``W``) and ``W^T G_j`` (one pass over ``G``): ``O(M^2 m n (n + r))`` multiply-adds
+    in plain loops, no small-matrix library calls.
     """
     q, n = W.shape
-    gw = W.T @ W
-    gwi = np.linalg.inv(gw)
+    L = M - 1
+    p = G.shape[1]
+    Wt = np.ascontiguousarray(W.T)  # rows of Wt are contiguous: the lagged products below are dot products
+    gw = np.empty((n, n))
+    for a in range(n):
+        for b in range(n):
+            acc = 0.0
+            for i in range(q):
+                acc += Wt[a, i] * Wt[b, i]
+            gw[a, b] = acc
+    gwi = np.empty((n, n))
+    solve_small(gw, np.eye(n), gwi)
+    # WG = W^T G (n x p), one pass over the rows of G
+    WG = np.zeros((n, p))
+    for i in range(q):
+        for a in range(n):
+            wa = W[i, a]
+            for c in range(p):
+                WG[a, c] += wa * G[i, c]
     gram = np.zeros((n, n))
     rhs = np.zeros((n, r))
-    for j in range(M - 1):
-        sts = np.zeros((n, n))   # S_j^T S_j
-        wts = np.zeros((n, n))   # W^T S_j
-        stg = np.zeros((n, r))   # S_j^T G_j
-        wtg = np.zeros((n, r))   # W^T G_j
-        for i in range(q):
+    # sum_j S_j^T S_j = sum_j prefix(L - j), prefix(l) = sum_{i < l} W_i^T W_i: block row i enters L - i
+    # of the partial sums
+    for i in range(L):
+        for ii in range(m):
+            row = i * m + ii
             for a in range(n):
-                wa = W[i, a]
-                for c in range(r):
-                    wtg[a, c] += wa * G[i, j * r + c]
-        for l in range(M - 1 - j):
+                wa = (L - i) * W[row, a]
+                for b in range(n):
+                    gram[a, b] += wa * W[row, b]
+    # sum_j S_j^T G_j = sum_l W_l^T D_(l+1), D_d = sum_j G_(j+d, j) (the d-th block diagonal below the main)
+    Dd = np.empty((m, r))
+    for d in range(1, L + 1):
+        Dd[:, :] = 0.0
+        for j in range(M - d):
             for ii in range(m):
-                srow = l * m + ii            # row of W placed at block row l + j + 1
-                drow = (l + j + 1) * m + ii
-                for a in range(n):
-                    sa = W[srow, a]
-                    for b in range(n):
-                        sts[a, b] += sa * W[srow, b]
-                        wts[b, a] += W[drow, b] * sa
-                    for c in range(r):
-                        stg[a, c] += sa * G[drow, j * r + c]
-        tmp = gwi @ wts
-        gram += sts - wts.T @ tmp
-        rhs += stg - tmp.T @ wtg
+                for c in range(r):
+                    Dd[ii, c] += G[(j + d) * m + ii, j * r + c]
+        for ii in range(m):
+            for a in range(n):
+                wa = W[(d - 1) * m + ii, a]
+                for c in range(r):
+                    rhs[a, c] += wa * Dd[ii, c]
+    # the E correction: - sum_j (W^T S_j)^T gwi (W^T S_j) and - sum_j (W^T S_j)^T gwi (W^T G_j)
+    wts = np.empty((n, n))   # W^T S_j: the lag-(j+1) block autocorrelation of W
+    tmp = np.empty((n, n))   # gwi W^T S_j
+    for j in range(L):
+        off = (j + 1) * m
+        for b in range(n):
+            for a in range(n):
+                acc = 0.0
+                for i in range(q - off):
+                    acc += Wt[b, i + off] * Wt[a, i]
+                wts[b, a] = acc
+        for a in range(n):
+            for b in range(n):
+                acc = 0.0
+                for e in range(n):
+                    acc += gwi[a, e] * wts[e, b]
+                tmp[a, b] = acc
+        for a in range(n):
+            for b in range(n):
+                acc = 0.0
+                for e in range(n):
+                    acc += wts[e, a] * tmp[e, b]
+                gram[a, b] -= acc
+            for c in range(r):
+                acc = 0.0
+                for e in range(n):
+                    acc += tmp[e, a] * WG[e, j * r + c]
+                rhs[a, c] -= acc
     solve_small(gram, rhs, B)
 
 
