@@ -1,12 +1,24 @@
-"""Job kind ``closed_loop_subspace``: recursive closed-loop subspace tracking (sysid.closed_loop_subspace).
+"""Job kind ``closed_loop_subspace``: closed-loop subspace identification (sysid.closed_loop_subspace).
 
 Channels: ``references`` = r (the closed loop's input), ``outputs`` = y, optional ``inputs`` = u (the plant
 input; with it the feedback F of ``u = r - F y`` is estimated and the open-loop modes reported).
-Result: ``SubspaceResult.to_dict()`` without the per-sample arrays (with its ``warnings``). Curves
-``frequency``, ``damping`` (x = time in s; series ``mode_1``, ``mode_2``, ...), ``open_loop_frequency`` /
-``open_loop_damping`` when F is known, ``simulated_output``, ``residuals``. Artifact ``state_space.npz``:
-per-sample A, B, C and ``basis_change`` (the state's change of basis from sample k-1 to k, to run the
-time-varying model).
+
+``mode="recursive"`` (default, the per-sample tracker). Result: ``SubspaceResult.to_dict()`` without the
+per-sample arrays (with its ``warnings``). Curves ``frequency``, ``damping`` (x = time in s; series
+``mode_1``, ``mode_2``, ...), ``open_loop_frequency`` / ``open_loop_damping`` when F is known,
+``simulated_output``, ``residuals``. Artifact ``state_space.npz``: the per-sample realisation ``A, B, C``
+and ``basis_change`` (from the previous *stored* sample to this one, to run the time-varying model),
+``sample_index`` of the stored samples, ``t0``, ``dt``. Stored compactly by default: float32
+(``store_precision``) and every ``store_every``-th sample (default: every sample up to
+``STORE_MAX_SAMPLES`` samples, then thinned to at most that many; ``store_every=1`` for the full set).
+
+``mode="batch"`` (one time-invariant estimate from the samples before ``validation_start``, or from the
+whole record). Result: ``BatchSubspaceResult.to_dict()`` (``A``, ``B``, ``C``, ``modes`` with their share
+of the output and the mode check, ``dropped_modes``, ``singular_values``). Curves ``simulated_output``,
+``residuals``, ``singular_values``. Artifact ``state_space.npz``: ``A``, ``B``, ``C`` (float64).
+
+Progress stages: ``tracking`` (recursive) or ``batch projection`` / ``mode check``, then ``modes and
+validation``; all below the worker's own ``building curves`` (0.8), so progress never goes back.
 """
 
 from __future__ import annotations
@@ -42,6 +54,25 @@ class ClosedLoopSubspaceParams(KindParams):
         description="trend tracker only: samples ahead its basis is extrapolated along the fitted drift, to "
                     "compensate the lag after the tracker (about hankel_rows on the arm; sysid docs).",
     )
+    mode: Literal["recursive", "batch"] = Field(
+        "recursive", description="recursive: per-sample tracking; batch: one time-invariant estimate from "
+                                 "the whole record (or the samples before validation_start), the "
+                                 "batch-quality answer for time-invariant data; tracking params do not "
+                                 "apply.")
+    weighting: Literal["cva", "n4sid"] = Field("cva", description="batch only: weighting of the SVD.")
+    mode_check: bool = Field(
+        True, description="batch only: drop the modes the data do not support (not found again with 1.5x "
+                          "the Hankel rows, or under 2 % of the simulated output) and refit.")
+    validation_start: float | None = Field(
+        None, ge=0, description="s from the first sample where the validation simulation starts; batch: "
+                                "the samples before it estimate the model (default: the whole record, "
+                                "and the fit is measured on it); recursive: default the settled time.")
+    store_every: int | None = Field(
+        None, ge=1, description="recursive only: keep every k-th sample of the realisation in "
+                                "state_space.npz; default 1 up to 50 000 samples, then the smallest k "
+                                "that keeps at most 50 000.")
+    store_precision: Literal["float32", "float64"] = Field(
+        "float32", description="recursive only: precision of the stored realisation.")
     forget_at: list[float] | None = Field(
         None, max_length=1000,
         description="Known change points, s from the first sample: at the first Hankel column ending at "
@@ -83,6 +114,24 @@ def check(record: RecordInfo, inputs: list[str], outputs: list[str], references:
             f"horizon needs tracker 'trend' (the only tracker that fits a drift); got {params.tracker!r}",
             [{"loc": ["params", "horizon"], "msg": "only with tracker 'trend'", "type": "value_error"}])
     duration = record.n_samples * record.dt
+    if params.validation_start is not None and params.validation_start >= duration:
+        raise SubmissionError(
+            f"validation_start {params.validation_start:g} s is after the end of record {record.id} "
+            f"({duration:g} s)",
+            [{"loc": ["params", "validation_start"], "msg": "after the end of the record",
+              "type": "value_error"}])
+    if params.mode == "batch":
+        stop = record.n_samples if params.validation_start is None else int(round(params.validation_start
+                                                                                  / record.dt))
+        need = 2 * M + 2 * (len(references) + m) * M
+        if stop < need:
+            raise SubmissionError(
+                f"mode 'batch' with hankel_rows={M} needs at least {need} estimation samples; record "
+                f"{record.id} has {stop}" + ("" if params.validation_start is None else
+                                              " before validation_start"),
+                [{"loc": ["params", "hankel_rows"], "msg": "too large for this record",
+                  "type": "record_too_short"}])
+        return
     if params.forget_at and max(params.forget_at) >= duration:
         raise SubmissionError(
             f"forget_at has {max(params.forget_at):g} s, after the end of record {record.id} "
@@ -100,22 +149,46 @@ def check(record: RecordInfo, inputs: list[str], outputs: list[str], references:
               "type": "record_too_short"}])
 
 
+# the stored per-sample realisation holds at most this many samples unless store_every says otherwise
+STORE_MAX_SAMPLES = 50_000
+# progress: the library's part runs from 0.05 to COMPUTE_END, below the worker's "building curves" (0.8)
+COMPUTE_END = 0.75
+_STORAGE_PARAMS = ("store_every", "store_precision")
+_RECURSIVE_ONLY = ("forgetting", "tracker", "projection_forgetting", "b_route", "horizon", "forget_at")
+
+
 def compute(ctx: JobContext) -> Any:
     from sysid.subspace import closed_loop_subspace
 
     p: ClosedLoopSubspaceParams = ctx.params  # type: ignore[assignment]
-    ctx.progress(0.05, "tracking")
-    kwargs = p.model_dump()
+    kwargs = p.model_dump(exclude=set(_STORAGE_PARAMS))
     if kwargs["feedback"] is not None:
         kwargs["feedback"] = np.asarray(kwargs["feedback"], dtype=float)
     u = ctx.u if ctx.inputs else None
+    if p.mode == "batch":
+        for name in _RECURSIVE_ONLY:
+            kwargs.pop(name)
+        stage = "batch projection"
 
-    def tracked(done: float) -> None:  # between chunks of the per-sample loop; also notices a cancel
-        ctx.progress(0.05 + 0.85 * done, "tracking")
+        def step(done: float) -> None:
+            nonlocal stage
+            ctx.progress(0.05 + (COMPUTE_END - 0.1) * done, stage)
+            stage = "mode check" if p.mode_check else "modes and validation"
+    else:
+        for name in ("weighting", "mode_check"):
+            kwargs.pop(name)
 
-    result = closed_loop_subspace(ctx.r, ctx.y, dt=ctx.dt, u=u, progress=tracked, **kwargs)
-    ctx.progress(0.95, "writing results")
+        def step(done: float) -> None:  # between chunks of the per-sample loop; also notices a cancel
+            ctx.progress(0.05 + (COMPUTE_END - 0.1) * done, "tracking")
+
+    ctx.progress(0.05, "batch projection" if p.mode == "batch" else "tracking")
+    result = closed_loop_subspace(ctx.r, ctx.y, dt=ctx.dt, u=u, progress=step, **kwargs)
+    ctx.progress(COMPUTE_END, "modes and validation")
     return result
+
+
+def _is_batch(result: Any) -> bool:
+    return result.A.ndim == 2
 
 
 def document(result: Any) -> dict[str, Any]:
@@ -131,8 +204,26 @@ def _modes_curve(name: str, t: np.ndarray, values: np.ndarray, unit: str, descri
     return Curve(name, "time", t, series, {"time": "s"} | {k: unit for k in series}, description)
 
 
+def _output_curves(result: Any, ctx: JobContext, t: np.ndarray) -> list[Curve]:
+    sim = {}
+    for j, name in enumerate(ctx.outputs):
+        sim[f"{name}_measured"] = result.measured_output[:, j]
+        sim[f"{name}_simulated"] = result.simulated_output[:, j]
+    return [Curve("simulated_output", "time", t, sim, {"time": "s"},
+                  "Measured output and the identified model's simulation (same reference)."),
+            Curve("residuals", "time", t,
+                  {name: result.residuals[:, j] for j, name in enumerate(ctx.outputs)}, {"time": "s"},
+                  "Measured minus simulated output.")]
+
+
 def curves(result: Any, ctx: JobContext) -> list[Curve]:
     t = np.asarray(result.time) + ctx.t0
+    if _is_batch(result):
+        sv = np.asarray(result.singular_values)
+        return _output_curves(result, ctx, t) + [
+            Curve("singular_values", "index", np.arange(1, len(sv) + 1, dtype=float), {"singular_value": sv},
+                  {}, "Singular values of the weighted projection (cva: canonical correlations); a gap "
+                      "after the n-th says the order.")]
     out = [
         _modes_curve("frequency", t, result.frequency_hz, "Hz",
                      "Closed-loop pseudo-modal damped frequencies."),
@@ -143,30 +234,76 @@ def curves(result: Any, ctx: JobContext) -> list[Curve]:
                                 "Open-loop (plant) damped frequencies from A = A_cl + B F C."))
         out.append(_modes_curve("open_loop_damping", t, result.open_loop["damping_ratio"], "",
                                 "Open-loop (plant) damping ratios."))
-    sim = {}
-    for j, name in enumerate(ctx.outputs):
-        sim[f"{name}_measured"] = result.measured_output[:, j]
-        sim[f"{name}_simulated"] = result.simulated_output[:, j]
-    out.append(Curve("simulated_output", "time", t, sim, {"time": "s"},
-                     "Measured output and the identified time-varying model's simulation (same reference)."))
-    out.append(Curve("residuals", "time", t,
-                     {name: result.residuals[:, j] for j, name in enumerate(ctx.outputs)}, {"time": "s"},
-                     "Measured minus simulated output."))
-    return out
+    return out + _output_curves(result, ctx, t)
+
+
+def store_step(n_samples: int, store_every: int | None) -> int:
+    """Every how many samples the realisation is stored: ``store_every``, or by default 1 up to
+    ``STORE_MAX_SAMPLES`` samples and then the smallest step that keeps at most that many.
+
+    Parameters
+    ----------
+    n_samples : int
+        Samples of the record.
+    store_every : int or None
+        The job's parameter.
+
+    Returns
+    -------
+    int
+    """
+    return store_every if store_every is not None else max(1, -(-n_samples // STORE_MAX_SAMPLES))
+
+
+def thinned_realisation(result: Any, every: int) -> dict[str, np.ndarray]:
+    """The realisation at samples ``0, every, 2 every, ...`` (float64) with the basis changes composed
+    over the skipped samples, so ``basis_change[i]`` carries a state from the stored sample ``i - 1`` into
+    the basis of sample ``i``.
+
+    Parameters
+    ----------
+    result : SubspaceResult
+    every : int
+        Keep every ``every``-th sample.
+
+    Returns
+    -------
+    dict
+        ``sample_index``, ``A``, ``B``, ``C``, ``basis_change``.
+    """
+    N = result.A.shape[0]
+    idx = np.arange(0, N, every)
+    T = result.basis_change
+    comp = T[idx].copy()
+    for back in range(1, every):  # T(k) T(k-1) ... T(k-every+1)
+        prev = idx - back
+        ok = prev >= 1
+        comp[ok] = comp[ok] @ T[prev[ok]]
+    return {"sample_index": idx, "A": result.A[idx], "B": result.B[idx], "C": result.C[idx],
+            "basis_change": comp}
 
 
 def artifacts(result: Any, ctx: JobContext) -> dict[str, bytes]:
     buf = io.BytesIO()
-    np.savez_compressed(buf, time=np.asarray(result.time) + ctx.t0, A=result.A, B=result.B, C=result.C,
-                        basis_change=result.basis_change, frequency_hz=result.frequency_hz,
-                        damping_ratio=result.damping_ratio, settled_index=np.array(result.settled_index))
+    if _is_batch(result):
+        np.savez_compressed(buf, A=result.A, B=result.B, C=result.C, t0=np.array(ctx.t0),
+                            dt=np.array(result.dt))
+        return {"state_space.npz": buf.getvalue()}
+    p: ClosedLoopSubspaceParams = ctx.params  # type: ignore[assignment]
+    stored = thinned_realisation(result, store_step(result.A.shape[0], p.store_every))
+    dtype = np.float32 if p.store_precision == "float32" else np.float64
+    np.savez_compressed(buf, sample_index=stored["sample_index"].astype(np.int64),
+                        **{k: stored[k].astype(dtype) for k in ("A", "B", "C", "basis_change")},
+                        t0=np.array(ctx.t0), dt=np.array(result.dt),
+                        settled_index=np.array(result.settled_index))
     return {"state_space.npz": buf.getvalue()}
 
 
 KIND = JobKind(
     name="closed_loop_subspace",
-    summary="Recursive closed-loop subspace tracking of a time-varying system: A(k), B(k), C(k) and "
-    "pseudo-modal frequencies/damping per sample (API/PAST/FAPI).",
+    summary="Closed-loop subspace identification: recursive tracking of a time-varying system (A(k), B(k), "
+    "C(k) and pseudo-modal frequencies/damping per sample; API/PAST/FAPI/trend) or one batch estimate with "
+    "a mode check (mode='batch').",
     params_model=ClosedLoopSubspaceParams,
     inputs=(0, None),
     outputs=(1, None),

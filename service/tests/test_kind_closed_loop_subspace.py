@@ -5,15 +5,18 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 from pydantic import ValidationError
 
 from service.kinds.base import JobContext, RecordInfo, SubmissionError
-from service.kinds.closed_loop_subspace import KIND, ClosedLoopSubspaceParams
+from service.kinds.closed_loop_subspace import KIND, ClosedLoopSubspaceParams, store_step
 from sysid._jsonable import jsonable
 from sysid.subspace.examples import two_link_arm
+
+DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
 
 
 def _ctx(params, with_u=True, n=3000):
@@ -29,7 +32,9 @@ def test_params_defaults_are_the_library_defaults():
     p = ClosedLoopSubspaceParams(order=4, hankel_rows=20)
     assert p.model_dump() == {"order": 4, "hankel_rows": 20, "forgetting": 0.98, "tracker": "api",
                               "feedback": None, "projection_forgetting": None, "b_route": "auto",
-                              "horizon": 0.0, "forget_at": None}
+                              "horizon": 0.0, "mode": "recursive", "weighting": "cva", "mode_check": True,
+                              "validation_start": None, "store_every": None, "store_precision": "float32",
+                              "forget_at": None}
     with pytest.raises(ValidationError):
         ClosedLoopSubspaceParams(order=4, hankel_rows=20, dt=0.1)
     assert ClosedLoopSubspaceParams(order=4, hankel_rows=20, forget_at=[1, 2.5]).forget_at == [1.0, 2.5]
@@ -103,5 +108,88 @@ def test_compute_reports_progress_while_tracking(monkeypatch):
     seen: list[tuple[float, str]] = []
     KIND.compute(dataclasses.replace(ctx, report=lambda fraction, stage: seen.append((fraction, stage))))
     tracking = [f for f, stage in seen if stage == "tracking"]
-    assert len(tracking) == 4 and tracking[0] == 0.05 and tracking[-1] == pytest.approx(0.9)  # 3 chunks
-    assert np.all(np.diff([f for f, _ in seen]) > 0) and seen[-1] == (0.95, "writing results")
+    assert len(tracking) == 4 and tracking[0] == 0.05 and tracking[-1] == pytest.approx(0.7)  # 3 chunks
+    # never backwards, and below the worker's own "building curves" (0.8) that follows
+    assert np.all(np.diff([f for f, _ in seen]) > 0) and seen[-1] == (0.75, "modes and validation")
+
+
+def _silverbox_ctx(params, n=12_000):
+    """A Silverbox stretch (multisine part) as a job context; None when the data are not there."""
+    path = DATA / "benchmarks" / "SNLS80mV.csv"
+    if not path.exists():
+        return None
+    a = np.genfromtxt(path, delimiter=",", skip_header=1, max_rows=40_000 + n)[40_000:, :2]
+    return JobContext(job_id="j1", record_id="r1", dt=2**14 / 1e7, t0=0.0,
+                      channels={"V1": a[:, 0], "V2": a[:, 1]}, inputs=[], outputs=["V2"],
+                      references=["V1"], params=params)
+
+
+def test_batch_mode_on_silverbox_drops_the_unsupported_mode_and_reports_stages():
+    ctx = _silverbox_ctx(ClosedLoopSubspaceParams(order=4, hankel_rows=20, mode="batch",
+                                                  validation_start=10_000 * 2**14 / 1e7))
+    if ctx is None:
+        pytest.skip("Silverbox data not available")
+    seen: list[tuple[float, str]] = []
+    result = KIND.compute(dataclasses.replace(ctx, report=lambda f, stage: seen.append((f, stage))))
+    assert np.all(np.diff([f for f, _ in seen]) > 0) and max(f for f, _ in seen) < 0.8
+    assert [s for _, s in seen][:3] == ["batch projection", "batch projection", "mode check"]
+    doc = KIND.document(result)
+    json.dumps(jsonable(doc), allow_nan=False)
+    # one resonance near 69.6 Hz (SIPPY N4SID/MOESP/CVA and nfoursid on 10 000 estimation samples:
+    # 69.69 Hz, damping 0.049, fit 85.7 %, bench/subspace_peers.py); the second pair of n = 4 moves with
+    # the Hankel rows and is dropped
+    assert len(doc["modes"]) == 1 and doc["modes"][0]["mean_frequency_hz"] == pytest.approx(69.6, abs=0.3)
+    assert doc["modes"][0]["mean_damping_ratio"] == pytest.approx(0.049, abs=0.005)
+    assert len(doc["dropped_modes"]) == 1
+    assert "moves with the Hankel rows" in doc["dropped_modes"][0]["reason"]
+    assert doc["info"]["order_after_check"] == 2 and doc["fit_percent"][0] > 80.0
+    assert any("dropped 1 mode" in w for w in doc["warnings"])
+    curves = {c.name: c for c in KIND.curves(result, ctx)}
+    assert set(curves) == {"simulated_output", "residuals", "singular_values"}
+    with np.load(io.BytesIO(KIND.artifacts(result, ctx)["state_space.npz"])) as z:
+        assert z["A"].shape == (2, 2) and z["C"].shape == (1, 2)
+        np.testing.assert_allclose(np.sort(np.abs(np.linalg.eigvals(z["A"]))),
+                                   np.sort(np.abs(np.linalg.eigvals(result.A))))
+
+
+def test_batch_check_refuses_a_short_estimation_part():
+    rec = RecordInfo(id="r1", n_samples=5000, dt=0.01, channels=("r", "y"), summary={})
+    with pytest.raises(SubmissionError, match="needs at least 120 estimation samples"):
+        KIND.check(rec, [], ["y"], ["r"], ClosedLoopSubspaceParams(order=4, hankel_rows=20, mode="batch",
+                                                                   validation_start=0.5))
+    with pytest.raises(SubmissionError, match="after the end of record"):
+        KIND.check(rec, [], ["y"], ["r"], ClosedLoopSubspaceParams(order=4, hankel_rows=20, mode="batch",
+                                                                   validation_start=60.0))
+    KIND.check(rec, [], ["y"], ["r"], ClosedLoopSubspaceParams(order=4, hankel_rows=20, mode="batch"))
+
+
+def test_stored_realisation_is_compact_and_runs():
+    # float32, every sample: <= 200 bytes a sample for n = 4, 2 outputs, 2 references; the float32
+    # realisation reproduces the float64 simulation; store_every thins and composes the basis changes
+    import sysid.subspace._kernel as kernel
+
+    rec, ctx = _ctx(ClosedLoopSubspaceParams(order=4, hankel_rows=20), with_u=False, n=10_000)
+    ctx = dataclasses.replace(ctx, outputs=["y0", "y1"])
+    result = KIND.compute(ctx)
+    raw = KIND.artifacts(result, ctx)["state_space.npz"]
+    assert len(raw) / 10_000 <= 200, len(raw) / 10_000
+    with np.load(io.BytesIO(raw)) as z:
+        A, B, C, T = (z[k].astype(float) for k in ("A", "B", "C", "basis_change"))
+        assert z["A"].dtype == np.float32 and len(z["sample_index"]) == 10_000
+    v0 = result.settled_index
+    r = np.ascontiguousarray(rec.r)
+    x0 = np.linalg.lstsq(result.C[v0], result.measured_output[v0] - result.measured_output[v0:].mean(0),
+                         rcond=None)[0]
+    full = kernel.simulate(result.A, result.B, result.C, result.basis_change, r, x0, v0, 10_000, True)
+    f32 = kernel.simulate(A, B, C, T, r, x0, v0, 10_000, True)
+    assert np.abs(f32 - full)[v0:].max() <= 1e-3 * np.abs(full[v0:]).max()
+    thin = KIND.artifacts(result, dataclasses.replace(ctx, params=ClosedLoopSubspaceParams(
+        order=4, hankel_rows=20, store_every=10, store_precision="float64")))["state_space.npz"]
+    with np.load(io.BytesIO(thin)) as z:
+        idx, Tk = z["sample_index"], z["basis_change"]
+        assert list(idx[:3]) == [0, 10, 20] and z["A"].dtype == np.float64
+        expect = np.eye(4)
+        for k in range(11, 21):
+            expect = result.basis_change[k] @ expect
+        np.testing.assert_allclose(Tk[2], expect, rtol=1e-10, atol=1e-12)
+    assert store_step(188_000, None) == 4 and store_step(50_000, None) == 1 and store_step(10, 3) == 3

@@ -27,11 +27,13 @@ from numpy.typing import ArrayLike
 
 from sysid._jsonable import jsonable
 from sysid._validation import choice, integer, number, signal_2d, varying
+from sysid.modes import modes_from_poles
 from sysid.subspace._kernel import initial_state, run_loop, simulate
+from sysid.subspace.batch import WEIGHTINGS, BatchSubspaceResult, batch_subspace
 from sysid.subspace.realisation import matrix_root, track_modes
 from sysid.subspace.trackers import TRACKERS
 
-__all__ = ["FORGET_DISCOUNT", "SubspaceResult", "closed_loop_subspace"]
+__all__ = ["FORGET_DISCOUNT", "BatchSubspaceResult", "SubspaceResult", "closed_loop_subspace"]
 
 # weight left to the past at a known change point (``forget_at``): 1e-2 measured best on the spring-mass
 # (0.05: slow mode 7.7 %, 0.01: 7.1 %, 0.001: the recursions lose their conditioning, > 100 %)
@@ -268,14 +270,105 @@ def _diagnose(modes: list[dict], fit: np.ndarray, unstable: int, validated: int,
     return tuple(notes)
 
 
+def _feedback_gain(R: np.ndarray, Y: np.ndarray, u: ArrayLike | None,
+                   feedback: ArrayLike | None) -> tuple[np.ndarray | None, bool]:
+    """The feedback gain ``F`` of ``u = r - F y`` (references x outputs): the given one, or estimated from
+    ``u`` by least squares (then the flag is True), or None."""
+    nr, m = R.shape[1], Y.shape[1]
+    if feedback is not None:
+        F = np.asarray(feedback, dtype=float)
+        if F.shape != (nr, m) or not np.all(np.isfinite(F)):
+            raise ValueError(f"feedback must be a finite ({nr}, {m}) matrix (references x outputs); "
+                             f"got shape {F.shape}")
+        return F, False
+    if u is None:
+        return None, False
+    U = signal_2d("u", u, R.shape[0])
+    if U.shape[1] != nr:
+        raise ValueError(f"u must have as many channels as r ({nr}); got {U.shape[1]}")
+    Yc = Y - Y.mean(axis=0)
+    return np.linalg.lstsq(Yc, (R - R.mean(axis=0)) - (U - U.mean(axis=0)), rcond=None)[0].T, True
+
+
+def _batch(R: np.ndarray, Y: np.ndarray, *, dt: float, order: int, M: int, weighting: str, mode_check: bool,
+           validation_start: float | None, u: ArrayLike | None, feedback: ArrayLike | None,
+           progress: Callable[[float], None] | None) -> BatchSubspaceResult:
+    """``closed_loop_subspace(mode="batch")`` (see :mod:`~sysid.subspace.batch`)."""
+    N, nr = R.shape
+    m = Y.shape[1]
+    v0 = None
+    if validation_start is not None:
+        t_start = number("validation_start", validation_start, minimum=0, maximum=N * dt, open_high=True)
+        v0 = int(round(t_start / dt))
+    stop = N if v0 is None else v0
+    need = 2 * M + 2 * (nr + m) * M
+    if stop < need:
+        raise ValueError(f"mode='batch' with hankel_rows={M} needs at least {need} estimation samples "
+                         f"(2 M + one Hankel column per row of the past and future); got {stop}"
+                         + ("" if v0 is None else " before validation_start"))
+    if v0 is not None and N - v0 < max(2 * M, 4 * order):
+        raise ValueError(f"validation_start leaves {N - v0} samples; the validation needs at least "
+                         f"{max(2 * M, 4 * order)}")
+    varying("r", R[:stop])
+    varying("y", Y[:stop])
+    F, F_est = _feedback_gain(R, Y, u, feedback)
+    r_std, y_std = R[:stop].std(axis=0), Y[:stop].std(axis=0)
+    Rs, Ys = R / r_std, Y / y_std
+    est = batch_subspace(Rs, Ys, dt=dt, order=order, hankel_rows=M, weighting=weighting,
+                         mode_check=mode_check, v0=v0, progress=progress)
+    if not np.all(np.isfinite(est["A"])) or not np.all(np.isfinite(est["ysim"])):
+        raise ValueError("the batch estimate produced non-finite values: the data are singular for this "
+                         "order and hankel_rows (check the excitation of r)")
+    A = est["A"]
+    B = est["B"] / r_std[:, None].T
+    C = est["C"] * y_std[:, None]
+    ysim = est["ysim"] * y_std
+    v = est["v0"]
+    ysim[:v] = np.nan
+    resid = Y - ysim
+    spread = np.linalg.norm(Y[v:] - Y[v:].mean(axis=0), axis=0)
+    fit = 100.0 * (1.0 - np.linalg.norm(resid[v:], axis=0) / spread)
+    open_loop = None
+    if F is not None:
+        ol = modes_from_poles(np.linalg.eigvals(A + B @ F @ C), dt)
+        open_loop = {"modes": [{"mean_frequency_hz": md.frequency_hz,
+                                "mean_natural_frequency_hz": md.natural_frequency_hz,
+                                "mean_damping_ratio": md.damping_ratio} for md in ol]}
+    notes = []
+    if est["dropped"]:
+        notes.append(f"the mode check dropped {len(est['dropped'])} mode(s) the data do not support "
+                     f"(dropped_modes; the order is now {A.shape[0]}): "
+                     + "; ".join(f"{d['mean_frequency_hz']:.4g} Hz: {d['reason']}" for d in est["dropped"]))
+    if np.abs(np.linalg.eigvals(A)).max(initial=0.0) >= 1.0:
+        notes.append("A has an eigenvalue on or outside the unit circle: the model is unstable and its "
+                     "free-run simulation grows; lower the order or raise hankel_rows")
+    poor = [j for j, f in enumerate(fit) if not (np.isfinite(f) and f >= POOR_FIT_PERCENT)]
+    if poor:
+        notes.append(f"the identified model reproduces outputs {poor} poorly (validation fit below "
+                     f"{POOR_FIT_PERCENT:.0f} % or not finite): check order, hankel_rows and the excitation "
+                     f"of r")
+    if v0 is None:
+        notes.append("no validation_start: the fit is measured on the estimation samples themselves")
+    params = {"mode": "batch", "order": order, "hankel_rows": M, "weighting": weighting,
+              "mode_check": mode_check, "validation_start": v * dt if v0 is not None else None}
+    return BatchSubspaceResult(
+        dt=dt, params=params, A=A, B=B, C=C, modes=est["modes"], dropped_modes=est["dropped"],
+        singular_values=est["singular_values"], estimation_stop=est["stop"], validation_start=v,
+        fit_percent=fit, time=np.arange(N) * dt, simulated_output=ysim, measured_output=Y, residuals=resid,
+        feedback=F, open_loop=open_loop, feedback_estimated=F_est,
+        info={"n_references": nr, "n_outputs": m, "n_samples": N, "order_after_check": int(A.shape[0])},
+        warnings=tuple(notes))
+
+
 def closed_loop_subspace(
     r: ArrayLike, y: ArrayLike, *, dt: float, order: int, hankel_rows: int, forgetting: float = 0.98,
     tracker: str = "api", u: ArrayLike | None = None, feedback: ArrayLike | None = None,
     projection_forgetting: float | None = None, b_route: str = "auto",
     validation_start: float | None = None, shift: int = 1, jump_detection: float | None = None,
     fast_forgetting: float | None = None, horizon: float = 0.0, forget_at: ArrayLike | None = None,
+    mode: str = "recursive", weighting: str = "cva", mode_check: bool = True,
     progress: Callable[[float], None] | None = None,
-) -> SubspaceResult:
+) -> SubspaceResult | BatchSubspaceResult:
     """Track the state-space model and pseudo-modes of a time-varying closed loop, sample by sample.
 
     Parameters
@@ -342,6 +435,18 @@ def closed_loop_subspace(
     validation_start : float, optional
         Time (s from the first sample) where the validation simulation starts; default (and at the
         earliest) the settled time. The initial state there is fitted by least squares.
+    mode : {"recursive", "batch"}
+        ``recursive`` (default): the paper's per-sample tracking. ``batch``: one time-invariant estimate
+        from the whole record (or the samples before ``validation_start``), the batch-quality answer for
+        time-invariant data (:mod:`~sysid.subspace.batch`: the projection without forgetting, past
+        instruments, ``weighting``, ``B`` by output-error least squares); the tracking parameters
+        (forgetting, tracker, ...) do not apply. Returns a :class:`BatchSubspaceResult`.
+    weighting : {"cva", "n4sid"}
+        ``mode="batch"`` only: the weighting of the SVD.
+    mode_check : bool
+        ``mode="batch"`` only (default True): drop the modes the data do not support (found again with
+        1.5x the Hankel rows, not negligible in the simulated output; :func:`~sysid.subspace.batch.
+        mode_support`) and refit; the dropped modes are listed with the reason.
     progress : callable, optional
         Called with the fraction of samples tracked so far (0-1], after each chunk of the per-sample
         loop (at most 20 calls; the modes and the validation simulation that follow take a few % more).
@@ -376,6 +481,11 @@ def closed_loop_subspace(
                                                       open_low=True)
     bf = min(0.9, 1 - 4 * (1 - forgetting)) if fast_forgetting is None else number(
         "fast_forgetting", fast_forgetting, minimum=0, maximum=1, open_low=True)
+    choice("mode", mode, ("recursive", "batch"))
+    choice("weighting", weighting, WEIGHTINGS)
+    if mode == "batch":
+        return _batch(R, Y, dt=dt, order=order, M=M, weighting=weighting, mode_check=bool(mode_check),
+                      validation_start=validation_start, u=u, feedback=feedback, progress=progress)
     choice("tracker", tracker, tuple(TRACKERS))
     horizon = number("horizon", horizon, minimum=0, maximum=N)
     if horizon and tracker != "trend":
@@ -395,25 +505,11 @@ def closed_loop_subspace(
                          f"first {settle} samples to settle; give at least {settle + 2 * M}")
     varying("r", R)
     varying("y", Y)
-    r_mean, r_std = R.mean(axis=0), R.std(axis=0)
-    y_mean, y_std = Y.mean(axis=0), Y.std(axis=0)
+    r_std, y_std = R.std(axis=0), Y.std(axis=0)
     Rs = np.ascontiguousarray(R / r_std)
     Ys = np.ascontiguousarray(Y / y_std)
 
-    F = None
-    F_est = False
-    if feedback is not None:
-        F = np.asarray(feedback, dtype=float)
-        if F.shape != (nr, m) or not np.all(np.isfinite(F)):
-            raise ValueError(f"feedback must be a finite ({nr}, {m}) matrix (references x outputs); "
-                             f"got shape {F.shape}")
-    elif u is not None:
-        U = signal_2d("u", u, N)
-        if U.shape[1] != nr:
-            raise ValueError(f"u must have as many channels as r ({nr}); got {U.shape[1]}")
-        Yc = Y - y_mean
-        F = np.linalg.lstsq(Yc, (R - r_mean) - (U - U.mean(axis=0)), rcond=None)[0].T
-        F_est = True
+    F, F_est = _feedback_gain(R, Y, u, feedback)
 
     A = np.zeros((N, order, order))
     Bs = np.zeros((N, order, nr))

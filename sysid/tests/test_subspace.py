@@ -529,3 +529,73 @@ def test_warnings_say_what_makes_the_estimates_doubtful():
     dt, r, y, *_ = _lti_arm(N=1200)
     res = closed_loop_subspace(r, y, dt=dt, order=4, hankel_rows=10, forgetting=0.995)
     assert any("settling takes" in w for w in res.warnings), res.warnings
+
+
+# ---- mode="batch": one time-invariant estimate (sysid.subspace.batch) ----
+
+@pytest.mark.parametrize("weighting", ["cva", "n4sid"])
+def test_batch_mode_recovers_the_lti_closed_loop(weighting):
+    dt, r, y, u, Acl, A1, B1, F = _lti_arm(N=4000, snr=None)
+    res = closed_loop_subspace(r, y[:, :2], dt=dt, order=4, hankel_rows=10, mode="batch", weighting=weighting,
+                               validation_start=3000 * dt)
+    assert res.A.shape == (4, 4) and res.params["mode"] == "batch" and res.estimation_stop == 3000
+    np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(res.A)),
+                               np.sort_complex(np.linalg.eigvals(Acl)), atol=1e-6)
+    C2 = np.eye(4)[:2]
+    for i in range(4):  # Markov parameters: similarity-invariant check of B and C
+        h_true = C2 @ np.linalg.matrix_power(Acl, i) @ B1
+        h_est = res.C @ np.linalg.matrix_power(res.A, i) @ res.B
+        np.testing.assert_allclose(h_est, h_true, atol=1e-3 * np.abs(h_true).max())
+    assert np.all(res.fit_percent > 99.9) and not res.dropped_modes
+    fd, _, z = pole_modes(np.linalg.eigvals(Acl), dt)
+    up = np.linalg.eigvals(Acl).imag > 0
+    got = sorted((m["mean_frequency_hz"], m["mean_damping_ratio"]) for m in res.modes)
+    np.testing.assert_allclose(got, sorted(zip(fd[up], z[up], strict=True)), rtol=1e-4)
+    assert all(m["supported"] for m in res.modes) and sum(m["share"] for m in res.modes) > 0.5
+    json.dumps(res.to_dict(include_arrays=True), allow_nan=False)
+
+
+def test_batch_mode_check_drops_a_mode_the_data_do_not_support():
+    # a 4-state closed loop at SNR 30 fitted with order 6: the third pair is noise; it moves with the
+    # Hankel rows (or carries no output) and is dropped, the refitted order-4 model keeps the true modes
+    dt, r, y, u, Acl, *_ = _lti_arm(N=6000, snr=30)
+    full = closed_loop_subspace(r, y, dt=dt, order=6, hankel_rows=10, mode="batch", mode_check=False,
+                                validation_start=4000 * dt)
+    res = closed_loop_subspace(r, y, dt=dt, order=6, hankel_rows=10, mode="batch", validation_start=4000 * dt)
+    assert len(full.modes) == 3 and not full.dropped_modes
+    assert len(res.modes) == 2 and len(res.dropped_modes) == 1 and res.A.shape == (4, 4)
+    assert res.dropped_modes[0]["reason"] and any("dropped 1 mode" in w for w in res.warnings)
+    fd, _, _ = pole_modes(np.linalg.eigvals(Acl), dt)
+    true = np.sort(fd[np.linalg.eigvals(Acl).imag > 0])
+    np.testing.assert_allclose(sorted(m["mean_frequency_hz"] for m in res.modes), true, rtol=5e-3)
+    assert np.all(res.fit_percent >= full.fit_percent - 0.5) and np.all(res.fit_percent > 90)
+
+
+def test_batch_mode_bad_input():
+    dt, r, y, *_ = _lti_arm(N=1000)
+    for kwargs, message in (({"mode": "bulk"}, "mode"), ({"mode": "batch", "weighting": "pca"}, "weighting"),
+                            ({"mode": "batch", "validation_start": 100 * dt}, "estimation samples"),
+                            ({"mode": "batch", "validation_start": 995 * dt}, "validation needs")):
+        with pytest.raises(ValueError, match=message):
+            closed_loop_subspace(r, y, dt=dt, order=4, hankel_rows=10, **kwargs)
+
+
+def _robot_arm():
+    path = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "daisy",
+                        "robot_arm.dat")
+    if not os.path.exists(path):
+        pytest.skip("DaISy robot_arm not available")
+    return np.loadtxt(path)
+
+
+def test_batch_mode_on_robot_arm_meets_the_batch_peers():
+    # DaISy robot_arm, estimation 0:600, validation 600:1024, order 6, 20 block rows
+    # (bench/subspace_peers.py):
+    # SIPPY N4SID 94.7 %, MOESP 87.2 %, CVA 90.0 %, nfoursid 94.8 %; the recursive tracker's final
+    # realisation (forgetting 1) 82.9 %
+    ra = _robot_arm()
+    res = closed_loop_subspace(ra[:, 0], ra[:, 1], dt=1.0, order=6, hankel_rows=20, mode="batch",
+                               validation_start=600.0)
+    assert res.fit_percent[0] >= 90.0, res.fit_percent
+    f = sorted(m["mean_frequency_hz"] for m in res.modes)
+    assert f[0] == pytest.approx(0.0581, abs=5e-4) and f[1] == pytest.approx(0.1268, abs=5e-4)

@@ -1,0 +1,174 @@
+"""Bench: the closed-loop subspace kind on real records against batch peers (SIPPY N4SID/MOESP/CVA, nfoursid).
+
+Every model is judged the same way on the same split: estimated on the estimation samples, then simulated
+on the validation samples from an initial state and output offsets fitted by least squares over the
+first ``max(2 M, 4 n)`` validation samples (what ``closed_loop_subspace`` does); fit
+``100 (1 - |y - y_sim| / |y - mean(y)|)`` per output; modes from the eigenvalues of ``A``.
+
+Run ours (the project's venv):      OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/subspace_peers.py
+Run the peers (a venv with numpy, scipy, pandas, sippy-unipi, nfoursid, mcap; not runtime dependencies):
+                                    OPENBLAS_NUM_THREADS=1 <venv>/bin/python bench/subspace_peers.py --peers
+Both print one table per data set; `--json PATH` also writes the figures. Data: ../shared/data (or
+$SYSID_DATA).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+DATA = Path(os.environ.get("SYSID_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
+BLOCK_ROWS = 20
+
+
+def _csv(path: Path) -> np.ndarray:
+    a = np.genfromtxt(path, delimiter=",", skip_header=1)
+    return a[:, ~np.all(np.isnan(a), axis=0)]
+
+
+def cartpole_state(path: Path) -> dict[str, np.ndarray]:
+    """The ``/cartpole/state`` messages of a cart-pole MCAP (JSON encoding) as arrays by field."""
+    from mcap.reader import make_reader
+
+    rows = []
+    with open(path, "rb") as fh:
+        for _, _channel, message in make_reader(fh).iter_messages(topics=["/cartpole/state"]):
+            rows.append(json.loads(message.data))
+    return {k: np.array([row[k] for row in rows], dtype=float) for k in rows[0]}
+
+
+def datasets() -> dict[str, dict]:
+    """name -> r (N, refs), y (N, outs), dt, est (slice), val (slice), order."""
+    out = {}
+    ra = np.loadtxt(DATA / "daisy" / "robot_arm.dat")
+    out["robot_arm"] = {"r": ra[:, :1], "y": ra[:, 1:], "dt": 1.0, "est": slice(0, 600),
+                        "val": slice(600, None), "order": 6}
+    sb = _csv(DATA / "benchmarks" / "SNLS80mV.csv")
+    out["silverbox"] = {"r": sb[:, :1], "y": sb[:, 1:2], "dt": 2**14 / 1e7, "est": slice(40_000, 50_000),
+                        "val": slice(50_000, 60_000), "order": 4}
+    cd = np.loadtxt(DATA / "daisy" / "CD_player_arm.dat")
+    out["cd_player_arm"] = {"r": cd[:, :2], "y": cd[:, 2:], "dt": 1.0, "est": slice(0, 1024),
+                            "val": slice(1024, None), "order": 4}
+    cp = cartpole_state(DATA / "mcap" / "cartpole_simulation_example.mcap")
+    out["cartpole"] = {"r": cp["cart_acceleration"][:, None],
+                       "y": np.column_stack([cp["cart_position"], cp["pole_angle"]]), "dt": 0.1,
+                       "est": slice(0, 260), "val": slice(260, None), "order": 4}
+    return out
+
+
+def modes(A: np.ndarray, dt: float) -> list[tuple[float, float]]:
+    """(damped frequency Hz, damping ratio) of the complex pole pairs of ``A``, by frequency."""
+    lam = np.linalg.eigvals(A)
+    s = np.log(lam[lam.imag > 1e-9 * np.maximum(1, np.abs(lam))].astype(complex)) / dt
+    return sorted((float(abs(v.imag) / (2 * np.pi)), float(-v.real / abs(v))) for v in s)
+
+
+def validation_fit(A, B, C, D, r: np.ndarray, y: np.ndarray, rows: int) -> np.ndarray:
+    """Fit % per output of ``x+ = A x + B r``, ``y = C x + D r`` on (r, y), initial state and offsets by
+    least squares over the first ``max(2 rows, 4 n)`` samples, then the mean error removed."""
+    n, m = A.shape[0], C.shape[0]
+    N = len(r)
+    L = min(N, max(2 * rows, 4 * n))
+
+    def sim(x0, with_input):
+        x = x0.copy()
+        out = np.empty((N, m))
+        for t in range(N):
+            out[t] = C @ x + (D @ r[t] if with_input else 0)
+            x = A @ x + (B @ r[t] if with_input else 0)
+        return out
+
+    forced = sim(np.zeros(n), True)
+    free = np.column_stack([sim(np.eye(n)[i], False)[:L].ravel() for i in range(n)])
+    Phi = np.hstack([free, np.kron(np.ones((L, 1)), np.eye(m))])
+    sol = np.linalg.lstsq(Phi, (y[:L] - forced[:L]).ravel(), rcond=None)[0]
+    ysim = forced + sim(sol[:n], False)
+    ysim += (y - ysim).mean(axis=0)
+    return 100 * (1 - np.linalg.norm(y - ysim, axis=0) / np.linalg.norm(y - y.mean(axis=0), axis=0))
+
+
+def peers(d: dict) -> dict[str, dict]:
+    from sippy_unipi import system_identification
+
+    r_est, y_est = d["r"][d["est"]], d["y"][d["est"]]
+    r_val, y_val = d["r"][d["val"]], d["y"][d["val"]]
+    res = {}
+    for method in ("N4SID", "MOESP", "CVA"):
+        t0 = time.perf_counter()
+        sys_ = system_identification(y_est.T.copy(), r_est.T.copy(), method, SS_fixed_order=d["order"],
+                                     SS_f=BLOCK_ROWS, SS_p=BLOCK_ROWS, centering="MeanVal")
+        el = time.perf_counter() - t0
+        A, B, C, D = (np.asarray(sys_.A), np.asarray(sys_.B), np.asarray(sys_.C), np.asarray(sys_.D))
+        res[f"sippy_{method}"] = {"fit": validation_fit(A, B, C, D, r_val, y_val, BLOCK_ROWS).tolist(),
+                                  "modes": modes(A, d["dt"]), "seconds": el}
+    if len(r_est) <= 12_000:  # nfoursid's full SVD builds an N x N matrix
+        import pandas as pd
+        from nfoursid.nfoursid import NFourSID
+
+        cols_r = [f"r{i}" for i in range(r_est.shape[1])]
+        cols_y = [f"y{i}" for i in range(y_est.shape[1])]
+        df = pd.DataFrame(np.hstack([r_est - r_est.mean(0), y_est - y_est.mean(0)]), columns=cols_r + cols_y)
+        t0 = time.perf_counter()
+        nf = NFourSID(df, output_columns=cols_y, input_columns=cols_r, num_block_rows=BLOCK_ROWS)
+        nf.subspace_identification()
+        ss, _ = nf.system_identification(rank=d["order"])
+        el = time.perf_counter() - t0
+        res["nfoursid"] = {"fit": validation_fit(ss.a, ss.b, ss.c, ss.d, r_val, y_val, BLOCK_ROWS).tolist(),
+                           "modes": modes(ss.a, d["dt"]), "seconds": el}
+    return res
+
+
+def ours(d: dict) -> dict[str, dict]:
+    from sysid.subspace import closed_loop_subspace
+
+    res = {}
+    n_est = d["est"].stop - (d["est"].start or 0)
+    sl = slice(d["est"].start, d["val"].stop)
+    r, y = d["r"][sl], d["y"][sl]
+    settings = {
+        "batch": {"mode": "batch"},
+        "batch_checked": {"mode": "batch", "mode_check": True},
+        "recursive_f1": {"forgetting": 1.0},
+    }
+    for name, kw in settings.items():
+        t0 = time.perf_counter()
+        out = closed_loop_subspace(r, y, dt=d["dt"], order=d["order"], hankel_rows=BLOCK_ROWS,
+                                   validation_start=n_est * d["dt"], **kw)
+        el = time.perf_counter() - t0
+        if out.A.ndim == 2:  # batch: one realisation
+            A, B, C = out.A, out.B, out.C
+        else:  # recursive: the realisation at the end of the estimation samples
+            A, B, C = out.A[n_est - 1], out.B[n_est - 1], out.C[n_est - 1]
+        fit = validation_fit(A, B, C, np.zeros((C.shape[0], B.shape[1])), d["r"][d["val"]], d["y"][d["val"]],
+                             BLOCK_ROWS)
+        res[name] = {"fit": fit.tolist(), "own_fit": np.asarray(out.fit_percent).tolist(),
+                     "modes": modes(A, d["dt"]), "seconds": el, "warnings": list(out.warnings)}
+    return res
+
+
+def main() -> None:
+    run_peers = "--peers" in sys.argv
+    figures = {}
+    for name, d in datasets().items():
+        res = peers(d) if run_peers else ours(d)
+        figures[name] = res
+        print(f"{name}: order {d['order']}, {BLOCK_ROWS} block rows, estimation "
+              f"{d['est'].start}:{d['est'].stop}, validation {d['val'].start}:{d['val'].stop}")
+        for k, v in res.items():
+            ms = ", ".join(f"{f:.4g} Hz/{z:.3g}" for f, z in v["modes"])
+            print(f"  {k:<14} fit {np.round(v['fit'], 1)}  {v['seconds']:.2f} s  modes {ms}")
+            for w in v.get("warnings", []):
+                print(f"      warning: {w[:150]}")
+    if "--json" in sys.argv:
+        Path(sys.argv[sys.argv.index("--json") + 1]).write_text(json.dumps(figures, indent=1))
+
+
+if __name__ == "__main__":
+    main()
