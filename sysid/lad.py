@@ -77,8 +77,13 @@ def _nonneg_mask(nonnegative: bool | np.ndarray, k: int) -> np.ndarray:
 
 
 def _check_status(res, what: str) -> None:
+    """A ``ValueError`` naming HiGHS' status: the LAD LP is always feasible and bounded in exact
+    arithmetic, so a failure means the regressor columns are numerically (near-)collinear."""
     if res.status != 0:
-        raise RuntimeError(f"HiGHS could not solve the {what} LAD linear program: {res.message}")
+        raise ValueError(
+            f"HiGHS could not solve the {what} LAD linear program (status {res.status}: {res.message}); "
+            "the regressor columns are numerically (near-)collinear or badly scaled"
+        )
 
 
 def _solve_dual(
@@ -175,6 +180,11 @@ def lad(
     -------
     LadSolution
         Coefficients, objective, residual and what ran.
+
+    Raises
+    ------
+    ValueError
+        For bad input, and when HiGHS cannot solve the LP (its status and message are named).
     """
     X = signal_2d("X", X)
     r = signal("r", r, n_samples=X.shape[0])
@@ -183,19 +193,25 @@ def lad(
         raise ValueError(f"LAD needs at least as many rows as coefficients ({N} < {k})")
     method = choice("method", method, ("dual", "primal"))
     mask = _nonneg_mask(nonnegative, k)
-    # Column scaling to unit rms: the L1 objective is unchanged, theta_scaled = theta * scale.
-    scale = np.sqrt(np.mean(X * X, axis=0))
-    scale[scale == 0] = 1.0
-    Xs = X / scale
+    # Column scaling to unit rms: the L1 objective is unchanged, theta_scaled = theta * scale. The
+    # right-hand side is scaled to unit mean |r| (the objective by 1 / r_scale): HiGHS' tolerances are
+    # absolute, and a thrice-integrated record of 800 s has |r| ~ 1e7 (dual simplex then stops with
+    # "numerical difficulties").
+    r_full = r
+    r_scale = float(np.mean(np.abs(r))) or 1.0
+    r = r / r_scale
+    scale = np.sqrt(np.mean(X * X, axis=0)) / r_scale
+    scale[scale == 0] = 1.0 / r_scale
+    Xs = X / (scale * r_scale)
 
     if method == "primal":
-        return _solution(X, r, _solve_primal(Xs, r, mask) / scale, "primal", N, 1)
+        return _solution(X, r_full, _solve_primal(Xs, r, mask) / scale, "primal", N, 1)
 
     lp_method = "highs-ds" if N <= _DS_MAX_ROWS else "highs-ipm"
     if glob is None:
         glob = N > _GLOB_MIN_ROWS
     if not glob:
-        return _solution(X, r, _solve_dual(Xs, r, mask, np.zeros(k), lp_method) / scale, "dual", N, 1)
+        return _solution(X, r_full, _solve_dual(Xs, r, mask, np.zeros(k), lp_method) / scale, "dual", N, 1)
 
     # Row globbing (Portnoy & Koenker 1997): keep the M rows nearest an IRLS fit in the LP.
     theta0 = _irls(Xs, r, mask)
@@ -235,7 +251,7 @@ def lad(
             inside = np.zeros(N, dtype=bool)
             inside[np.argsort(np.abs(e))[:M]] = True
             s = np.sign(e)
-    return _solution(X, r, theta_s / scale, "dual+glob", int(mid.size), rounds)
+    return _solution(X, r_full, theta_s / scale, "dual+glob", int(mid.size), rounds)
 
 
 def _solution(

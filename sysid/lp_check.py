@@ -85,7 +85,21 @@ MAX_ORDER = 12
 # Zero rule 2 (see the module docstring): trailing terms whose removal raises the L1 objective by at most
 # zero_tol of the largest term *and* by at most this share of the over-parameterised fit's own objective
 # are zero (the terms explain no more of the equation than noise-fitting does).
-NOISE_SHARE = 0.1
+NOISE_SHARE = 1.0
+# ... unless the rise is below this share of the largest term: the level of the spline rule's integration
+# error on noise-free records, where the over-parameterised terms fit that error and the objective ratio
+# says nothing (S2z noise-free: the true order's rise is ~1e-5 of the largest term but 1-2x the objective;
+# a real term's is > 0.1). The paper's a_3, the smallest real term tested, rises by 6e-3.
+INTEGRATION_FLOOR = 1e-4
+DETRENDS = ("auto", "mean", "initial", "none")
+# detrend="initial" subtracts the mean of this many first samples (the level the record starts from).
+INITIAL_SAMPLES = 5
+# "auto" treats a record as starting at rest when |y[0]| is at most this share of max |y|.
+AT_REST_SHARE = 0.01
+# Warnings: a pole and a zero this close (relative to the larger magnitude) nearly cancel; a fit below
+# this many percent is poor.
+CANCEL_SHARE = 0.05
+POOR_FIT_PERCENT = 50.0
 # The SVF has one order more than p, so every term of the filtered equation, the top derivative a_p
 # included, has relative degree >= 1: an output spike then leaves a smooth bump in each column, and the
 # over-parameterised L1 fit gains nothing by tilting a(s) towards the filter's denominator (which would
@@ -128,9 +142,14 @@ class LpRefit:
 class LpCheckResult:
     """Result of :func:`lp_check`. ``to_dict()`` gives the JSON document (contract names from issue 5).
 
+    ``detrend`` is the rule applied ("auto" resolved), ``offsets`` the levels removed from u and y, and
+    ``warnings`` what the caller should know before trusting the order (static or improper model,
+    unstable refit, a near-cancelling pole-zero pair, a poor fit, offsets left in the record, an order
+    that may be too low).
+
     The arrays for the service's curves are attributes outside ``to_dict``: ``time``, ``equation_error``
     (of the over-parameterised fit), ``measured_output``, ``simulated_output`` (the refit model's response
-    to the same input by ``scipy.signal.lsim``, plus its estimated free response with
+    to the same input by ``scipy.signal.lsim``, offsets put back, plus its estimated free response with
     ``initial_conditions="estimate"``; the over-parameterised model's when ``refit=False``), and
     ``coefficient_labels`` / ``coefficients_overparameterised`` / ``coefficients_refit`` (refit values
     at the same labels, 0 where the refit dropped the term).
@@ -158,6 +177,9 @@ class LpCheckResult:
     dt: float
     n_samples: int
     solver: dict[str, Any]
+    detrend: str
+    offsets: dict[str, float]
+    warnings: tuple[str, ...]
     time: np.ndarray = field(repr=False, compare=False)
     equation_error: np.ndarray = field(repr=False, compare=False)
     measured_output: np.ndarray = field(repr=False, compare=False)
@@ -192,6 +214,9 @@ class LpCheckResult:
                 "dt": self.dt,
                 "n_samples": self.n_samples,
                 "solver": self.solver,
+                "detrend": self.detrend,
+                "offsets": self.offsets,
+                "warnings": list(self.warnings),
             }
         )
 
@@ -217,17 +242,22 @@ def _top_order(rel_desc: np.ndarray, top: int, zero_tol: float, floor: int) -> i
 
 
 def _detect_order(
-    over: Any, fit: Callable[[int, int], Any], p: int, q: int, zero_tol: float
+    over: Any, fit: Callable[[int, int], Any], p: int, q: int, zero_tol: float, proper: bool
 ) -> tuple[int, int, list[dict[str, Any]], dict[tuple[int, int], Any]]:
     """Detected order (n, r) by the two zero rules (module docstring, "Zero test").
 
     ``over`` is the over-parameterised fit, ``fit(n, r)`` fits a candidate order on the same equation
     rows. Rule 1 (size) scans the over-parameterised coefficients; rule 2 (the fit without them is as
-    good) then steps down further, a-side first, then b-side, and again while either moves. Returns
-    (n, r), the order tests (one per candidate solved) and the fits solved, by order.
+    good) then steps down further, a-side first, then b-side, and again while either moves. With
+    ``proper`` (continuous domain) no candidate has ``r > n``: the a-side waits for the b-side, and a
+    size-rule start with ``r > n`` is raised to ``n = r`` (an improper model is never detected when a
+    proper one is as good). Returns (n, r), the order tests (one per candidate solved) and the fits
+    solved, by order.
     """
     n = _top_order(over.rel_a, p, zero_tol, floor=0)
     r = _top_order(over.rel_b[::-1], q, zero_tol, floor=0)
+    if proper:
+        n = max(n, r)
     fits: dict[tuple[int, int], Any] = {(p, q): over}
     tests: list[dict[str, Any]] = []
     s_over = float(over.objective)
@@ -239,7 +269,7 @@ def _detect_order(
         rise = max(float(fits[(nc, rc)].objective) - s_over, 0.0)
         vs_term = rise / scale if scale > 0 else float("inf")
         vs_obj = rise / s_over if s_over > 0 else (0.0 if rise == 0 else float("inf"))
-        ok = vs_term <= zero_tol and vs_obj <= NOISE_SHARE
+        ok = vs_term <= zero_tol and (vs_obj <= NOISE_SHARE or vs_term <= INTEGRATION_FLOOR)
         tests.append(
             {
                 "n": nc,
@@ -255,7 +285,7 @@ def _detect_order(
     moved, failed = True, set()
     while moved:
         moved = False
-        while n > 0 and (n - 1, r) not in failed:
+        while n > (r if proper else 0) and (n - 1, r) not in failed:
             if not as_good(n - 1, r):
                 failed.add((n - 1, r))
                 break
@@ -331,7 +361,9 @@ def _ct_data(
     )
 
 
-def _ct_design(d: _CtData, n: int, r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
+def _ct_design(
+    d: _CtData, n: int, r: int, same_rows: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
     """The LP's matrix for ``sum_{i<=n} a_i y^(i) = sum_{j<=r} b_j u^(j)`` through the order-P filter.
 
     Returns ``X`` (columns ``a~_n .. a~_0, b~_1 .. b~_r``, then initial-condition terms), the target
@@ -340,10 +372,13 @@ def _ct_design(d: _CtData, n: int, r: int) -> tuple[np.ndarray, np.ndarray, np.n
     P is the filter (integration) order of the over-parameterised fit for the SVF -- keeping the filter
     and dropping only the zero terms: the refit then weights the equation error as the first fit did (at
     P = n the filter passes more output noise into the top derivative and the equation-error bias of a
-    lightly damped system grows ten-fold) -- and ``max(n, r)`` for plain integration, as in the paper.
+    lightly damped system grows ten-fold) -- and ``max(n, r)`` for plain integration, as in the paper,
+    unless ``same_rows``: the order tests integrate every candidate as often as the over-parameterised
+    fit, so that their objectives compare (a once-integrated equation's errors are not a thrice-integrated
+    one's).
     """
     lam = d.lam
-    P = d.order if lam > 0 else max(n, r, 1)
+    P = d.order if lam > 0 or same_rows else max(n, r, 1)
     Dy = filtered_derivatives(d.Zy, lam, P, n)
     Du = filtered_derivatives(d.Zu, lam, P, r)
     cols = [Dy[i] for i in range(n, -1, -1)] + [-Du[j] for j in range(1, r + 1)]
@@ -361,11 +396,19 @@ def _ct_design(d: _CtData, n: int, r: int) -> tuple[np.ndarray, np.ndarray, np.n
     return X, target, mask, n_model, P
 
 
-def _fit_ct(d: _CtData, n: int, r: int) -> _CtFit:
+def _lad(X: np.ndarray, target: np.ndarray, nonnegative: Any, n: int, r: int) -> Any:
+    """:func:`sysid.lad.lad`, its solver failures named with the candidate orders."""
+    try:
+        return lad(X, target, nonnegative=nonnegative)
+    except ValueError as exc:
+        raise ValueError(f"LP check at orders (n={n}, r={r}): {exc}") from exc
+
+
+def _fit_ct(d: _CtData, n: int, r: int, same_rows: bool = False) -> _CtFit:
     """L1 fit of the filtered equation of orders (n, r) (see :func:`_ct_design`)."""
     lam = d.lam
-    X, target, mask, n_model, P = _ct_design(d, n, r)
-    sol = lad(X, target, nonnegative=mask)
+    X, target, mask, n_model, P = _ct_design(d, n, r, same_rows)
+    sol = _lad(X, target, mask, n, r)
     theta = sol.coef
     # Scaled -> physical coefficients: a_i = a~_i / lambda^i, b_j = b~_j / lambda^j (lambda > 0).
     pw_a = np.arange(n, -1, -1)
@@ -490,7 +533,7 @@ def _fit_dt(
     rows = slice(m, N)
     X = regressor_matrix(u, y, n, r + 1, 0, m)  # [-y(k-1) .. -y(k-n), u(k) .. u(k-r)]
     target = y[rows]
-    sol = lad(X, target, nonnegative=nonnegative)
+    sol = _lad(X, target, nonnegative, n, r)
     theta = sol.coef
     terms = np.abs(theta) * _size(X)
     ref = max(float(terms.max(initial=0.0)), float(_size(target[:, None])[0])) or 1.0
@@ -560,6 +603,83 @@ def _filter_bandwidth(path: str, bandwidth_hz: Any, y: np.ndarray, dt: float) ->
     return bw, 2.0 * np.pi * bw
 
 
+def _at_rest(y: np.ndarray) -> bool:
+    return bool(abs(y[0]) <= AT_REST_SHARE * np.max(np.abs(y)))
+
+
+def _offsets(
+    u: np.ndarray, y: np.ndarray, detrend: str, estimate_ic: bool = False
+) -> tuple[str, float, float]:
+    """The rule applied ("auto" resolved) and the levels it removes from u and y."""
+    if detrend == "auto":
+        head = slice(0, INITIAL_SAMPLES)
+        still = all(np.ptp(x[head]) <= AT_REST_SHARE * max(np.ptp(x), 1e-300) for x in (u, y))
+        rest = _at_rest(y) or estimate_ic
+        detrend = "none" if rest else ("initial" if still else "mean")
+    if detrend == "none":
+        return detrend, 0.0, 0.0
+    if detrend == "mean":
+        return detrend, float(u.mean()), float(y.mean())
+    return detrend, float(u[:INITIAL_SAMPLES].mean()), float(y[:INITIAL_SAMPLES].mean())
+
+
+def _near_cancelling(poles: np.ndarray, zeros: np.ndarray) -> list[tuple[complex, complex]]:
+    """(pole, zero) pairs closer than CANCEL_SHARE of the larger magnitude."""
+    pairs = []
+    for z in zeros:
+        if poles.size:
+            pole = poles[np.argmin(np.abs(poles - z))]
+            if abs(pole - z) <= CANCEL_SHARE * max(abs(pole), abs(z)):
+                pairs.append((complex(pole), complex(z)))
+    return pairs
+
+
+def _warnings(
+    refit: LpRefit, n: int, r: int, too_low: bool, domain: str, detrend: str, path: str | None,
+    initial_conditions: str, y: np.ndarray, y_raw: np.ndarray, y_off: float, refitted: bool,
+) -> list[str]:
+    """What the caller should know before trusting the detected order and the model."""
+    what = "refit" if refitted else "over-parameterised model"
+    notes = []
+    if too_low:
+        notes.append(
+            "the highest assumed term is not zero: the true order may be higher than assumed; raise p "
+            "and q (keeping q <= p) and run again"
+        )
+    if n == 0:
+        notes.append("the detected model is static (n = 0): no dynamics were found at these settings")
+    elif domain == "continuous" and r > n:
+        notes.append(f"the detected model is improper (r = {r} > n = {n}): it cannot be simulated")
+    if not refit.stable:
+        notes.append(f"the {what} is unstable (poles {_fmt(refit.poles[refit.poles.real >= 0])})")
+    for pole, zero in _near_cancelling(refit.poles, refit.zeros):
+        notes.append(
+            f"the {what} has a near-cancelling pole-zero pair (pole {_fmt([pole])}, zero {_fmt([zero])}): "
+            "its order is likely too high"
+        )
+    fit = refit.fit_percent
+    if not np.isfinite(fit):
+        notes.append(f"the {what}'s simulation diverges or cannot be computed: fit_percent is null")
+    elif fit < POOR_FIT_PERCENT:
+        notes.append(f"the {what} fits poorly ({fit:.1f} % simulation fit)")
+    if detrend == "none" and not _at_rest(y_raw):
+        notes.append(
+            f"the record does not start at rest (y[0] = {y_raw[0]:.4g}, mean {y_raw.mean():.4g}) and "
+            "detrend='none': offsets become dynamics; use detrend='mean' or 'initial'"
+        )
+    elif path == "integral" and initial_conditions == "zero" and not _at_rest(y):
+        notes.append(
+            f"after detrend={detrend!r} the record does not start at rest (y[0] - offset = {y[0]:.4g}), "
+            "which plain integration from t = 0 assumes: consider detrend='initial' or "
+            "initial_conditions='estimate'"
+        )
+    return notes
+
+
+def _fmt(values: Any) -> str:
+    return ", ".join(f"{complex(v).real:.4g}{complex(v).imag:+.4g}j" for v in values)
+
+
 def lp_check(
     u: Any,
     y: Any,
@@ -576,6 +696,7 @@ def lp_check(
     domain: str = "continuous",
     filter: str = "auto",
     bandwidth_hz: float | None = None,
+    detrend: str = "auto",
 ) -> LpCheckResult:
     """Identify a continuous-time (or discrete ARX) model by L1 linear programming and detect its order.
 
@@ -614,6 +735,14 @@ def lp_check(
     bandwidth_hz : float, optional
         SVF cut-off ``lambda / 2 pi`` in Hz. Default: twice the frequency below which 99 % of the output's
         power lies (see :func:`sysid.integral_filters.default_bandwidth_hz`).
+    detrend : {"auto", "mean", "initial", "none"}
+        Levels removed from u and y before fitting, so that offsets do not become dynamics: ``"mean"``,
+        ``"initial"`` (the mean of the first 5 samples: a record that starts in a steady state then
+        starts at rest), or ``"none"``. ``"auto"`` (default): ``"none"`` when the record starts at rest
+        (``|y[0]| <= 1 %`` of ``max |y|``, as a step response from rest does) or with
+        ``initial_conditions="estimate"`` (the free response is modelled), else ``"initial"`` when u
+        and y hold still over the first 5 samples, else ``"mean"``. The model is of the detrended
+        signals; ``simulated_output`` and ``offsets`` put the levels back.
 
     Returns
     -------
@@ -627,9 +756,8 @@ def lp_check(
     Raises
     ------
     ValueError
-        For bad input (shapes, non-finite samples, orders, option names, too few samples, flat output).
-    RuntimeError
-        When HiGHS cannot solve the linear program.
+        For bad input (shapes, non-finite samples, orders, option names, too few samples, flat output),
+        and when HiGHS cannot solve a linear program (the message names the orders and HiGHS' status).
     """
     u, y = siso_record(u, y)
     dt = number("dt", dt, minimum=0, open_low=True)
@@ -644,6 +772,7 @@ def lp_check(
     integration = choice("integration", integration, INTEGRATION_RULES)
     initial_conditions = choice("initial_conditions", initial_conditions, ("zero", "estimate"))
     filter = choice("filter", filter, FILTERS)
+    detrend = choice("detrend", detrend, DETRENDS)
     nonnegative = boolean("nonnegative", nonnegative)
     refit = boolean("refit", refit)
     zero_tol = number("zero_tol", zero_tol, minimum=0, maximum=1, open_high=True)
@@ -658,35 +787,49 @@ def lp_check(
     if np.ptp(u) == 0 and not np.any(u):
         raise ValueError("u is zero everywhere: the input does not excite the system")
     t = dt * np.arange(N)
+    y_raw = y
+    detrend, u_off, y_off = _offsets(u, y, detrend, initial_conditions == "estimate")
+    u, y = u - u_off, y - y_off
+    if not np.any(u):
+        raise ValueError(f"u is zero after detrend={detrend!r}: the input does not excite the system")
 
     if domain == "discrete":
         over = _fit_dt(u, y, p, q, nonnegative)
         m_over = max(p, q)
         n, r, tests, _ = _detect_order(
-            over, lambda nc, rc: _fit_dt(u, y, nc, rc, nonnegative, first_row=m_over), p, q, zero_tol
+            over, lambda nc, rc: _fit_dt(u, y, nc, rc, nonnegative, first_row=m_over), p, q, zero_tol,
+            proper=False,
         )
         too_low = bool(n == p or r == q)
         # the refit on every row its lags allow (the order tests used the over-parameterised rows)
         fit_final = _fit_dt(u, y, n, r, nonnegative) if refit else over
         ref_obj, y_sim = _refit_dt(fit_final, u, y, dt)
+        path = None
         labels = [f"a{i}" for i in range(0, p + 1)] + [f"b{j}" for j in range(q + 1)]
         a_slot = slice(0, fit_final.a.size)  # labels a0 .. ap: the refit's a fills the first slots
-        integration_used, path, bw, ic_terms = None, None, None, None
+        integration_used, bw, ic_terms = None, None, None
         relative_a = np.concatenate([[1.0], over.rel_a[::-1]])
     else:
         path = filter if filter != "auto" else ("integral" if N <= AUTO_INTEGRAL_MAX_SAMPLES else "svf")
         bw, lam = _filter_bandwidth(path, bandwidth_hz, y, dt)
         data = _ct_data(u, y, dt, p, lam, integration, b0, initial_conditions == "estimate", nonnegative)
         over = _fit_ct(data, p, q)
-        n, r, tests, fits = _detect_order(over, lambda nc, rc: _fit_ct(data, nc, rc), p, q, zero_tol)
+        n, r, tests, fits = _detect_order(
+            over, lambda nc, rc: _fit_ct(data, nc, rc, same_rows=True), p, q, zero_tol, proper=True
+        )
         too_low = bool(n == p or (q > 0 and r == q))
-        fit_final = (fits.get((n, r)) or _fit_ct(data, n, r)) if refit else over
+        # the refit: the order test's fit for the SVF; integrated max(n, r) times (the paper) otherwise
+        reuse = fits.get((n, r)) if lam > 0 else (over if (n, r) == (p, q) else None)
+        fit_final = (reuse or _fit_ct(data, n, r)) if refit else over
         ref_obj, y_sim = _refit_ct(fit_final, u, y, t, lam)
         labels = [f"a{i}" for i in range(p, -1, -1)] + [f"b{j}" for j in range(q + 1)]
         a_slot = slice(p + 1 - fit_final.a.size, p + 1)  # labels ap .. a0: the refit's a fills the last
         integration_used, ic_terms = integration, over.gamma
         relative_a = over.rel_a
 
+    notes = _warnings(
+        ref_obj, n, r, too_low, domain, detrend, path, initial_conditions, y, y_raw, y_off, refit
+    )
     over_vec = np.concatenate([over.a, over.b])
     ref_vec = np.zeros_like(over_vec)
     ref_vec[a_slot] = fit_final.a
@@ -714,10 +857,13 @@ def lp_check(
         dt=dt,
         n_samples=N,
         solver=over.solver,
+        detrend=detrend,
+        offsets={"u": float(u_off), "y": float(y_off)},
+        warnings=tuple(notes),
         time=t,
         equation_error=over.equation_error,
-        measured_output=y,
-        simulated_output=y_sim,
+        measured_output=y_raw,
+        simulated_output=y_sim + y_off,
         coefficient_labels=labels,
         coefficients_overparameterised=over_vec,
         coefficients_refit=ref_vec,

@@ -51,6 +51,14 @@ class LpCheckParams(KindParams):
     bandwidth_hz: float | None = Field(
         None, gt=0, description="SVF cut-off in Hz; default from the output's 99 % power bandwidth."
     )
+    detrend: Literal["auto", "mean", "initial", "none"] = Field(
+        "auto",
+        description=(
+            "Levels removed from u and y before fitting: mean, initial (mean of the first 5 samples), none;"
+            " auto: none for a record starting at rest (or with initial_conditions=estimate), initial when"
+            " it starts still, else mean."
+        ),
+    )
 
     @model_validator(mode="after")
     def _orders(self) -> LpCheckParams:

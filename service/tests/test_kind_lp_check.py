@@ -51,6 +51,7 @@ def test_params_defaults_are_the_library_defaults():
         "domain": "continuous",
         "filter": "auto",
         "bandwidth_hz": None,
+        "detrend": "auto",
     }
     with pytest.raises(ValidationError, match="must not exceed p"):
         LpCheckParams(p=2, q=3)

@@ -237,7 +237,7 @@ def test_paper_a3_is_small_but_not_noise():
 def test_not_at_rest_estimate_within_3_percent_zero_is_not():
     u, y = _record(N=500, seed=0, x0=[0.3, -0.2])
     yn = _noisy(y, 0.01, seed=7)
-    zero = lp_check(u, yn, dt=0.02, p=2, q=1, b0=B0, filter="svf")
+    zero = lp_check(u, yn, dt=0.02, p=2, q=1, b0=B0, filter="svf", detrend="none")
     est = lp_check(u, yn, dt=0.02, p=2, q=1, b0=B0, filter="svf", initial_conditions="estimate")
     assert _max_rel_err(zero.refit.a, zero.refit.b, A_TRUE, _b_true()) > 0.03
     assert _max_rel_err(est.refit.a, est.refit.b, A_TRUE, _b_true()) < 0.03
@@ -248,8 +248,8 @@ def test_not_at_rest_estimate_within_3_percent_zero_is_not():
 def test_not_at_rest_plain_integration_noise_free():
     u, y = _record(N=300, seed=0, x0=[0.3, -0.2])
     est = lp_check(u, y, dt=0.02, p=2, q=1, b0=B0, initial_conditions="estimate")
-    zero = lp_check(u, y, dt=0.02, p=2, q=1, b0=B0)
-    assert est.filter == "integral"
+    zero = lp_check(u, y, dt=0.02, p=2, q=1, b0=B0, detrend="none")
+    assert est.filter == "integral" and est.detrend == "none"
     assert _max_rel_err(est.refit.a, est.refit.b, A_TRUE, _b_true()) < 1e-3
     assert np.max(np.abs(zero.a / A_TRUE - 1)) > 0.5
     # the simulated output includes the estimated free response
@@ -522,3 +522,69 @@ if __name__ == "__main__":
         detection_sweep(int(sys.argv[2]) if len(sys.argv) > 2 else 10)
     else:
         outlier_figures(int(sys.argv[1]) if len(sys.argv) > 1 else 40)
+
+
+# --------------------------------------------------------------------------------------------------
+# issue 13: both p and q above the truth, offsets, short records, warnings (the whole accuracy table is
+# bench/lp_check_orders.py; this is a representative subset of its cells and seeds)
+
+
+def _orders_bench():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "bench" / "lp_check_orders.py"
+    spec = importlib.util.spec_from_file_location("lp_check_orders", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize(
+    ("system", "p", "q", "noise"),
+    [("S3", 6, 3, 0.0), ("S3", 8, 4, 0.05), ("S2z", 8, 4, 0.0), ("S2z", 6, 3, 0.01)],
+)
+def test_both_orders_too_high_find_the_true_order(system, p, q, noise):
+    bench = _orders_bench()
+    truth = bench.SYSTEMS[system][1]
+    for seed in range(2):
+        u, y = bench.record(system, seed, noise)
+        res = lp_check(u, y, dt=bench.DT, p=p, q=q, b0=bench.b0_of(system))
+        assert (res.detected_order["n"], res.detected_order["r"]) == truth
+        assert res.order_too_low is False and res.refit.stable and res.warnings == ()
+        assert res.refit.fit_percent > 100 * (1 - 2 * noise) - 1
+
+
+def test_order_too_low_means_raising_p_and_q_finds_the_order():
+    bench = _orders_bench()
+    u, y = bench.record("S3", 0, 0.01)
+    low = lp_check(u, y, dt=bench.DT, p=2, q=1, b0=bench.b0_of("S3"))
+    assert low.order_too_low and any("raise p" in w for w in low.warnings)
+    high = lp_check(u, y, dt=bench.DT, p=4, q=2, b0=bench.b0_of("S3"))
+    assert high.order_too_low is False and high.detected_order == {"n": 3, "r": 0}
+
+
+def _daisy(name):
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
+    return np.loadtxt(root / "daisy" / f"{name}.dat")
+
+
+def test_solver_trouble_on_a_long_plain_integral_is_gone():
+    # 400 samples of 2 s integrated 4 times: |target| ~ 1e7, which made HiGHS' dual simplex give up
+    # ("numerical difficulties") before lad scaled the right-hand side.
+    h = _daisy("heating_system")
+    res = lp_check(h[:400, 1], h[:400, 2], dt=2.0, p=4, q=2)
+    assert res.filter == "integral" and res.detrend == "mean" and res.refit is not None
+
+
+def test_offsets_warn_without_detrend_and_are_put_back():
+    u, y = _record(N=600, seed=0)
+    res = lp_check(u + 3.0, y + 10.0, dt=0.02, p=3, q=1, b0=B0, detrend="none")
+    assert any("does not start at rest" in w for w in res.warnings)
+    det = lp_check(u + 3.0, y + 10.0, dt=0.02, p=3, q=1, b0=B0)
+    assert det.detrend == "mean" and det.offsets["y"] == pytest.approx(np.mean(y) + 10.0)
+    assert det.to_dict()["warnings"] == list(det.warnings)
+    # the simulated curve is of the raw record: the offsets are put back
+    assert np.mean(det.simulated_output) == pytest.approx(np.mean(y) + 10.0, rel=0.05)
