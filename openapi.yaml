@@ -69,7 +69,7 @@ paths:
       tags:
       - records
       summary: Upload a record
-      description: Upload a record as JSON, CSV, MCAP or a multipart form with a ``file`` part.
+      description: Upload a record in one of the formats of the README's table, raw or as a multipart ``file`` part.
       operationId: upload_record_v1_records_post
       security:
       - HTTPBearer: []
@@ -125,9 +125,68 @@ paths:
           anyOf:
           - type: string
           - type: 'null'
-          description: 'CSV: name of the time column (default time or t).'
+          description: 'Tables: name of the time column (default time or t).'
           title: Time Column
-        description: 'CSV: name of the time column (default time or t).'
+        description: 'Tables: name of the time column (default time or t).'
+      - name: names
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 20000
+          - type: 'null'
+          description: 'Tables: comma-separated channel names for the columns (replacing a header row or the default c0, c1,
+            ...).'
+          title: Names
+        description: 'Tables: comma-separated channel names for the columns (replacing a header row or the default c0, c1,
+          ...).'
+      - name: columns
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 20000
+          - type: 'null'
+          description: 'Tables: comma-separated names of the channels to keep.'
+          title: Columns
+        description: 'Tables: comma-separated names of the channels to keep.'
+      - name: topics
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 20000
+          - type: 'null'
+          description: 'MCAP: comma-separated topics to read (default all).'
+          title: Topics
+        description: 'MCAP: comma-separated topics to read (default all).'
+      - name: fields
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 20000
+          - type: 'null'
+          description: 'MCAP: comma-separated fields (or channel names topic/field) to keep (default all numeric fields).'
+          title: Fields
+        description: 'MCAP: comma-separated fields (or channel names topic/field) to keep (default all numeric fields).'
+      - name: time_source
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 200
+          - type: 'null'
+          description: 'MCAP: log_time (default), publish_time, or a message field holding the time (seconds, or a ROS time
+            {sec, nanosec} such as header/stamp).'
+          title: Time Source
+        description: 'MCAP: log_time (default), publish_time, or a message field holding the time (seconds, or a ROS time
+          {sec, nanosec} such as header/stamp).'
       responses:
         '201':
           description: Successful Response

@@ -190,7 +190,7 @@ RECORD_CASES: dict[str, tuple[str, str | bytes, dict, int, list[str]]] = {
         _mcap([(5, json.dumps({"u": i})) for i in range(3)]),
         {},
         422,
-        ["(t=0.0)"],
+        ["repeats an earlier one", "resample=linear"],
     ),
 }
 

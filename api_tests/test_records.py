@@ -226,7 +226,7 @@ BAD_INPUTS = {
     "unparseable JSON": ("application/json", '{"dt": 0.1, "channels": {"u": [1, 2', 422, ["not valid JSON"]),
     "unparseable CSV cell": ("text/csv", "time,u,y\n0,1,2\n0.1,abc,3\n", 422, ["line 3", "'u'", "'abc'"]),
     "ragged CSV row": ("text/csv", "time,u,y\n0,1,2\n0.1,3\n", 422, ["line 3", "2 columns"]),
-    "CSV without header": ("text/csv", "0,1,2\n0.1,3,4\n", 422, ["header"]),
+    "headerless table without dt": ("text/csv", "0,1,2\n0.1,3,4\n", 422, ["dt"]),
     "CSV without time or dt": ("text/csv", "u,y\n1,2\n3,4\n", 422, ["dt"]),
     "decreasing time": (
         "text/csv",

@@ -6,6 +6,8 @@ import time
 import uuid
 from typing import Any
 
+import numpy as np
+
 from service.ingest import Record, channel_stats
 from service.jobs import now_iso
 from service.storage import Storage
@@ -38,15 +40,34 @@ def new_summary(record_id: str, rec: Record) -> dict[str, Any]:
 
 
 def save_new_record(storage: Storage, rec: Record) -> dict[str, Any]:
-    """Store ``rec`` under a new id; returns its summary."""
+    """Store ``rec`` under a new id; returns its summary.
+
+    The uploaded time vector, when there was one, is stored after the channels (``time_stored``), so
+    a download gives back those times and not ``t0 + k dt`` with new rounding.
+    """
     summary = new_summary(new_record_id(), rec)
-    storage.save_record(summary["id"], summary, list(rec.channels.values()))
+    arrays = list(rec.channels.values())
+    if rec.time is not None:
+        summary["time_stored"] = True
+        arrays.append(rec.time)
+    storage.save_record(summary["id"], summary, arrays)
     return summary
+
+
+def record_time(storage: Storage, summary: dict[str, Any]) -> np.ndarray | None:
+    """The uploaded time vector of a record that kept it (``save_new_record``), else None."""
+    if not summary.get("time_stored"):
+        return None
+    with np.load(storage.record_dir(summary["id"]) / "data.npz", allow_pickle=False) as z:
+        return z[f"c{len(summary['channels'])}"]
+
+
+_INTERNAL = ("created_ts", "units", "time_stored")
 
 
 def public_summary(summary: dict[str, Any]) -> dict[str, Any]:
     """The record's summary as the API shows it (internal bookkeeping removed, links added)."""
-    out = {k: v for k, v in summary.items() if k not in ("created_ts", "units")}
+    out = {k: v for k, v in summary.items() if k not in _INTERNAL}
     rid = summary["id"]
     out["links"] = {"self": f"/v1/records/{rid}", "data": f"/v1/records/{rid}/data"}
     return out

@@ -33,6 +33,12 @@ class Settings(BaseSettings):
     max_order: int = Field(100, validation_alias="SYSID_MAX_ORDER")
     max_batch: int = Field(1000, validation_alias="SYSID_MAX_BATCH")
     time_tolerance: float = Field(0.01, gt=0, validation_alias="SYSID_TIME_TOLERANCE")
+    # record ingest (service/ingest/): decompressed bytes of compressed containers (MCAP chunks, ...),
+    # uploads parsed at once (more: 503 + Retry-After), metadata bounds
+    max_decompressed_bytes: int = Field(256 * 1024**2, gt=0, validation_alias="SYSID_MAX_DECOMPRESSED_BYTES")
+    max_concurrent_uploads: int = Field(4, ge=1, validation_alias="SYSID_MAX_CONCURRENT_UPLOADS")
+    max_metadata_bytes: int = Field(64 * 1024, ge=0, validation_alias="SYSID_MAX_METADATA_BYTES")
+    max_metadata_depth: int = Field(16, ge=1, validation_alias="SYSID_MAX_METADATA_DEPTH")
 
     # jobs and workers
     job_timeout_s: int = Field(900, validation_alias="SYSID_JOB_TIMEOUT_S")

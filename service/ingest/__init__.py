@@ -46,6 +46,8 @@ class RawRecord:
     units: dict[str, str] = field(default_factory=dict)
     metadata: dict[str, Any] = field(default_factory=dict)
     source_format: str = "json"
+    resampled: bool = False  # the parser already put the channels on a uniform grid (resample=linear)
+    first_data_line: int = 2  # tables: the file line of the first data row (for messages)
 
 
 @dataclass
@@ -60,6 +62,7 @@ class Record:
     metadata: dict[str, Any]
     source_format: str
     resampled: bool = False
+    time: np.ndarray | None = None  # the uploaded times when they were kept (uniform within tolerance)
 
     @property
     def n_samples(self) -> int:
@@ -68,9 +71,14 @@ class Record:
 
 @dataclass(frozen=True)
 class Limits:
+    """What one upload may hold (the ``SYSID_MAX_*`` settings)."""
+
     max_samples: int = 10_000_000
     max_channels: int = 256
     time_tolerance: float = 0.01
+    max_decompressed_bytes: int = 256 * 1024 * 1024  # MCAP chunks, compressed parts of containers
+    max_metadata_bytes: int = 64 * 1024
+    max_metadata_depth: int = 16
 
 
 def finalize(raw: RawRecord, *, resample: str | None = None, limits: Limits | None = None) -> Record:
@@ -92,6 +100,7 @@ def finalize(raw: RawRecord, *, resample: str | None = None, limits: Limits | No
     """
     limits = limits or Limits()
     _check_text(raw)
+    _check_metadata(raw.metadata, limits)
     if not raw.channels:
         raise IngestError("the record has no channels", errors=[_err(["channels"], "no channels")])
     if len(raw.channels) > limits.max_channels:
@@ -154,7 +163,9 @@ def finalize(raw: RawRecord, *, resample: str | None = None, limits: Limits | No
                 f"dt must be a positive number, got {raw.dt}", errors=[_err(["dt"], "must be > 0")]
             )
         _check_time_span(t0_given, dt, n)
-        return Record(channels, dt, t0_given, raw.name, raw.units, raw.metadata, raw.source_format)
+        return Record(
+            channels, dt, t0_given, raw.name, raw.units, raw.metadata, raw.source_format, raw.resampled
+        )
 
     t = np.asarray(raw.time, dtype=np.float64)
     if len(t) != n:
@@ -186,7 +197,10 @@ def finalize(raw: RawRecord, *, resample: str | None = None, limits: Limits | No
         dt = float(f"{(t[-1] - t[0]) / (n - 1):.12g}")  # 12 digits: 0.01, not 0.009999999999999998
         t0 = float(t[0]) + raw.t_offset
         _check_time_span(t0, dt, n)
-        return Record(channels, dt, t0, raw.name, raw.units, raw.metadata, raw.source_format)
+        kept = None if raw.resampled else (t if raw.t_offset == 0 else t + raw.t_offset)
+        return Record(
+            channels, dt, t0, raw.name, raw.units, raw.metadata, raw.source_format, raw.resampled, kept
+        )
     if resample != "linear":
         raise IngestError(
             f"{raw.time_source} is not uniformly sampled: the worst gap is {gap!r} s between samples "
@@ -311,9 +325,45 @@ def _check_text(raw: RawRecord) -> None:
             raise IngestError(f"'{where}' is nested too deeply", errors=[_err([where], "too deep")]) from None
 
 
+def _depth(value: Any) -> int:
+    """How deeply objects/arrays nest in ``value`` (0 for a scalar), without recursion."""
+    deepest, stack = 0, [(value, 0)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, dict):
+            stack.extend((x, d + 1) for x in v.values())
+        elif isinstance(v, list):
+            stack.extend((x, d + 1) for x in v)
+        else:
+            deepest = max(deepest, d)
+            continue
+        deepest = max(deepest, d + 1)
+    return deepest
+
+
+def _check_metadata(metadata: dict[str, Any], limits: Limits) -> None:
+    """Metadata is stored in the summary that every listing reads: bound its nesting and size."""
+    depth = _depth(metadata)
+    if depth > limits.max_metadata_depth:
+        raise IngestError(
+            f"'metadata' is nested {depth} levels deep; the limit is {limits.max_metadata_depth} "
+            "(SYSID_MAX_METADATA_DEPTH)",
+            errors=[_err(["metadata"], "too deep")],
+        )
+    import json
+
+    size = len(json.dumps(metadata, ensure_ascii=False, default=str).encode("utf-8", "replace"))
+    if size > limits.max_metadata_bytes:
+        raise IngestError(
+            f"'metadata' is {size} bytes as JSON; the limit is {limits.max_metadata_bytes} "
+            "(SYSID_MAX_METADATA_BYTES)",
+            errors=[_err(["metadata"], "too large")],
+        )
+
+
 def _row_hint(raw: RawRecord, i: int) -> str:
     if raw.source_format == "csv":
-        return f" (data row {i + 1}, file line {i + 2})"
+        return f" (data row {i + 1}, file line {i + raw.first_data_line})"
     return ""
 
 

@@ -1,39 +1,67 @@
-"""CSV records: a header row, one column per channel, and a ``time``/``t`` column or ``?dt=``."""
+"""Tables (CSV, TSV, whitespace-separated ``.dat``/``.txt``): one column per channel.
+
+The layout is sniffed from the first lines: comment lines (``#`` or ``%``), the delimiter (``;``, ``,``,
+tab or runs of whitespace), a decimal comma (with ``;``), and whether the first row is a header of names
+(else the channels are ``c0, c1, ...`` or the client's ``names``). The numbers are parsed by pandas' C
+parser. After the parse: empty trailing columns (a trailing delimiter) are dropped; a column with a value
+only in its first data row (the benchmark files' ``fs``, ``Ts``, overload flags) is metadata, and a
+sample-rate or time-step name (``fs``, ``Ts``, ``dt``) sets ``dt``; any other column with empty cells is
+refused, naming it, unless the client selects the others (``columns``).
+"""
 
 from __future__ import annotations
 
 import codecs
 import csv
 import io
+import re
+from dataclasses import dataclass
 
 import numpy as np
 
 from service.ingest import IngestError, RawRecord
 
 TIME_NAMES = ("time", "t")
+RATE_NAMES = ("fs", "f_s", "samplerate", "sample_rate", "sampling_rate")  # dt = 1 / value
+STEP_NAMES = ("ts", "t_s", "dt", "sampletime", "sample_time")  # dt = value
+_COMMENTS = ("#", "%")
+_SNIFF_BYTES = 64 * 1024
+_SNIFF_LINES = 50
+_LINE_END = re.compile(r"\r\n|\r|\n")
+_DECIMAL_COMMA = re.compile(r"^\s*[-+]?(\d+,\d*|,\d+)([eE][-+]?\d+)?\s*$")
 
 
-def _codec(encoding: str | None) -> str:
-    """The Python codec for a content type's ``charset`` (UTF-8 with an optional BOM by default)."""
+def codec_for(encoding: str | None) -> str:
+    """The Python codec for a content type's ``charset`` (UTF-8 with an optional BOM by default).
+
+    Only text encodings are accepted: ``rot13``, ``base64``, ``zlib`` and other bytes-to-bytes codecs
+    are refused with 415 like unknown names.
+    """
     if not encoding or encoding.strip().strip('"').lower().replace("_", "-") in ("utf-8", "utf8"):
         return "utf-8-sig"
     try:
-        return codecs.lookup(encoding.strip().strip('"')).name
+        info = codecs.lookup(encoding.strip().strip('"'))
     except LookupError:
+        info = None
+    if info is None or not getattr(info, "_is_text_encoding", True):
         raise IngestError(
-            f"unknown charset {encoding!r} in the content type; use utf-8 (the default) or e.g. latin-1",
+            f"unknown charset {encoding!r} in the content type (not a text encoding); use utf-8 (the "
+            "default) or e.g. latin-1",
             status=415,
             title="Unsupported media type",
-        ) from None
+        )
+    return info.name
 
 
-def _is_number(text: str) -> bool:
-    """What ``numpy.loadtxt`` reads as a float (Python's ``float`` also takes ``1_000``; numpy does not)."""
+def _is_number(text: str, decimal: str = ".") -> bool:
+    """What the table parser reads as a float (Python's ``float`` also takes ``1_000``; it does not)."""
     text = text.strip()
     if len(text) >= 2 and text[0] == text[-1] == '"':
         text = text[1:-1]
     if "_" in text:
         return False
+    if decimal == ",":
+        text = text.replace(",", ".")
     try:
         float(text)
     except ValueError:
@@ -41,30 +69,150 @@ def _is_number(text: str) -> bool:
     return True
 
 
-def _locate_bad_cell(text: str, delimiter: str, names: list[str]) -> IngestError:
-    for lineno, line in enumerate(text.splitlines()[1:], start=2):
-        line = line.split("#", 1)[0]  # comments, as loadtxt reads them
+@dataclass(frozen=True)
+class Layout:
+    """How a table's text is laid out (found by ``sniff``)."""
+
+    delimiter: str | None  # None: runs of whitespace
+    decimal: str
+    comment: str | None
+    skip: int  # lines before the first data row (comments, blank lines, the header)
+    header: list[str] | None
+    n_columns: int
+    short_row: tuple[int, int] | None = None  # (file line, cells) of a data row shorter than the others
+
+    def split(self, line: str) -> list[str]:
+        """The cells of one line (quotes removed, cells stripped)."""
+        if self.delimiter is None:
+            return [c.strip('"') for c in line.split()]
+        try:
+            cells = next(csv.reader([line], delimiter=self.delimiter))
+        except (csv.Error, StopIteration):
+            cells = line.split(self.delimiter)
+        return [c.strip() for c in cells]
+
+
+def _choose_delimiter(lines: list[str]) -> str | None:
+    for d in (";", ","):
+        if all(d in line for line in lines):
+            return d
+    if all("\t" in line for line in lines):
+        counts = {len(line.rstrip("\r\n").split("\t")) for line in lines}
+        cells = [c.strip() for line in lines for c in line.strip().split("\t")]
+        if len(counts) == 1 and not any(" " in c for c in cells):
+            return "\t"
+    return None
+
+
+def sniff(sample: str) -> Layout:
+    """The layout of a table whose first characters are ``sample``.
+
+    Parameters
+    ----------
+    sample : str
+        The start of the text (a partial last line is ignored when more text follows).
+
+    Returns
+    -------
+    Layout
+    """
+    lines = _LINE_END.split(sample)
+    comment = None
+    content: list[tuple[int, str]] = []
+    for i, line in enumerate(lines[:-1] if len(lines) > 1 else lines):
+        stripped = line.strip()
+        if not stripped:
+            continue
+        if stripped[0] in _COMMENTS:
+            comment = comment or stripped[0]
+            continue
+        content.append((i, line))
+        if len(content) >= _SNIFF_LINES:
+            break
+    if not content:
+        raise IngestError("the table is empty: no data rows (only blank or comment lines)")
+    first_index, first = content[0]
+    if first.lstrip()[:1] in ("{", "["):
+        raise IngestError(
+            "the CSV body looks like JSON; send a JSON record with content-type application/json"
+        )
+    delimiter = _choose_delimiter([line for _, line in content])
+    probe = Layout(delimiter, ".", comment, 0, None, 0)
+    data_cells = [c for _, line in content[1:] for c in probe.split(line)]
+    decimal = "," if delimiter == ";" and any(_DECIMAL_COMMA.match(c) for c in data_cells) else "."
+    cells = probe.split(first)
+    if all(_is_number(c, decimal) or not c for c in cells):
+        header = None
+        skip = first_index
+    else:
+        header = cells
+        skip = first_index + 1
+    rows = [(i + 1, len(probe.split(line))) for i, line in content[1 if header else 0 :]]
+    widest = max((w for _, w in rows), default=len(cells))
+    short = next(((line, w) for line, w in rows if w < widest), None)
+    n_columns = max(len(cells), widest)
+    return Layout(delimiter, decimal, comment or "#", skip, header, n_columns, short)
+
+
+def _columns_error(lineno: int, what: str) -> IngestError:
+    return IngestError(
+        f"line {lineno} has {what}",
+        errors=[{"loc": ["line", lineno], "msg": "wrong number of columns", "type": "csv_columns"}],
+    )
+
+
+def _locate_bad_cell(text_lines: list[str], layout: Layout, names: list[str]) -> IngestError:
+    """The first cell that is not a number (or the first row with too many cells)."""
+    for lineno, line in enumerate(text_lines[layout.skip :], start=layout.skip + 1):
+        line = line.split(layout.comment, 1)[0] if layout.comment else line
         if not line.strip():
             continue
-        try:
-            cells = next(csv.reader([line], delimiter=delimiter))
-        except csv.Error:
-            cells = line.split(delimiter)
-        if len(cells) != len(names):
-            return IngestError(
-                f"line {lineno} has {len(cells)} columns; the header has {len(names)}",
-                errors=[{"loc": ["line", lineno], "msg": "wrong number of columns", "type": "csv_columns"}],
-            )
-        for col, cell in zip(names, cells, strict=True):
-            if not _is_number(cell):
+        cells = layout.split(line)
+        if len(cells) > layout.n_columns:
+            return _columns_error(lineno, f"{len(cells)} columns; the first rows have {layout.n_columns}")
+        for col, cell in zip(names, cells, strict=False):
+            if cell and not _is_number(cell, layout.decimal):
                 return IngestError(
                     f"line {lineno}, column {col!r}: {cell.strip()[:40]!r} is not a number",
                     errors=[{"loc": ["line", lineno, col], "msg": "not a number", "type": "float_parsing"}],
                 )
     return IngestError(
-        "the CSV body could not be parsed as numbers (every data cell must be a number such as 1.5, "
-        "-2e-3 or nan, one row per line)"
+        "the table could not be parsed as numbers (every data cell must be a number such as 1.5, "
+        "-2e-3, one row per line)"
     )
+
+
+def _read_numbers(body: bytes, codec: str, text: str | None, layout: Layout) -> np.ndarray:
+    """All data cells as a float64 array of shape (n_columns, n_rows); empty cells are NaN."""
+    import pandas as pd
+
+    if text is None:
+        source: io.IOBase = io.BytesIO(body[3:] if body.startswith(codecs.BOM_UTF8) else body)
+    else:
+        source = io.StringIO(text)
+    frame = pd.read_csv(
+        source,
+        sep=layout.delimiter if layout.delimiter is not None else r"\s+",
+        header=None,
+        names=list(range(layout.n_columns)),
+        skiprows=layout.skip,
+        comment=layout.comment,
+        decimal=layout.decimal,
+        dtype=np.float64,
+        skipinitialspace=True,
+        keep_default_na=False,
+        na_values=[""],
+        quotechar='"',
+        engine="c",
+        encoding="utf-8" if text is None else None,
+    )
+    return frame.to_numpy(dtype=np.float64).T
+
+
+def _split_names(value: str | None) -> list[str] | None:
+    if value is None:
+        return None
+    return [n.strip() for n in next(csv.reader([value]))]
 
 
 def parse_csv(
@@ -75,87 +223,165 @@ def parse_csv(
     time_column: str | None = None,
     name: str | None = None,
     encoding: str | None = None,
+    names: str | None = None,
+    columns: str | None = None,
 ) -> RawRecord:
-    """Parse a CSV record body.
+    """Parse a table record body.
 
     Parameters
     ----------
     body : bytes
-        UTF-8 text (or ``encoding``); first row = column names; delimiter ``,`` (or ``;`` / tab, detected
-        from the header); fields may be quoted (``"1.5"``); lines end in LF, CRLF or CR.
+        UTF-8 text (or ``encoding``); an optional header row of names; delimiter ``,``, ``;``, tab or
+        whitespace (sniffed); fields may be quoted (``"1.5"``); lines end in LF, CRLF or CR.
     dt, t0 : float, optional
-        Sample time and start time when there is no time column.
+        Sample time and start time when there is no time column (``dt`` also overrides a sample-rate
+        column).
     time_column : str, optional
         Name of the time column (default: a column called ``time`` or ``t``).
     encoding : str, optional
         Text encoding (the ``charset`` of the content type); default UTF-8 (a BOM is skipped).
+    names : str, optional
+        Comma-separated channel names for the columns (replacing a header row, or ``c0, c1, ...``).
+    columns : str, optional
+        Comma-separated names of the columns to keep as channels (the others are ignored).
+
+    Returns
+    -------
+    RawRecord
     """
-    codec = _codec(encoding)
+    codec = codec_for(encoding)
+    text: str | None = None
     try:
-        text = body.decode(codec)
+        if codec == "utf-8-sig":
+            sample = codecs.getincrementaldecoder("utf-8-sig")().decode(body[:_SNIFF_BYTES])
+            if len(body) <= _SNIFF_BYTES:
+                body.decode("utf-8-sig")
+        else:
+            text = body.decode(codec)
+            sample = text[:_SNIFF_BYTES]
     except UnicodeDecodeError as exc:
         what = "UTF-8" if codec == "utf-8-sig" else encoding
         hint = "" if encoding else "; declare another one, e.g. content-type: text/csv; charset=latin-1"
         raise IngestError(f"the CSV body is not {what} text: {exc}{hint}") from None
-    if "\n" not in text and "\r" in text:
-        text = text.replace("\r", "\n")  # classic Mac line endings
-    text = text.lstrip("\ufeff")
-    header_line, _, rest = text.partition("\n")
-    header_line = header_line.rstrip("\r")
-    if not header_line.strip():
-        raise IngestError("the CSV body is empty; expected a header row with channel names")
-    if header_line.lstrip()[:1] in ("{", "["):
-        raise IngestError(
-            "the CSV body looks like JSON; send a JSON record with content-type application/json"
-        )
-    delimiter = next((d for d in (",", ";", "\t") if d in header_line), ",")
+    if len(body) > _SNIFF_BYTES:
+        sample += "\n"  # a partial last line is dropped by sniff; keep the complete ones
+        sample = sample[: sample.rfind("\n", 0, len(sample) - 1) + 1] or sample
+    layout = sniff(sample.lstrip("\ufeff"))
+    header = layout.header
+    raw_names = header + [""] * (layout.n_columns - len(header)) if header else None
     try:
-        names = [c.strip() for c in next(csv.reader([header_line], delimiter=delimiter))]
-    except csv.Error as exc:
-        raise IngestError(f"the CSV header row could not be parsed: {exc}") from None
-    for i, c in enumerate(names):
-        if not c:
+        data = _read_numbers(body, codec, text, layout)
+    except UnicodeDecodeError as exc:
+        raise IngestError(
+            f"the CSV body is not UTF-8 text: {exc}; declare another one, e.g. content-type: text/csv; "
+            "charset=latin-1"
+        ) from None
+    except (ValueError, IndexError):  # a cell that is not a number, or a row with too many cells
+        full = text if text is not None else body.decode("utf-8-sig", errors="replace")
+        shown = raw_names or [f"c{i}" for i in range(layout.n_columns)]
+        raise _locate_bad_cell(_LINE_END.split(full), layout, shown) from None
+    if data.shape[1] == 0:
+        raise IngestError("the table is empty: a header but no data rows")
+    if layout.short_row is not None:
+        line, width = layout.short_row
+        raise _columns_error(line, f"{width} columns; the rows before it have more")
+
+    unnamed_empty = [np.isnan(data[i]).all() and not _name_at(raw_names, i) for i in range(layout.n_columns)]
+    keep = [i for i in range(layout.n_columns) if not unnamed_empty[i]]
+    for i in keep:
+        if raw_names is not None and not raw_names[i]:
             raise IngestError(f"header column {i + 1} has no name")
-        if _is_number(c):
-            raise IngestError(f"the first row looks like data ({c!r}); the CSV needs a header row of names")
-    dupes = sorted({c for c in names if names.count(c) > 1})
+    col_names = [raw_names[i] for i in keep] if raw_names is not None else [f"c{k}" for k in range(len(keep))]
+    given = _split_names(names)
+    if given is not None:
+        if len(given) != len(keep):
+            raise IngestError(
+                f"?names= gives {len(given)} names but the table has {len(keep)} columns",
+                errors=[{"loc": ["query", "names"], "msg": f"expected {len(keep)} names", "type": "value"}],
+            )
+        col_names = given
+    dupes = sorted({c for c in col_names if col_names.count(c) > 1})
     if dupes:
         raise IngestError(
-            f"duplicate column name(s) {dupes} in the CSV header",
+            f"duplicate column name(s) {dupes} in the table header",
             errors=[{"loc": ["header", c], "msg": "duplicate", "type": "duplicate"} for c in dupes],
         )
-    if rest.strip():
-        try:
-            data = np.loadtxt(
-                io.StringIO(rest), delimiter=delimiter, dtype=np.float64, ndmin=2, quotechar='"'
-            )
-        except ValueError:
-            raise _locate_bad_cell(text, delimiter, names) from None
-        if data.shape[1] != len(names):
-            raise _locate_bad_cell(text, delimiter, names)
-    else:
-        data = np.empty((0, len(names)))
-    lower = [c.lower() for c in names]
+    cols = dict(zip(col_names, (data[i] for i in keep), strict=True))
+
+    lower = [c.lower() for c in col_names]
     if time_column is not None:
-        if time_column not in names:
-            raise IngestError(f"time column {time_column!r} is not in the header {names}")
-        ti = names.index(time_column)
+        if time_column not in col_names:
+            raise IngestError(f"time column {time_column!r} is not in the columns {col_names}")
+        time_name: str | None = time_column
     else:
-        ti = next((lower.index(t) for t in TIME_NAMES if t in lower), None)
+        time_name = next((col_names[lower.index(t)] for t in TIME_NAMES if t in lower), None)
+    selected = _split_names(columns)
+    if selected is not None:
+        missing = [c for c in selected if c not in cols]
+        if missing:
+            raise IngestError(f"?columns= names {missing}, which are not in the columns {col_names}")
+
+    metadata: dict[str, float] = {}
+    dt_from_file: float | None = None
+    channels: dict[str, np.ndarray] = {}
+    n_rows = data.shape[1]
+    for col, values in cols.items():
+        if col == time_name:
+            continue
+        empty = np.isnan(values)
+        if n_rows >= 2 and not empty[0] and empty[1:].all() and (selected is None or col not in selected):
+            value = float(values[0])
+            metadata[col] = value
+            if col.lower() in RATE_NAMES and value > 0:
+                dt_from_file = 1.0 / value
+            elif col.lower() in STEP_NAMES and value > 0:
+                dt_from_file = value
+            continue
+        if selected is not None and col not in selected:
+            continue
+        if empty.any():
+            raise _empty_cell(body, text, layout, col, int(np.argmax(empty)))
+        channels[col] = np.ascontiguousarray(values)
     time = None
-    if ti is not None:
+    if time_name is not None:
         if dt is not None:
             raise IngestError(
-                f"the CSV has a time column ({names[ti]!r}) and ?dt= was given; give one of them"
+                f"the table has a time column ({time_name!r}) and ?dt= was given; give one of them"
             )
-        time = data[:, ti]
-    channels = {c: np.ascontiguousarray(data[:, i]) for i, c in enumerate(names) if i != ti}
+        time = np.ascontiguousarray(cols[time_name])
     return RawRecord(
         channels=channels,
-        dt=dt,
+        dt=dt if dt is not None else (dt_from_file if time is None else None),
         t0=float(t0 or 0.0),
         time=time,
-        time_source=f"time column {names[ti]!r}" if ti is not None else "time",
+        time_source=f"time column {time_name!r}" if time_name is not None else "time",
         name=name,
+        metadata=metadata,
         source_format="csv",
+        first_data_line=layout.skip + 1,
     )
+
+
+def _empty_cell(body: bytes, text: str | None, layout: Layout, col: str, row: int) -> IngestError:
+    """The error for an empty cell of column ``col`` in data row ``row`` (0-based): short row or gap."""
+    full = text if text is not None else body.decode("utf-8-sig", errors="replace")
+    seen = -1
+    for lineno, line in enumerate(_LINE_END.split(full)[layout.skip :], start=layout.skip + 1):
+        content = line.split(layout.comment, 1)[0] if layout.comment else line
+        if not content.strip():
+            continue
+        seen += 1
+        if seen == row:
+            cells = layout.split(content)
+            if len(cells) < layout.n_columns:
+                return _columns_error(lineno, f"{len(cells)} columns; the first rows have {layout.n_columns}")
+            return IngestError(
+                f"line {lineno}, column {col!r}: the cell is empty (or NaN); select the other columns with "
+                "?columns= to leave this one out",
+                errors=[{"loc": ["line", lineno, col], "msg": "empty cell", "type": "missing"}],
+            )
+    return IngestError(f"column {col!r} has an empty cell in data row {row + 1}")
+
+
+def _name_at(names: list[str] | None, i: int) -> str:
+    return names[i] if names is not None else ""

@@ -2,69 +2,155 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from collections.abc import Callable
+from dataclasses import dataclass
 
-from service.ingest import Limits, RawRecord, Record, finalize
-from service.ingest.csv_format import parse_csv
-from service.ingest.json_format import parse_json
-from service.ingest.mcap_format import parse_mcap
+from service.ingest import IngestError, Limits, RawRecord, Record, finalize
 
-RecordFormat = Literal["json", "csv", "mcap"]
 
-JSON_TYPES = ("application/json",)
-CSV_TYPES = ("text/csv", "application/csv")
-MCAP_TYPES = ("application/x-mcap", "application/mcap")
+@dataclass(frozen=True)
+class IngestOptions:
+    """The client's upload options (query parameters); each format uses those that apply to it."""
+
+    dt: float | None = None
+    t0: float | None = None
+    name: str | None = None
+    resample: str | None = None
+    time_column: str | None = None
+    charset: str | None = None
+    names: str | None = None
+    columns: str | None = None
+    topics: str | None = None
+    fields: str | None = None
+    time_source: str | None = None
+
+
+@dataclass(frozen=True)
+class RecordFormat:
+    """One record format: how it is recognised and parsed."""
+
+    name: str
+    content_types: tuple[str, ...]
+    extensions: tuple[str, ...]
+    magic: tuple[bytes, ...]
+    parse: Callable[[bytes, IngestOptions, Limits], RawRecord]
+
+
+def _json(data: bytes, o: IngestOptions, limits: Limits) -> RawRecord:
+    from service.ingest.json_format import parse_json
+
+    raw = parse_json(data)
+    if o.name and not raw.name:
+        raw.name = o.name
+    return raw
+
+
+def _table(data: bytes, o: IngestOptions, limits: Limits) -> RawRecord:
+    from service.ingest.csv_format import parse_csv
+
+    return parse_csv(
+        data,
+        dt=o.dt,
+        t0=o.t0,
+        time_column=o.time_column,
+        name=o.name,
+        encoding=o.charset,
+        names=o.names,
+        columns=o.columns,
+    )
+
+
+def _mcap(data: bytes, o: IngestOptions, limits: Limits) -> RawRecord:
+    from service.ingest.mcap_format import parse_mcap
+
+    return parse_mcap(
+        data,
+        resample=o.resample,
+        name=o.name,
+        dt=o.dt,
+        topics=o.topics,
+        fields=o.fields,
+        time_source=o.time_source,
+        limits=limits,
+    )
+
+
+FORMATS: tuple[RecordFormat, ...] = (
+    RecordFormat("json", ("application/json",), (".json",), (), _json),
+    RecordFormat(
+        "csv",
+        ("text/csv", "application/csv", "text/tab-separated-values"),
+        (".csv", ".tsv", ".dat", ".txt", ".asc"),
+        (),
+        _table,
+    ),
+    RecordFormat("mcap", ("application/x-mcap", "application/mcap"), (".mcap",), (b"\x89MCAP",), _mcap),
+)
+BY_NAME = {f.name: f for f in FORMATS}
+GENERIC_TYPES = ("application/octet-stream", "text/plain")
+
+
+def _looks_like_text(data: bytes) -> bool:
+    head = data[:4096]
+    return bool(head.strip()) and b"\x00" not in head
 
 
 def detect_format(ctype: str, data: bytes, filename: str | None) -> RecordFormat | None:
     """The format of an upload with content type ``ctype`` (lower case, no parameters); None if unknown.
 
-    A declared record type wins; then the file name's extension; then, for untyped or generic bodies,
-    the MCAP magic or a leading ``{`` (and plain text as CSV).
+    A declared record type wins; then the file name's extension; then, for generic bodies
+    (``application/octet-stream``, ``text/plain``), the first bytes: a format's magic number, a leading
+    ``{`` (JSON), else text is a table.
     """
-    if ctype in JSON_TYPES or (ctype.startswith("application/") and ctype.endswith("+json")):
-        return "json"
-    if ctype in MCAP_TYPES:
-        return "mcap"
-    if ctype in CSV_TYPES:
-        return "csv"
+    for f in FORMATS:
+        if ctype in f.content_types:
+            return f
+    if ctype.startswith("application/") and ctype.endswith("+json"):
+        return BY_NAME["json"]
     name = (filename or "").lower()
-    extensions: tuple[tuple[str, RecordFormat], ...] = ((".json", "json"), (".csv", "csv"), (".mcap", "mcap"))
-    for ext, fmt in extensions:
-        if name.endswith(ext):
-            return fmt
-    if ctype in ("", "application/octet-stream", "text/plain"):
-        if data.startswith(b"\x89MCAP"):
-            return "mcap"
+    for f in FORMATS:
+        if name.endswith(f.extensions):
+            return f
+    if ctype in GENERIC_TYPES:
+        for f in FORMATS:
+            if f.magic and data.startswith(f.magic):
+                return f
         if data.lstrip()[:1] == b"{":
-            return "json"
-        if ctype == "text/plain" or name.endswith(".txt"):
-            return "csv"
+            return BY_NAME["json"]
+        if _looks_like_text(data):
+            return BY_NAME["csv"]
     return None
 
 
+def known_types() -> str:
+    """The content types and extensions of the record formats, for a 415 message."""
+    types = ", ".join(f.content_types[0] for f in FORMATS)
+    exts = " ".join(e for f in FORMATS for e in f.extensions)
+    return f"{types} (file extensions {exts})"
+
+
 def parse_record(
-    fmt: RecordFormat,
-    data: bytes,
-    dt: float | None,
-    t0: float | None,
-    name: str | None,
-    resample: str | None,
-    time_column: str | None,
-    charset: str | None = None,
-    limits: Limits | None = None,
+    fmt: RecordFormat, data: bytes, options: IngestOptions, limits: Limits | None = None
 ) -> Record:
     """Parse ``data`` in format ``fmt`` and apply the checks all formats share (``IngestError`` if bad).
 
-    ``limits``: samples, channels and the uniformity tolerance (the app's settings); default ``Limits()``.
+    Parameters
+    ----------
+    fmt : RecordFormat
+        From ``detect_format``.
+    data : bytes
+        The upload.
+    options : IngestOptions
+        The client's options.
+    limits : Limits, optional
+        Samples, channels, decompressed bytes and the uniformity tolerance (the app's settings).
+
+    Returns
+    -------
+    Record
     """
-    raw: RawRecord
-    if fmt == "json":
-        raw = parse_json(data)
-        if name and not raw.name:
-            raw.name = name
-    elif fmt == "csv":
-        raw = parse_csv(data, dt=dt, t0=t0, time_column=time_column, name=name, encoding=charset)
-    else:
-        raw = parse_mcap(data, resample=resample, name=name)
-    return finalize(raw, resample=resample, limits=limits)
+    limits = limits or Limits()
+    raw = fmt.parse(data, options, limits)
+    if options.resample not in (None, "linear"):
+        raise IngestError(f"resample={options.resample!r}: the only method is 'linear'")
+    return finalize(raw, resample=options.resample, limits=limits)

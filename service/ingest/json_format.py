@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from typing import Any
 
 import numpy as np
+import orjson
 
 from service.ingest import IngestError, RawRecord
 
@@ -25,7 +27,7 @@ def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return seen
 
 
-def _array(name: str, values: Any, where: list[Any]) -> np.ndarray:
+def _array(name: str, values: Any, where: list[Any], may_have_bools: bool = True) -> np.ndarray:
     if not isinstance(values, list):
         raise IngestError(
             f"{'.'.join(map(str, where))} must be an array of numbers",
@@ -33,7 +35,8 @@ def _array(name: str, values: Any, where: list[Any]) -> np.ndarray:
         )
     try:
         arr = np.asarray(values, dtype=np.float64)
-        if arr.ndim == 1 and not np.isnan(arr).any() and not any(type(v) is bool for v in values):
+        has_bool = may_have_bools and bool in set(map(type, values))
+        if arr.ndim == 1 and not np.isnan(arr).any() and not has_bool:
             return arr
     except (TypeError, ValueError, OverflowError):
         arr = None
@@ -54,10 +57,37 @@ def _int(text: str) -> int | float:
     return int(text) if len(text) <= 300 else float(text)
 
 
-def parse_json(body: bytes) -> RawRecord:
-    """Parse a JSON record body (see the module docstring)."""
+# a key: a JSON string followed by a colon (inside a string every quote is escaped, so this finds keys)
+_KEY = re.compile(rb'"(?:[^"\\]|\\.)*"\s*:')
+
+
+def _n_keys(value: Any) -> int:
+    """The number of object keys in a parsed document, not looking into arrays of numbers."""
+    if isinstance(value, dict):
+        return len(value) + sum(_n_keys(v) for v in value.values())
+    if isinstance(value, list) and value and isinstance(value[0], (dict, list)):
+        return sum(_n_keys(v) for v in value)
+    return 0
+
+
+def _load(body: bytes) -> Any:
+    """The parsed document; orjson when it can (strict JSON without duplicate keys), else the stdlib.
+
+    The stdlib parser (with a duplicate-key hook) gives the precise messages: NaN literals, duplicate
+    keys, integers beyond 64 bits, lone surrogates and too-deep nesting take that path.
+    """
     try:
-        doc = json.loads(body, object_pairs_hook=_no_duplicates, parse_int=_int)
+        doc = orjson.loads(body)
+    except orjson.JSONDecodeError:
+        return _load_strict(body)
+    if len(_KEY.findall(body)) == _n_keys(doc):
+        return doc
+    return _load_strict(body)  # a duplicate key (or a string that looks like a key): check exactly
+
+
+def _load_strict(body: bytes) -> Any:
+    try:
+        return json.loads(body, object_pairs_hook=_no_duplicates, parse_int=_int)
     except IngestError:
         raise
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -66,6 +96,11 @@ def parse_json(body: bytes) -> RawRecord:
         raise IngestError(
             "the JSON body is nested too deeply (arrays/objects more than ~1000 levels deep)"
         ) from None
+
+
+def parse_json(body: bytes) -> RawRecord:
+    """Parse a JSON record body (see the module docstring)."""
+    doc = _load(body)
     if not isinstance(doc, dict):
         raise IngestError("the JSON body must be an object with 'dt' and 'channels'")
     unknown = sorted(set(doc) - ALLOWED)
@@ -80,12 +115,15 @@ def parse_json(body: bytes) -> RawRecord:
             "'channels' must be an object {name: [numbers]}",
             errors=[{"loc": ["channels"], "msg": "expected an object", "type": "dict_type"}],
         )
-    channels = {str(k): _array(f"channel {k!r}", v, ["channels", k]) for k, v in channels_doc.items()}
+    bools = b"true" in body or b"false" in body  # else no value can be a boolean: skip that check
+    channels = {
+        str(k): _array(f"channel {k!r}", v, ["channels", k], bools) for k, v in channels_doc.items()
+    }
     time = None
     if doc.get("time") is not None:
         if doc.get("dt") is not None:
             raise IngestError("give either 'dt' or 'time', not both")
-        time = _array("'time'", doc["time"], ["time"])
+        time = _array("'time'", doc["time"], ["time"], bools)
     dt = doc.get("dt")
     if dt is not None and (isinstance(dt, bool) or not isinstance(dt, (int, float)) or not math.isfinite(dt)):
         raise IngestError(

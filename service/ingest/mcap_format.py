@@ -1,159 +1,486 @@
-"""MCAP records: numeric fields of JSON-encoded messages become channels ``topic/field``.
+"""MCAP records: the numeric fields of JSON, ROS 2 (CDR) and protobuf messages become channels.
 
-Time comes from each message's ``log_time`` (integer ns). All topics must share their timestamps, or
-the client asks ``resample=linear`` (then every topic is interpolated onto the densest topic's times).
+A topic's numeric scalar fields become channels ``topic/field``, nested fields ``topic/field/sub``, and
+numeric arrays ``topic/field/0, ...`` (or ``topic/field/<name>`` when a sibling ``name`` array of strings
+names the elements, as in ``sensor_msgs/JointState``). The client may choose topics and fields and the
+time source: each message's ``log_time`` (default), ``publish_time``, or a field of the message (seconds,
+or a ROS time ``{sec, nanosec}`` such as ``header/stamp``).
+
+Topics that share their timestamps form a record as they are. Otherwise, or with timestamps that repeat
+within a topic, ``resample=linear`` averages the messages of a topic that share a time and interpolates
+every channel onto one uniform grid over the span all topics cover, with the fastest topic's median
+step (or the client's ``dt``).
+
+Compressed chunks are decompressed here, each bounded by what is left of ``max_decompressed_bytes``, so
+a small file that expands without bound is refused (413) before its memory is spent.
 """
 
 from __future__ import annotations
 
 import io
-import json
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
+import orjson
 
-from service.ingest import IngestError, RawRecord
+from service.ingest import IngestError, Limits, RawRecord
 
-
-def _flatten(prefix: str, value: Any, out: dict[str, float]) -> None:
-    if isinstance(value, bool):
-        return
-    if isinstance(value, (int, float)):
-        out[prefix] = float(value)
-    elif isinstance(value, dict):
-        for k, v in value.items():
-            _flatten(f"{prefix}/{k}", v, out)
+Path = tuple[str | int, ...]
+_NUMBER = (int, float)
+TIME_SOURCES = ("log_time", "publish_time")
 
 
-def _int(text: str) -> int | float:
-    return int(text) if len(text) <= 300 else float(text)  # beyond float64: inf, reported by finalize
+def _too_large(what: str) -> IngestError:
+    return IngestError(what, status=413, title="Record too large")
 
 
-def _decode_all(topic: str, datas: list[bytes]) -> list[Any]:
-    try:  # one C-level parse for the whole topic
-        return json.loads(b"[" + b",".join(datas) + b"]", parse_int=_int)
-    except RecursionError:
+def _decompress(chunk: Any, budget: int) -> bytes:
+    """A chunk's records, refusing (413) output beyond ``budget`` bytes before producing it."""
+    if chunk.uncompressed_size > budget:
+        raise _too_large(
+            f"the MCAP chunks expand to more than the limit of decompressed bytes (SYSID_MAX_DECOMPRESSED_"
+            f"BYTES); a chunk declares {chunk.uncompressed_size} bytes with {budget} left"
+        )
+    if chunk.compression == "":
+        return chunk.data
+    if chunk.compression == "zstd":
+        import zstandard
+
+        out = zstandard.ZstdDecompressor().stream_reader(chunk.data).read(chunk.uncompressed_size + 1)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        out = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=chunk.uncompressed_size + 1)
+    else:
+        raise IngestError(f"MCAP chunk compression {chunk.compression!r} is not supported (zstd, lz4)")
+    if len(out) != chunk.uncompressed_size:
         raise IngestError(
-            f"topic {topic!r}: a message is nested too deeply (more than ~1000 levels)"
-        ) from None
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        for i, d in enumerate(datas):
-            try:
-                json.loads(d)
-            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise IngestError(f"topic {topic!r}: message {i} is not valid JSON: {exc}") from None
-        raise IngestError(f"topic {topic!r}: the messages are not valid JSON") from None
+            f"an MCAP chunk decompresses to {'more' if len(out) > chunk.uncompressed_size else 'fewer'} "
+            f"bytes than its declared {chunk.uncompressed_size} (corrupt file)"
+        )
+    return out
 
 
-def _columns(topic: str, datas: list[bytes]) -> dict[str, np.ndarray]:
-    """Numeric fields of a topic's JSON messages as columns named ``topic/field[/sub...]``."""
-    msgs = _decode_all(topic, datas)
-    prefix = topic.rstrip("/")
-    if not isinstance(msgs[0], dict):
-        return {}  # a bare number/string/array has no named fields: not a source of channels
-    first: dict[str, float] = {}
-    try:
-        _flatten(prefix, msgs[0], first)
-    except RecursionError:
-        raise IngestError(f"topic {topic!r}: message 0 is nested too deeply") from None
-    cols: dict[str, np.ndarray] = {}
-    for name in first:
-        path = name[len(prefix) + 1 :].split("/")
-        if len(path) == 1:
-            key = path[0]
-            values = [m.get(key) if isinstance(m, dict) else None for m in msgs]
+def _records(body: bytes, budget: int) -> Iterator[Any]:
+    """The file's records with chunks opened (``budget``: decompressed bytes allowed in all)."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    for rec in StreamReader(io.BytesIO(body), skip_magic=False, emit_chunks=True).records:
+        if isinstance(rec, Chunk):
+            rec.data = _decompress(rec, budget)
+            rec.compression = ""
+            budget -= len(rec.data)
+            yield from breakup_chunk(rec)
         else:
-            values = [_get(m, path) for m in msgs]
-        try:
-            arr = np.asarray(values, dtype=np.float64)
-            ok = arr.ndim == 1
-        except (TypeError, ValueError, OverflowError):
-            ok = False
-        if not ok or not set(map(type, values)) <= {int, float}:
-            i = next(i for i, v in enumerate(values) if v is None or isinstance(v, (bool, str, list, dict)))
-            what = "missing" if values[i] is None else f"{json.dumps(values[i])[:30]}, not a number"
-            raise IngestError(
-                f"channel {name!r}: message {i} of topic {topic!r} has it {what}; every message of a topic "
-                "needs the same numeric fields"
-            )
-        cols[name] = arr
-    return cols
+            yield rec
 
 
-def _get(msg: Any, path: list[str]) -> Any:
+def _decoder(channel: Any, schema: Any) -> Callable[[bytes], Any] | None:
+    """The message decoder of a channel (None for JSON, which is decoded in bulk per topic)."""
+    enc = channel.message_encoding
+    if enc == "json":
+        return None
+    if enc == "cdr":
+        from mcap_ros2.decoder import DecoderFactory as Ros2Factory
+
+        dec = Ros2Factory().decoder_for(enc, schema)
+    elif enc == "protobuf":
+        from mcap_protobuf.decoder import DecoderFactory as ProtobufFactory
+
+        dec = ProtobufFactory().decoder_for(enc, schema)
+    else:
+        dec = None
+    if dec is None:
+        what = f"schema encoding {schema.encoding!r}" if schema is not None else "no schema"
+        raise IngestError(
+            f"topic {channel.topic!r} uses message encoding {enc!r} with {what}; supported: json, cdr "
+            "(ROS 2, ros2msg schemas) and protobuf"
+        )
+    return dec
+
+
+def _sequence(value: Any) -> bool:
+    """An array field: list, tuple, bytes (ROS 2 ``uint8[]``) or a protobuf repeated field."""
+    if isinstance(value, (list, tuple, bytes, bytearray)):
+        return True
+    return (
+        not isinstance(value, (str, dict))
+        and hasattr(value, "__len__")
+        and hasattr(value, "__getitem__")
+        and not hasattr(value, "DESCRIPTOR")
+        and not getattr(type(value), "__slots__", None)
+    )
+
+
+def _children(value: Any) -> dict[str | int, Any] | None:
+    """The named parts of a message value (dict, ROS 2 object, protobuf message, array), else None."""
+    if isinstance(value, dict):
+        return value
+    if _sequence(value):
+        return dict(enumerate(value))
+    descriptor = getattr(value, "DESCRIPTOR", None)
+    if descriptor is not None and hasattr(descriptor, "fields"):  # protobuf message
+        return {f.name: getattr(value, f.name) for f in descriptor.fields}
+    slots = getattr(type(value), "__slots__", None)
+    if slots:  # mcap_ros2 message objects
+        return {s: getattr(value, s) for s in slots}
+    return None
+
+
+def _element_names(fields: dict[str | int, Any], key: str | int, n: int) -> list[str] | None:
+    """Names of the ``n`` elements of array ``key``: a sibling ``name``/``names`` array of strings."""
+    for sibling in ("name", "names"):
+        names = fields.get(sibling)
+        if sibling != key and names is not None and _sequence(names) and len(names) == n:
+            names = list(names)
+            if all(isinstance(x, str) and x and "/" not in x for x in names) and len(set(names)) == n:
+                return names
+    return None
+
+
+def _paths(value: Any, prefix: str, path: Path, out: list[tuple[str, Path]], depth: int = 0) -> None:
+    """The numeric leaves of ``value``: (channel name, path of keys/indices from the message)."""
+    if isinstance(value, (bool, str)):
+        return
+    if isinstance(value, _NUMBER):
+        out.append((prefix, path))
+        return
+    if depth > 64:
+        raise IngestError(f"{prefix}: the message is nested too deeply (more than 64 levels)")
+    fields = _children(value)
+    if fields is None:
+        return
+    for key, v in fields.items():
+        names = _element_names(fields, key, len(v)) if isinstance(key, str) and _sequence(v) else None
+        if names is None:
+            _paths(v, f"{prefix}/{key}", (*path, key), out, depth + 1)
+        else:
+            for i, element in enumerate(v):
+                _paths(element, f"{prefix}/{key}/{names[i]}", (*path, key, i), out, depth + 1)
+
+
+def _get(msg: Any, path: Path) -> Any:
     for key in path:
-        if not isinstance(msg, dict):
+        try:
+            msg = msg[key] if isinstance(key, int) or isinstance(msg, dict) else getattr(msg, key)
+        except (KeyError, IndexError, AttributeError, TypeError):
             return None
-        msg = msg.get(key)
     return msg
 
 
-def parse_mcap(body: bytes, *, resample: str | None = None, name: str | None = None) -> RawRecord:
-    """Parse an MCAP file's bytes (see the module docstring)."""
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
+def _column(values: list[Any], name: str, topic: str) -> np.ndarray:
+    try:
+        arr = np.asarray(values, dtype=np.float64)
+        ok = arr.ndim == 1 and set(map(type, values)) <= {int, float}
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        i = next(
+            (i for i, v in enumerate(values) if isinstance(v, bool) or not isinstance(v, _NUMBER)), 0
+        )
+        what = "missing" if values[i] is None else f"{str(values[i])[:30]!r}, not a number"
+        raise IngestError(
+            f"channel {name!r}: message {i} of topic {topic!r} has it {what}; every message of a topic "
+            "needs the same numeric fields"
+        )
+    return arr
 
+
+def _split(value: str | None) -> list[str] | None:
+    return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
+
+
+def _selected(name: str, topic: str, fields: list[str] | None) -> bool:
+    if fields is None:
+        return True
+    rel = name[len(topic.rstrip("/")) + 1 :]
+    return any(f in (name, rel) or rel.startswith(f + "/") or name.startswith(f + "/") for f in fields)
+
+
+def _stamp_ns(value: Any) -> int | None:
+    """A time field in integer ns: seconds as a number, or a ROS time (sec + nanosec / nsec)."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, _NUMBER):
+        return round(value * 1e9) if np.isfinite(value) and value >= 0 else None
+    sec = _get(value, ("sec",))
+    ns = _get(value, ("nanosec",))
+    if ns is None:
+        ns = _get(value, ("nsec",))
+    if isinstance(sec, int) and isinstance(ns, int) and not isinstance(sec, bool) and sec >= 0 <= ns:
+        return sec * 1_000_000_000 + ns
+    return None
+
+
+class _Topic:
+    """One topic's messages: times (ns) and payloads, decoded at the end."""
+
+    def __init__(self, topic: str, decoder: Callable[[bytes], Any] | None) -> None:
+        self.topic = topic
+        self.decoder = decoder
+        self.log_times: list[int] = []
+        self.publish_times: list[int] = []
+        self.datas: list[bytes] = []
+
+    def decode(self) -> list[Any]:
+        if self.decoder is None:
+            return _decode_json(self.topic, self.datas)
+        out = []
+        for i, d in enumerate(self.datas):
+            try:
+                out.append(self.decoder(d))
+            except Exception as exc:  # noqa: BLE001 - any decoder failure is a corrupt message
+                raise IngestError(
+                    f"topic {self.topic!r}: message {i} could not be decoded: {type(exc).__name__}: {exc}"
+                ) from None
+        return out
+
+
+def _decode_json(topic: str, datas: list[bytes]) -> list[Any]:
+    try:  # one C-level parse for the whole topic
+        return orjson.loads(b"[" + b",".join(datas) + b"]")
+    except orjson.JSONDecodeError:
+        import json
+
+        for i, d in enumerate(datas):
+            try:
+                json.loads(d)
+            except RecursionError:
+                raise IngestError(f"topic {topic!r}: message {i} is nested too deeply") from None
+            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise IngestError(f"topic {topic!r}: message {i} is not valid JSON: {exc}") from None
+        # valid for the stdlib: NaN literals, or integers beyond 64 bits (beyond float64: inf, which
+        # finalize reports as out of range)
+        return [json.loads(d, parse_int=lambda x: int(x) if len(x) <= 300 else float(x)) for d in datas]
+
+
+def _series(t: _Topic, fields: list[str] | None, time_source: str, max_samples: int):
+    """(times in ns as uint64, channels) of one topic, sorted by time; None if it has no numeric field."""
+    msgs = t.decode()
+    prefix = t.topic.rstrip("/")
+    paths: list[tuple[str, Path]] = []
+    if not isinstance(msgs[0], (str, bytes, bool, int, float)) and msgs[0] is not None:
+        _paths(msgs[0], prefix, (), paths)
+    time_path: Path | None = None
+    if time_source == "log_time":
+        times = np.asarray(t.log_times, dtype=np.uint64)
+    elif time_source == "publish_time":
+        times = np.asarray(t.publish_times, dtype=np.uint64)
+    else:
+        time_path = tuple(int(k) if k.isdigit() else k for k in time_source.strip("/").split("/"))
+        stamps = [_stamp_ns(_get(m, time_path)) for m in msgs]
+        if any(s is None for s in stamps):
+            i = stamps.index(None)
+            raise IngestError(
+                f"time_source={time_source!r}: message {i} of topic {t.topic!r} has no such time field "
+                "(seconds, or a ROS time with sec and nanosec); use log_time or publish_time"
+            )
+        times = np.asarray(stamps, dtype=np.uint64)
+    prefix_len = len(time_path) if time_path is not None else 0
+    cols: dict[str, np.ndarray] = {}
+    for name, path in paths:
+        if time_path is not None and path[:prefix_len] == time_path:
+            continue  # the time field itself is not a channel
+        if _selected(name, t.topic, fields):
+            cols[name] = _column([_get(m, path) for m in msgs], name, t.topic)
+    if not cols:
+        return None
+    order = np.argsort(times, kind="stable")
+    return times[order], {k: v[order] for k, v in cols.items()}
+
+
+Series = tuple[np.ndarray, dict[str, np.ndarray]]
+
+
+def _merge_duplicates(times: np.ndarray, cols: dict[str, np.ndarray]) -> Series:
+    """Messages of one topic that share a time, averaged into one sample."""
+    unique, inverse, counts = np.unique(times, return_inverse=True, return_counts=True)
+    if len(unique) == len(times):
+        return times, cols
+    return unique, {k: np.bincount(inverse, weights=v) / counts for k, v in cols.items()}
+
+
+def _refuse_duplicates(topic: str, times: np.ndarray, time_source: str) -> None:
+    unique, counts = np.unique(times, return_counts=True)
+    if len(unique) < len(times):
+        i = int(np.argmax(counts > 1))
+        raise IngestError(
+            f"topic {topic!r} has {len(times) - len(unique)} messages whose {time_source} repeats an "
+            f"earlier one (up to {int(counts.max())} messages at one time, first at {int(unique[i])} ns); "
+            "resend with ?resample=linear to average the messages that share a time and interpolate onto "
+            "a uniform grid, or choose another time_source"
+        )
+
+
+def parse_mcap(
+    body: bytes,
+    *,
+    resample: str | None = None,
+    name: str | None = None,
+    dt: float | None = None,
+    topics: str | None = None,
+    fields: str | None = None,
+    time_source: str | None = None,
+    limits: Limits | None = None,
+) -> RawRecord:
+    """Parse an MCAP file's bytes (see the module docstring).
+
+    Parameters
+    ----------
+    body : bytes
+        The file.
+    resample : {None, "linear"}
+        Put topics with different timestamps (or repeated ones) on one uniform grid.
+    name : str, optional
+        The record's name.
+    dt : float, optional
+        The grid step when resampling (default: the fastest topic's median step).
+    topics, fields : str, optional
+        Comma-separated topics / fields (``field``, ``field/sub`` or ``topic/field``) to keep.
+    time_source : str, optional
+        ``log_time`` (default), ``publish_time`` or a field path of the messages.
+    limits : Limits, optional
+        Samples and decompressed bytes allowed.
+
+    Returns
+    -------
+    RawRecord
+    """
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Schema
+
+    limits = limits or Limits()
     if not body.startswith(b"\x89MCAP"):
         raise IngestError("the body is not an MCAP file (missing the MCAP magic bytes)")
-    raw: dict[str, tuple[list[int], list[bytes]]] = {}
+    wanted = _split(topics)
+    field_list = _split(fields)
+    source = time_source or "log_time"
+    schemas: dict[int, Any] = {}
+    channels: dict[int, Any] = {}
+    by_channel: dict[int, _Topic | None] = {}
+    by_topic: dict[str, _Topic] = {}
     try:
-        reader = make_reader(io.BytesIO(body))
-        for _schema, channel, message in reader.iter_messages(log_time_order=False):
-            entry = raw.get(channel.topic)
-            if entry is None:
-                if channel.message_encoding != "json":
-                    raise IngestError(
-                        f"topic {channel.topic!r} uses message encoding {channel.message_encoding!r}; "
-                        "only JSON-encoded messages are supported"
-                    )
-                entry = raw[channel.topic] = ([], [])
-            entry[0].append(message.log_time)
-            entry[1].append(message.data)
+        for rec in _records(body, limits.max_decompressed_bytes):
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                channels[rec.id] = rec
+            elif isinstance(rec, Message):
+                t = by_channel.get(rec.channel_id, False)
+                if t is False:
+                    ch = channels.get(rec.channel_id)
+                    if ch is None:
+                        raise IngestError(f"an MCAP message refers to an unknown channel {rec.channel_id}")
+                    if wanted is not None and ch.topic not in wanted:
+                        t = None
+                    else:
+                        t = by_topic.get(ch.topic)
+                        if t is None:
+                            t = by_topic[ch.topic] = _Topic(ch.topic, _decoder(ch, schemas.get(ch.schema_id)))
+                    by_channel[rec.channel_id] = t
+                if t is not None:
+                    t.log_times.append(rec.log_time)
+                    t.publish_times.append(rec.publish_time)
+                    t.datas.append(rec.data)
+                    if len(t.datas) > limits.max_samples:
+                        raise _too_large(
+                            f"topic {t.topic!r} has more than {limits.max_samples} messages, the limit of "
+                            "samples (SYSID_MAX_SAMPLES)"
+                        )
     except IngestError:
         raise
     except (McapError, Exception) as exc:  # any reader failure = unreadable file
         raise IngestError(
             f"the MCAP file could not be read (truncated or corrupt?): {type(exc).__name__}: {exc}"
         ) from None
-    if not raw:
+    if wanted is not None:
+        missing = [w for w in wanted if w not in by_topic]
+        if missing:
+            known = sorted({c.topic for c in channels.values()})
+            raise IngestError(f"?topics= names {missing}, which have no messages; the file's topics: {known}")
+    if not by_topic:
         raise IngestError("the MCAP file has no messages")
     per_topic: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
-    for topic, (times_list, datas) in raw.items():
-        cols = _columns(topic, datas)
-        if cols:
-            times = np.asarray(times_list, dtype=np.uint64)  # MCAP log_time is uint64 ns
-            order = np.argsort(times, kind="stable")
-            per_topic[topic] = (times[order], {k: v[order] for k, v in cols.items()})
+    for topic, t in by_topic.items():
+        series = _series(t, field_list, source, limits.max_samples)
+        if series is not None:
+            per_topic[topic] = series
     if not per_topic:
         raise IngestError(
-            "the MCAP messages have no numeric fields (channels come from the numeric fields of "
-            "JSON-object messages, e.g. {\"u\": 1.0, \"y\": 0.5})"
+            "the MCAP messages have no numeric fields"
+            + (f" matching ?fields={fields}" if fields else "")
+            + " (channels come from the numeric fields of JSON-object, ROS 2 or protobuf messages, e.g. "
+            "{\"u\": 1.0, \"y\": 0.5})"
         )
+    names = [k for _, cols in per_topic.values() for k in cols]
+    dupes = sorted({k for k in names if names.count(k) > 1})
+    if dupes:
+        raise IngestError(f"duplicate channel name(s) {dupes}")
+    merged = False
+    if resample == "linear":
+        sizes = sum(len(v[0]) for v in per_topic.values())
+        per_topic = {k: _merge_duplicates(*v) for k, v in per_topic.items()}
+        merged = sizes != sum(len(v[0]) for v in per_topic.values())
+    else:
+        for topic, (times, _) in per_topic.items():
+            _refuse_duplicates(topic, times, source)
     ref_topic = max(per_topic, key=lambda k: len(per_topic[k][0]))
     ref_times = per_topic[ref_topic][0]
-    t_min = min(times[0] for times, _ in per_topic.values())  # uint64 differences from it cannot wrap
-    channels: dict[str, np.ndarray] = {}
-    for topic, (times, cols) in per_topic.items():
-        if not np.array_equal(times, ref_times):
-            if resample != "linear":
-                raise IngestError(
-                    f"topic {topic!r} ({len(times)} messages) and topic {ref_topic!r} "
-                    f"({len(ref_times)} messages) have different log times; resend with "
-                    "?resample=linear to interpolate onto one time base"
-                )
-            x = (times - t_min).astype(np.float64) * 1e-9
-            grid = (ref_times - t_min).astype(np.float64) * 1e-9
-            cols = {k: np.interp(grid, x, v) for k, v in cols.items()}
-        for k, v in cols.items():
-            if k in channels:
-                raise IngestError(f"duplicate channel name {k!r}")
-            channels[k] = v
-    t_rel = (ref_times - ref_times[0]).astype(np.float64) * 1e-9
+    shared = all(np.array_equal(times, ref_times) for times, _ in per_topic.values())
+    if shared:
+        return RawRecord(
+            channels={k: v for _, cols in per_topic.values() for k, v in cols.items()},
+            time=(ref_times - ref_times[0]).astype(np.float64) * 1e-9,
+            t_offset=float(ref_times[0]) * 1e-9,
+            time_source=f"{source} of topic {ref_topic!r}",
+            name=name,
+            source_format="mcap",
+            resampled=merged,
+        )
+    if resample != "linear":
+        other = next(k for k, (times, _) in per_topic.items() if not np.array_equal(times, ref_times))
+        raise IngestError(
+            f"topic {other!r} ({len(per_topic[other][0])} messages) and topic {ref_topic!r} "
+            f"({len(ref_times)} messages) have different {source}s; resend with ?resample=linear to "
+            "interpolate every channel onto one uniform grid, or choose one topic with ?topics="
+        )
+    return _on_grid(per_topic, dt, source, name, limits)
+
+
+def _on_grid(
+    per_topic: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]],
+    dt: float | None,
+    source: str,
+    name: str | None,
+    limits: Limits,
+) -> RawRecord:
+    """Every channel interpolated onto one uniform grid over the span that all topics cover."""
+    t_min = min(int(times[0]) for times, _ in per_topic.values())
+    rel = {k: (times - np.uint64(t_min)).astype(np.float64) * 1e-9 for k, (times, _) in per_topic.items()}
+    start = max(float(x[0]) for x in rel.values())
+    end = min(float(x[-1]) for x in rel.values())
+    if not end > start:
+        raise IngestError(
+            "the topics do not overlap in time, so no grid covers them all; choose topics with ?topics="
+        )
+    steps = [float(np.median(np.diff(x))) for x in rel.values() if len(x) > 1]
+    step = float(dt) if dt is not None else min(steps)
+    m = int(np.floor((end - start) / step + 1e-9)) + 1
+    if m > limits.max_samples:
+        raise _too_large(
+            f"resampling would give {m} samples (span {end - start!r} s at a step of {step!r} s); the limit "
+            f"is {limits.max_samples} (SYSID_MAX_SAMPLES)"
+        )
+    grid = start + step * np.arange(m)
+    out = {c: np.interp(grid, rel[k], v) for k, (_, cols) in per_topic.items() for c, v in cols.items()}
     return RawRecord(
-        channels=channels,
-        time=t_rel,
-        t_offset=float(ref_times[0]) * 1e-9,
-        time_source=f"log_time of topic {ref_topic!r}",
+        channels=out,
+        time=grid - start,
+        t_offset=t_min * 1e-9 + start,
+        time_source=f"the resampling grid ({source})",
         name=name,
         source_format="mcap",
+        resampled=True,
     )

@@ -8,7 +8,8 @@ read their own body (the record upload) are left alone.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Coroutine
+from collections.abc import AsyncIterator, Callable, Coroutine
+from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import Request, Response
@@ -39,6 +40,30 @@ async def read_body(request: Request, limit: int, setting: str) -> bytes:
             raise _too_large(f"the body exceeds the limit of {limit} bytes ({setting})", limit)
         chunks.append(chunk)
     return b"".join(chunks)
+
+
+@asynccontextmanager
+async def upload_slot(app: Any, limit: int, retry_after_s: int = 2) -> AsyncIterator[None]:
+    """Hold one of ``limit`` upload slots of ``app`` while the block runs, else a 503 with Retry-After.
+
+    Uploads parse in threads and hold their body and arrays in memory: bounding how many run at once
+    bounds the API's memory (``SYSID_MAX_CONCURRENT_UPLOADS``). The count lives on the event loop's
+    thread (``app.state``), so no lock is needed.
+    """
+    active = getattr(app.state, "active_uploads", 0)
+    if active >= limit:
+        raise ProblemError(
+            503,
+            "Service unavailable",
+            f"{active} uploads are in progress, the limit (SYSID_MAX_CONCURRENT_UPLOADS); retry shortly",
+            type_=TYPE_BASE + "too-many-uploads",
+            headers={"Retry-After": str(retry_after_s)},
+        )
+    app.state.active_uploads = active + 1
+    try:
+        yield
+    finally:
+        app.state.active_uploads -= 1
 
 
 def replayed(request: Request, body: bytes) -> Request:

@@ -14,10 +14,10 @@ from service import pagination
 from service.csv_export import csv_chunks, csv_header
 from service.dependencies import SettingsDep, StorageDep
 from service.ingest import IngestError, Limits
-from service.ingest.formats import RecordFormat, detect_format, parse_record
+from service.ingest.formats import IngestOptions, RecordFormat, detect_format, known_types, parse_record
 from service.problems import TYPE_BASE, ProblemError
-from service.records import public_summary, save_new_record
-from service.routes.body import JSONBodyRoute, read_body, replayed
+from service.records import public_summary, record_time, save_new_record
+from service.routes.body import JSONBodyRoute, read_body, replayed, upload_slot
 from service.schemas import RecordPage, RecordSummary
 from service.storage import NotFound
 
@@ -82,6 +82,7 @@ class _Upload:
     format: RecordFormat
     data: bytes
     charset: str | None
+    filename: str | None = None
 
 
 async def _read_upload(request: Request, limit: int) -> _Upload:
@@ -101,17 +102,26 @@ async def _read_upload(request: Request, limit: int) -> _Upload:
             what = (
                 f"the 'file' part (filename {filename!r}, content type {ctype or '(none)'!r})"
                 if ctype
-                else f"the 'file' part has no content type and its filename {filename!r} does not end in "
-                ".csv, .json or .mcap, so it"
+                else f"the 'file' part has no content type and its filename {filename!r} has no record "
+                "format's extension, so it"
             )
         raise ProblemError(
             415,
             "Unsupported media type",
-            f"{what} is not a record format; send application/json, "
-            "text/csv, application/x-mcap or multipart/form-data with a 'file' part of one of these",
+            f"{what} is not a record format; send one of {known_types()}, or multipart/form-data with "
+            "a 'file' part of one of these",
             type_=TYPE_BASE + "unsupported-media-type",
         )
-    return _Upload(fmt, body, charset)
+    return _Upload(fmt, body, charset, filename)
+
+
+def _stem(filename: str | None) -> str | None:
+    """A multipart filename without its directories and extension (the record's default name)."""
+    if not filename:
+        return None
+    base = filename.replace("\\", "/").rsplit("/", 1)[-1]
+    stem = base.rsplit(".", 1)[0] if "." in base.lstrip(".") else base
+    return stem[:200] or None
 
 
 @router.post(
@@ -140,21 +150,77 @@ async def upload_record(
         Query(description="Interpolate non-uniform timestamps onto a uniform grid instead of refusing them."),
     ] = None,
     time_column: Annotated[
-        str | None, Query(description="CSV: name of the time column (default time or t).")
+        str | None, Query(description="Tables: name of the time column (default time or t).")
+    ] = None,
+    names: Annotated[
+        str | None,
+        Query(
+            max_length=20_000,
+            description="Tables: comma-separated channel names for the columns (replacing a header row "
+            "or the default c0, c1, ...).",
+        ),
+    ] = None,
+    columns: Annotated[
+        str | None,
+        Query(max_length=20_000, description="Tables: comma-separated names of the channels to keep."),
+    ] = None,
+    topics: Annotated[
+        str | None,
+        Query(max_length=20_000, description="MCAP: comma-separated topics to read (default all)."),
+    ] = None,
+    fields: Annotated[
+        str | None,
+        Query(
+            max_length=20_000,
+            description="MCAP: comma-separated fields (or channel names topic/field) to keep (default all "
+            "numeric fields).",
+        ),
+    ] = None,
+    time_source: Annotated[
+        str | None,
+        Query(
+            max_length=200,
+            description="MCAP: log_time (default), publish_time, or a message field holding the time "
+            "(seconds, or a ROS time {sec, nanosec} such as header/stamp).",
+        ),
     ] = None,
 ) -> JSONResponse:
-    """Upload a record as JSON, CSV, MCAP or a multipart form with a ``file`` part."""
-    up = await _read_upload(request, settings.max_upload_bytes)
-    limits = Limits(settings.max_samples, settings.max_channels, settings.time_tolerance)
-    try:
-        rec = await run_in_threadpool(
-            parse_record, up.format, up.data, dt, t0, name, resample, time_column, up.charset, limits
+    """Upload a record in one of the formats of the README's table, raw or as a multipart ``file`` part."""
+    async with upload_slot(request.app, settings.max_concurrent_uploads):
+        up = await _read_upload(request, settings.max_upload_bytes)
+        options = IngestOptions(
+            dt=dt,
+            t0=t0,
+            name=name or _stem(up.filename),
+            resample=resample,
+            time_column=time_column,
+            charset=up.charset,
+            names=names,
+            columns=columns,
+            topics=topics,
+            fields=fields,
+            time_source=time_source,
         )
-    except IngestError as exc:
-        raise ProblemError(
-            exc.status, exc.title, exc.detail, type_=TYPE_BASE + "invalid-record", errors=exc.errors or None
-        ) from None
-    summary = await run_in_threadpool(save_new_record, storage, rec)
+        limits = Limits(
+            settings.max_samples,
+            settings.max_channels,
+            settings.time_tolerance,
+            settings.max_decompressed_bytes,
+            settings.max_metadata_bytes,
+            settings.max_metadata_depth,
+        )
+        try:
+            rec = await run_in_threadpool(parse_record, up.format, up.data, options, limits)
+        except IngestError as exc:
+            raise ProblemError(
+                exc.status,
+                exc.title,
+                exc.detail,
+                type_=TYPE_BASE + "invalid-record",
+                errors=exc.errors or None,
+            ) from None
+        del up
+        summary = await run_in_threadpool(save_new_record, storage, rec)
     return JSONResponse(
         public_summary(summary), status_code=201, headers={"Location": f"/v1/records/{summary['id']}"}
     )
@@ -166,9 +232,20 @@ def list_records(
     page_size: Annotated[int, Query(ge=1, le=200)] = 50,
     page_token: Annotated[str | None, Query()] = None,
 ) -> dict[str, Any]:
-    items = storage.list_records()
+    items = [x for x in storage.list_records() if _listable(x)]
     page, token = pagination.paginate(items, page_size, page_token, {})
     return {"items": [public_summary(x) for x in page], "next_page_token": token}
+
+
+def _listable(summary: Any) -> bool:
+    """A stored summary that the listing can show (one unreadable summary must not fail the listing)."""
+    try:
+        RecordSummary.model_validate(public_summary(summary))
+        json.dumps(summary, allow_nan=False)
+        float(summary.get("created_ts", 0.0))
+    except Exception:  # noqa: BLE001 - malformed, too deep, not JSON: leave it out of the listing
+        return False
+    return True
 
 
 @router.get("/{record_id}", response_model=RecordSummary, summary="A record's summary", responses={404: {}})
@@ -202,8 +279,10 @@ def get_record_data(
     except NotFound:
         raise _not_found(record_id) from None
     if format == "csv":
+        header = csv_header(["time", *arrays])
+        time = record_time(storage, summary)
         return StreamingResponse(
-            csv_chunks(csv_header(["time", *arrays]), summary["t0"], summary["dt"], list(arrays.values())),
+            csv_chunks(header, summary["t0"], summary["dt"], list(arrays.values()), time=time),
             media_type="text/csv",
             headers={"Content-Disposition": f'attachment; filename="{record_id}.csv"'},
         )

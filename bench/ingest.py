@@ -1,0 +1,169 @@
+"""Ingest benchmark: upload time and the API's peak memory per record format, next to the parsers' own time.
+
+Starts its own broker (free port) and uvicorn on a temporary data directory, then uploads a record of
+``--samples`` samples x 4 columns (10^6 by default; a time column and three channels) in each format,
+raw (one POST per format, twice; the faster is shown). For each it prints:
+
+- the upload's wall time (request to 201: parse, checks, store);
+- the baseline measured in this process on the same bytes: ``pandas.read_csv`` and ``numpy.loadtxt`` for
+  CSV, ``json.loads`` and ``orjson.loads`` for JSON, the format's own library for the others;
+- ratio = upload / baseline (target: <= 1.5 against pandas.read_csv and json.loads; CSV upload < 3 s);
+- the API's peak RSS during the upload minus its RSS before (VmHWM of the uvicorn process, reset through
+  /proc/<pid>/clear_refs before each upload), and that peak as a multiple of D, the decoded samples'
+  bytes (samples x 4 x 8).
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/ingest.py [--samples 1000000] [--formats csv,json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from service.run import child_env, free_port, start_api, start_broker, stop  # noqa: E402
+
+
+def columns(n: int) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(1)
+    return {"time": 1e-3 * np.arange(n), **{k: rng.standard_normal(n) for k in ("u", "y", "w")}}
+
+
+def csv_body(cols: dict[str, np.ndarray]) -> bytes:
+    buf = io.StringIO()
+    buf.write(",".join(cols) + "\n")
+    np.savetxt(buf, np.column_stack(list(cols.values())), delimiter=",", fmt="%.17g")
+    return buf.getvalue().encode()
+
+
+def json_body(cols: dict[str, np.ndarray]) -> bytes:
+    doc = {"time": cols["time"].tolist(), "channels": {k: v.tolist() for k, v in cols.items() if k != "time"}}
+    return json.dumps(doc).encode()
+
+
+def mcap_body(cols: dict[str, np.ndarray]) -> bytes:
+    from mcap.writer import CompressionType, Writer
+
+    buf = io.BytesIO()
+    w = Writer(buf, compression=CompressionType.ZSTD)
+    w.start()
+    cid = w.register_channel(topic="/rig", message_encoding="json", schema_id=0)
+    t_ns = np.round(cols["time"] * 1e9).astype(np.int64).tolist()
+    rows = zip(cols["u"].tolist(), cols["y"].tolist(), cols["w"].tolist(), strict=True)
+    for t, (u, y, v) in zip(t_ns, rows, strict=True):
+        w.add_message(cid, log_time=t, publish_time=t, data=b'{"u":%r,"y":%r,"w":%r}' % (u, y, v))
+    w.finish()
+    return buf.getvalue()
+
+
+def _pandas_csv(body: bytes) -> object:
+    import pandas as pd
+
+    return pd.read_csv(io.BytesIO(body)).to_numpy()
+
+
+def _loadtxt(body: bytes) -> object:
+    return np.loadtxt(io.BytesIO(body), delimiter=",", skiprows=1)
+
+
+def _orjson(body: bytes) -> object:
+    import orjson
+
+    return orjson.loads(body)
+
+
+def _mcap_read(body: bytes) -> object:
+    from mcap.reader import make_reader
+
+    return sum(1 for _ in make_reader(io.BytesIO(body)).iter_messages())
+
+
+Baselines = dict[str, Callable[[bytes], object]]
+FORMATS: dict[str, tuple[str, Callable[[dict[str, np.ndarray]], bytes], Baselines]] = {
+    "csv": ("text/csv", csv_body, {"pandas.read_csv": _pandas_csv, "numpy.loadtxt": _loadtxt}),
+    "json": ("application/json", json_body, {"json.loads": json.loads, "orjson.loads": _orjson}),
+    "mcap": ("application/x-mcap", mcap_body, {"mcap iter_messages": _mcap_read}),
+}
+
+
+def best_of(f: Callable[[], object], repeat: int = 2) -> float:
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def rss_kib(pid: int, field: str) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    raise RuntimeError(f"no {field} for process {pid}")
+
+
+def reset_peak(pid: int) -> None:
+    Path(f"/proc/{pid}/clear_refs").write_text("5")  # resets VmHWM to the current RSS (Linux >= 4.0)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--samples", type=int, default=1_000_000)
+    ap.add_argument("--formats", default=",".join(FORMATS))
+    args = ap.parse_args()
+    cols = columns(args.samples)
+    decoded = args.samples * 4 * 8
+    with tempfile.TemporaryDirectory() as tmp:
+        data_dir = Path(tmp)
+        broker, url = start_broker(data_dir, free_port())
+        port = free_port()
+        env = child_env({"REDIS_URL": url, "SYSID_DATA_DIR": str(data_dir), "SYSID_WORKERS": "0"})
+        api = start_api(env, "127.0.0.1", port)
+        try:
+            c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=300)
+            print(f"{args.samples} samples x 4 columns; D = decoded samples = {decoded / 2**20:.0f} MiB")
+            print(
+                f"{'format':7} {'bytes':>8} {'upload s':>9} {'baseline':>22} {'base s':>7} {'ratio':>6} "
+                f"{'peak MiB':>9} {'peak/D':>7}"
+            )
+            for name in args.formats.split(","):
+                ctype, build, baselines = FORMATS[name]
+                body = build(cols)
+                base = {k: best_of(lambda f=f, b=body: f(b)) for k, f in baselines.items()}
+                upload, peak = float("inf"), 0
+                for _ in range(2):
+                    before = rss_kib(api.pid, "VmRSS")
+                    reset_peak(api.pid)
+                    t = time.perf_counter()
+                    r = c.post("/v1/records", content=body, headers={"content-type": ctype})
+                    upload = min(upload, time.perf_counter() - t)
+                    if r.status_code != 201:
+                        raise RuntimeError(f"{name} upload: {r.status_code} {r.text[:300]}")
+                    peak = max(peak, rss_kib(api.pid, "VmHWM") - before)
+                for k, v in base.items():
+                    ratio = f"{upload / v:6.2f}"
+                    print(
+                        f"{name:7} {len(body) / 1e6:7.0f}M {upload:9.2f} {k:>22} {v:7.2f} {ratio:>6} "
+                        f"{peak / 1024:9.0f} {peak * 1024 / decoded:7.2f}",
+                        flush=True,
+                    )
+                    name = ""
+        finally:
+            stop(api)
+            stop(broker)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
