@@ -1180,6 +1180,75 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+  /v1/jobs/{job_id}/model:
+    get:
+      tags:
+      - jobs
+      summary: 'The job''s identified model(s): JSON, or a MATLAB file (?format=mat)'
+      description: Polynomials, delay, sample time, operating point and state-space form of each output's model.
+      operationId: get_model_v1_jobs__job_id__model_get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Job Id
+      - name: format
+        in: query
+        required: false
+        schema:
+          enum:
+          - json
+          - mat
+          type: string
+          description: 'json: the model document; mat: MATLAB file.'
+          default: json
+          title: Format
+        description: 'json: the model document; mat: MATLAB file.'
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema: {}
+            application/x-matlab-data:
+              schema:
+                type: string
+                format: binary
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Not Found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Conflict
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: Validation Error
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '500':
+          description: Internal server error
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /v1/kinds:
     get:
       tags:
@@ -1579,6 +1648,19 @@ components:
           type: array
           title: References
           description: Reference channel names (closed loop).
+        validation_record_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Validation Record Id
+          description: 'Another record with the same channel names and sample time: the model is judged on it (simulation
+            and k-step prediction fit, residual tests, compare curves).'
+        validation:
+          anyOf:
+          - $ref: '#/components/schemas/ValidationSpec'
+          - type: 'null'
+          description: A split of the record into estimation and validation parts (fraction or start_time), and the prediction
+            horizon.
         params:
           additionalProperties: true
           type: object
@@ -1840,6 +1922,35 @@ components:
       - source_format
       - created_at
       title: RecordSummary
+    ValidationSpec:
+      properties:
+        fraction:
+          anyOf:
+          - type: number
+            exclusiveMaximum: 1.0
+            exclusiveMinimum: 0.0
+          - type: 'null'
+          title: Fraction
+          description: Share of the record, at its end, kept for validation (estimation on the rest).
+        start_time:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Start Time
+          description: Record time (s) where the validation part starts (estimation before it).
+        horizon:
+          type: integer
+          maximum: 10000.0
+          minimum: 1.0
+          title: Horizon
+          description: k of the k-step-ahead prediction fit.
+          default: 1
+      additionalProperties: false
+      type: object
+      title: ValidationSpec
+      description: 'The validation part of a job: a split of the job''s record, or (with ``validation_record_id``) the
+
+        horizon of the k-step prediction fit on another record.'
     FieldError:
       additionalProperties: true
       description: 'One field-level error: where (``loc``), what (``msg``), which rule (``type``).'

@@ -54,6 +54,21 @@ class RecordData(BaseModel):
     metadata: dict[str, Any] = Field(default_factory=dict)
 
 
+class ValidationSpec(BaseModel):
+    """The validation part of a job: a split of the job's record, or (with ``validation_record_id``) the
+    horizon of the k-step prediction fit on another record."""
+
+    model_config = ConfigDict(extra="forbid")
+    fraction: float | None = Field(
+        None, gt=0, lt=1, description="Share of the record, at its end, kept for validation (estimation on "
+        "the rest)."
+    )
+    start_time: float | None = Field(
+        None, description="Record time (s) where the validation part starts (estimation before it)."
+    )
+    horizon: int = Field(1, ge=1, le=10_000, description="k of the k-step-ahead prediction fit.")
+
+
 class JobSpec(BaseModel):
     """What to run: a kind on some channels of a record."""
 
@@ -63,6 +78,14 @@ class JobSpec(BaseModel):
     inputs: list[str] = Field(default_factory=list, description="Input channel names.")
     outputs: list[str] = Field(default_factory=list, description="Output channel names.")
     references: list[str] = Field(default_factory=list, description="Reference channel names (closed loop).")
+    validation_record_id: str | None = Field(
+        None, description="Another record with the same channel names and sample time: the model is judged "
+        "on it (simulation and k-step prediction fit, residual tests, compare curves)."
+    )
+    validation: ValidationSpec | None = Field(
+        None, description="A split of the record into estimation and validation parts (fraction or "
+        "start_time), and the prediction horizon."
+    )
     params: dict[str, Any] = Field(
         default_factory=dict,
         description="The kind's parameters (GET /v1/kinds; defaults filled in). Types are strict: an "

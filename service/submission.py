@@ -33,6 +33,82 @@ def validate_spec(storage: Storage, settings: Settings, spec: JobSpec, loc: list
 
     Returns the effective params; raises ``ProblemError(422)`` with field-level ``errors`` under ``loc``.
     """
+    return _checked_spec(storage, settings, spec, loc)[0]
+
+
+# fewest samples a validation part may have
+MIN_VALIDATION_SAMPLES = 10
+
+
+def _validation_plan(
+    storage: Storage, spec: JobSpec, summary: dict[str, Any], loc: list[Any]
+) -> dict[str, Any] | None:
+    """Where the job's validation data comes from (stored in the job document as ``validation``).
+
+    ``{"record_id", "split_index", "horizon", "n_samples"}``: another record (``split_index`` None), or the
+    samples from ``split_index`` on of the job's record (estimation on the ones before).
+    """
+    v = spec.validation
+    if spec.validation_record_id is None and v is None:
+        return None
+    horizon = v.horizon if v is not None else 1
+    n = summary["n_samples"]
+    if spec.validation_record_id is not None:
+        if v is not None and (v.fraction is not None or v.start_time is not None):
+            raise _invalid(
+                "give either validation_record_id or a split (validation.fraction / start_time), not both",
+                [{"loc": [*loc, "validation"], "msg": "a split and a validation record exclude each other",
+                  "type": "validation_conflict"}],
+            )
+        try:
+            other = storage.record_summary(spec.validation_record_id)
+        except NotFound:
+            raise _invalid(
+                f"there is no record {spec.validation_record_id[:100]!r}",
+                [{"loc": [*loc, "validation_record_id"], "msg": "record not found", "type": "not_found"}],
+            ) from None
+        names = {c["name"] for c in other["channels"]}
+        missing = [c for c in [*spec.inputs, *spec.outputs, *spec.references] if c not in names]
+        problems = []
+        if missing:
+            problems.append(f"validation record {spec.validation_record_id} lacks channel(s) {missing}")
+        if not math.isclose(other["dt"], summary["dt"], rel_tol=1e-9):
+            problems.append(f"validation record {spec.validation_record_id} has dt={other['dt']}, the "
+                            f"estimation record dt={summary['dt']}")
+        if other["n_samples"] < MIN_VALIDATION_SAMPLES:
+            problems.append(f"validation record {spec.validation_record_id} has {other['n_samples']} "
+                            f"samples; at least {MIN_VALIDATION_SAMPLES} are needed")
+        if problems:
+            raise _invalid("; ".join(problems), [{"loc": [*loc, "validation_record_id"], "msg": p,
+                                                  "type": "validation_record"} for p in problems])
+        return {"record_id": spec.validation_record_id, "split_index": None, "horizon": horizon,
+                "n_samples": other["n_samples"]}
+    if (v.fraction is None) == (v.start_time is None):
+        raise _invalid(
+            "validation needs exactly one of fraction and start_time (or a validation_record_id)",
+            [{"loc": [*loc, "validation"], "msg": "give fraction or start_time", "type": "validation_split"}],
+        )
+    if v.fraction is not None:
+        split = int(round(n * (1.0 - v.fraction)))
+        where = f"fraction {v.fraction}"
+    else:
+        split = int(math.ceil((v.start_time - summary["t0"]) / summary["dt"] - 1e-9))
+        where = f"start_time {v.start_time} s"
+    if n - split < MIN_VALIDATION_SAMPLES or split < 1:
+        raise _invalid(
+            f"validation {where} splits record {spec.record_id} ({n} samples from t0={summary['t0']} s) at "
+            f"sample {split}: the estimation part needs at least 1 sample and the validation part at least "
+            f"{MIN_VALIDATION_SAMPLES}",
+            [{"loc": [*loc, "validation"], "msg": "the split leaves too few samples",
+              "type": "validation_split"}],
+        )
+    return {"record_id": spec.record_id, "split_index": split, "horizon": horizon, "n_samples": n - split}
+
+
+def _checked_spec(
+    storage: Storage, settings: Settings, spec: JobSpec, loc: list[Any]
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """``validate_spec``'s work: the effective params and the validation plan (:func:`_validation_plan`)."""
     kind = get_kind(spec.kind, settings)
     if kind is None:
         known = sorted(registry(settings))
@@ -108,19 +184,23 @@ def validate_spec(storage: Storage, settings: Settings, spec: JobSpec, loc: list
             + "; ".join(f"{'.'.join(map(str, e['loc'][len(loc) + 1 :]))}: {e['msg']}" for e in errs),
             errs,
         ) from None
+    plan = _validation_plan(storage, spec, summary, loc)
     info = RecordInfo(
         id=spec.record_id,
-        n_samples=summary["n_samples"],
+        # the kind checks what it will be fitted on: the estimation part of a split record
+        n_samples=summary["n_samples"] if plan is None or plan["split_index"] is None
+        else plan["split_index"],
         dt=summary["dt"],
         channels=tuple(names),
         summary=summary,
+        validation=plan,
     )
     try:
         kind.check(info, spec.inputs, spec.outputs, spec.references, params)
     except SubmissionError as exc:
         errs = [{**e, "loc": [*loc, *e.get("loc", [])]} for e in exc.errors]
         raise _invalid(exc.detail, errs or [{"loc": loc, "msg": exc.detail, "type": "value_error"}]) from None
-    return params.model_dump(mode="json")
+    return params.model_dump(mode="json"), plan
 
 
 def _unjsonable(value: Any, loc: list[Any], depth: int = 0) -> list[dict[str, Any]]:
@@ -156,7 +236,11 @@ def _unjsonable(value: Any, loc: list[Any], depth: int = 0) -> list[dict[str, An
 
 
 def _fingerprint(spec: JobSpec) -> str:
-    return hashlib.sha256(json.dumps(spec.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()
+    body = spec.model_dump(mode="json")
+    for key in ("validation_record_id", "validation"):  # unset: the same fingerprint as before they existed
+        if body.get(key) is None:
+            body.pop(key, None)
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
 
 
 def _new_id() -> str:
@@ -186,11 +270,16 @@ def _idempotent_id(idempotency_key: str) -> str:
     return "job_" + hashlib.sha256(("idem:" + key).encode()).hexdigest()[:20]
 
 
-def _job_doc(job_id: str, spec: JobSpec, params: dict[str, Any]) -> dict[str, Any]:
+def _job_doc(
+    job_id: str, spec: JobSpec, params: dict[str, Any], plan: dict[str, Any] | None = None
+) -> dict[str, Any]:
     fingerprint = _fingerprint(spec)
-    return new_job_doc(
+    doc = new_job_doc(
         job_id, spec.kind, spec.record_id, spec.inputs, spec.outputs, spec.references, params, fingerprint
     )
+    if plan is not None:
+        doc["validation"] = plan
+    return doc
 
 
 def _queue_or_withdraw(storage: Storage, settings: Settings, docs: list[dict[str, Any]]) -> None:
@@ -212,9 +301,9 @@ def submit(
     With an ``idempotency_key`` already used for the same spec, the first job's document is returned
     and nothing new is queued; used for a different spec, ``422``.
     """
-    params = validate_spec(storage, settings, spec, ["body"])
+    params, plan = _checked_spec(storage, settings, spec, ["body"])
     job_id = _new_id() if idempotency_key is None else _idempotent_id(idempotency_key)
-    doc = _job_doc(job_id, spec, params)
+    doc = _job_doc(job_id, spec, params, plan)
     if not storage.create_job(doc):
         first = storage.load_job(job_id)
         if first.get("fingerprint") != doc["fingerprint"]:
@@ -241,8 +330,9 @@ def submit_batch(storage: Storage, settings: Settings, specs: list[JobSpec]) -> 
             f"{len(specs)} jobs in one batch; the limit is {limit} (SYSID_MAX_BATCH)",
             type_=TYPE_BASE + "batch-too-large",
         )
-    all_params = [validate_spec(storage, settings, spec, ["body", "jobs", i]) for i, spec in enumerate(specs)]
-    docs = [_job_doc(_new_id(), spec, params) for spec, params in zip(specs, all_params, strict=True)]
+    checked = [_checked_spec(storage, settings, spec, ["body", "jobs", i]) for i, spec in enumerate(specs)]
+    docs = [_job_doc(_new_id(), spec, params, plan)
+            for spec, (params, plan) in zip(specs, checked, strict=True)]
     for doc in docs:
         storage.create_job(doc)
     _queue_or_withdraw(storage, settings, docs)

@@ -205,6 +205,13 @@ def _context(
     except NotFound:
         raise _RecordDeleted(doc["record_id"]) from None
     params = params_model(**doc["params"])
+
+    def load(record_id: str) -> tuple[dict[str, Any], dict[str, Any]]:  # a validation record
+        try:
+            return st.record_arrays(record_id), st.record_summary(record_id)
+        except NotFound:
+            raise _RecordDeleted(record_id) from None
+
     return JobContext(
         job_id=doc["id"],
         record_id=doc["record_id"],
@@ -216,7 +223,7 @@ def _context(
         references=doc["references"],
         params=params,
         report=report,
-    )
+    ).with_validation(doc.get("validation"), load)
 
 
 def _result_document(doc: dict[str, Any], body: dict[str, Any], elapsed: float) -> dict[str, Any]:

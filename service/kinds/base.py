@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 from collections.abc import Callable, Mapping, Sequence
@@ -48,13 +49,18 @@ class JobCanceled(Exception):  # noqa: N818 - a signal, not an error
 
 @dataclass(frozen=True)
 class RecordInfo:
-    """What a submission-time validator may look at: the record's summary (no sample arrays)."""
+    """What a submission-time validator may look at: the record's summary (no sample arrays).
+
+    ``n_samples`` is what the kind will be fitted on (the estimation part when the job splits the record);
+    ``validation`` the job's validation plan (``None`` without validation data).
+    """
 
     id: str
     n_samples: int
     dt: float
     channels: tuple[str, ...]
     summary: Mapping[str, Any]
+    validation: Mapping[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -105,6 +111,20 @@ class Curve:
             )
 
 
+@dataclass(frozen=True)
+class ValidationData:
+    """The job's validation part: the same channels on other samples (a split or another record)."""
+
+    channels: dict[str, np.ndarray]
+    t0: float
+    horizon: int
+    source: dict[str, Any]
+
+    def matrix(self, names: Sequence[str]) -> np.ndarray:
+        """The named channels as columns of an ``(n_samples, len(names))`` array."""
+        return np.column_stack([self.channels[n] for n in names])
+
+
 @dataclass
 class JobContext:
     """What a kind's ``compute`` gets: the record's arrays, the job's channels and params, progress."""
@@ -119,6 +139,43 @@ class JobContext:
     references: list[str]
     params: BaseModel
     report: Callable[[float, str], None] = lambda fraction, stage: None
+    validation: ValidationData | None = None
+
+    def with_validation(
+        self,
+        plan: Mapping[str, Any] | None,
+        load: Callable[[str], tuple[dict[str, np.ndarray], Mapping[str, Any]]],
+    ) -> JobContext:
+        """This context cut to the estimation part, with the validation part of ``plan`` attached.
+
+        Parameters
+        ----------
+        plan : mapping or None
+            The job document's ``validation`` (``record_id``, ``split_index``, ``horizon``; see
+            ``service.submission``): ``split_index`` None means another record.
+        load : callable
+            ``record_id -> (channel arrays, summary)``.
+
+        Returns
+        -------
+        JobContext
+        """
+        if not plan:
+            return self
+        names = [*self.inputs, *self.outputs, *self.references]
+        split = plan.get("split_index")
+        if split is None:
+            arrays, summary = load(plan["record_id"])
+            vdata = ValidationData({n: np.asarray(arrays[n]) for n in names}, float(summary["t0"]),
+                                   int(plan.get("horizon", 1)), {"record_id": plan["record_id"]})
+            est = self
+        else:
+            vdata = ValidationData({n: self.channels[n][split:] for n in names}, self.t0 + split * self.dt,
+                                   int(plan.get("horizon", 1)),
+                                   {"record_id": self.record_id, "split_index": int(split),
+                                    "start_time": self.t0 + split * self.dt})
+            est = dataclasses.replace(self, channels={n: a[:split] for n, a in self.channels.items()})
+        return dataclasses.replace(est, validation=vdata)
 
     def matrix(self, names: Sequence[str]) -> np.ndarray:
         """The named channels as columns of an ``(n_samples, len(names))`` array."""
@@ -160,6 +217,78 @@ def _to_dict(result: Any) -> dict[str, Any]:
     return result.to_dict()
 
 
+class Validated:
+    """A kind's result with the validation of its model(s) (what a kind with ``model_of`` computes).
+
+    Attribute access falls through to the kind's own result, so code written for that keeps working.
+    """
+
+    def __init__(
+        self,
+        result: Any,
+        models: dict[str, Any],
+        validation: dict[str, Any] | None,
+        source: dict[str, Any] | None = None,
+    ) -> None:
+        self.result = result
+        self.models = models
+        self.validation = validation
+        self.source = source
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.__dict__["result"], name)
+
+
+def _suffix(names: Sequence[str], i: int) -> str:
+    return "" if len(names) == 1 else f"_out{i}"
+
+
+def _as_models(models: Any, outputs: Sequence[str]) -> dict[str, Any]:
+    if models is None:
+        return {}
+    return dict(models) if isinstance(models, Mapping) else {outputs[0]: models}
+
+
+def _validate_models(models: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
+    from sysid.validation import validate
+
+    v = ctx.validation
+    assert v is not None
+    u = v.matrix(ctx.inputs)
+    return {name: validate(model, u if u.shape[1] > 1 else u[:, 0], v.channels[name], k=v.horizon, t0=v.t0,
+                           dt=ctx.dt)
+            for name, model in models.items()}
+
+
+def model_document(models: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
+    """The downloadable model document of a job (``GET /v1/jobs/{id}/model``): one entry per output.
+
+    An ARX model gives its ``to_dict()`` (``a``, ``b``, ``delay``, offsets, ``dt``) plus the state-space
+    form; a ``scipy.signal`` ``lti``/``dlti`` its ``num``/``den``.
+    """
+    from sysid._jsonable import jsonable
+
+    out = []
+    for name, model in models.items():
+        entry: dict[str, Any] = {"output": name, "inputs": list(ctx.inputs)}
+        if hasattr(model, "to_ss") and hasattr(model, "arx_model"):
+            model = model.arx_model
+        if hasattr(model, "to_ss"):
+            A, B, C, D = model.to_ss()
+            entry.update({"type": "arx", **model.to_dict(),
+                          "state_space": {"A": A, "B": B, "C": C, "D": D, "dt": model.dt}})
+        else:
+            import scipy.signal
+
+            tf = model.to_tf() if hasattr(model, "to_tf") else model
+            continuous = isinstance(model, scipy.signal.lti)
+            entry.update({"type": "transfer_function", "domain": "continuous" if continuous else "discrete",
+                          "num": np.atleast_1d(tf.num), "den": np.atleast_1d(tf.den),
+                          "dt": None if continuous else tf.dt})
+        out.append(entry)
+    return jsonable({"job_id": ctx.job_id, "record_id": ctx.record_id, "models": out})
+
+
 @dataclass(frozen=True)
 class JobKind:
     """A job kind, declared once in its module and listed in ``service/kinds/__init__.py``.
@@ -178,6 +307,11 @@ class JobKind:
         ``result.to_dict()`` (the library's result objects).
     curves : ``(result, ctx) -> list[Curve]`` — the job's named curves.
     artifacts : ``(result, ctx) -> {file name: bytes}`` — binary downloads (optional).
+    model_of : ``(result) -> model`` or ``{output name: model}`` (optional). A kind that names its model
+        gets the common validation part: with validation data (``ctx.validation``) the model is judged on
+        it (``sysid.validation.validate``), the document gains ``validation`` and the curves ``compare``
+        and ``validation_residuals``; and the job stores the model document ``model.json``
+        (``GET /v1/jobs/{id}/model``). ``compute`` then returns a :class:`Validated`.
     """
 
     name: str
@@ -191,3 +325,50 @@ class JobKind:
     check: Callable[..., None] = _no_check
     document: Callable[[Any], dict[str, Any]] = _to_dict
     artifacts: Callable[[Any, JobContext], dict[str, bytes]] = lambda result, ctx: {}
+    model_of: Callable[[Any], Any] | None = None
+
+    def __post_init__(self) -> None:
+        if self.model_of is None:
+            return
+        compute, document, curves, artifacts, model_of = (
+            self.compute, self.document, self.curves, self.artifacts, self.model_of)
+
+        def compute_validated(ctx: JobContext) -> Validated:
+            result = compute(ctx)
+            models = _as_models(model_of(result), ctx.outputs)
+            validation = None
+            if ctx.validation is not None and models:
+                ctx.progress(0.75, "validating")
+                validation = _validate_models(models, ctx)
+            return Validated(result, models, validation, ctx.validation.source if ctx.validation else None)
+
+        def document_validated(r: Validated) -> dict[str, Any]:
+            doc = document(r.result)
+            if r.validation is not None:
+                names = list(r.validation)
+                vd = {n: v.to_dict() for n, v in r.validation.items()}
+                doc["validation"] = ({**vd[names[0]], "source": r.source} if len(names) == 1
+                                     else {"outputs": vd, "source": r.source})
+            return doc
+
+        def curves_validated(r: Validated, ctx: JobContext) -> list[Curve]:
+            out = list(curves(r.result, ctx))
+            if r.validation is not None:
+                names = list(r.validation)
+                for i, v in enumerate(r.validation.values()):
+                    for c in v.curves().values():
+                        out.append(Curve(c["name"] + _suffix(names, i), c["x_label"], np.asarray(c["x"]),
+                                         {k: np.asarray(x) for k, x in c["series"].items()}, c["units"],
+                                         f"{c['name']} on the validation data ({names[i]})"))
+            return out
+
+        def artifacts_validated(r: Validated, ctx: JobContext) -> dict[str, bytes]:
+            out = dict(artifacts(r.result, ctx))
+            if r.models:
+                out["model.json"] = json.dumps(model_document(r.models, ctx), allow_nan=False).encode()
+            return out
+
+        object.__setattr__(self, "compute", compute_validated)
+        object.__setattr__(self, "document", document_validated)
+        object.__setattr__(self, "curves", curves_validated)
+        object.__setattr__(self, "artifacts", artifacts_validated)

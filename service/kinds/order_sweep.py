@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Literal
 
 import numpy as np
@@ -97,6 +98,12 @@ def check(
             f"delay lists {len(params.delay)} delays for {k} input(s)",
             [{"loc": ["params", "delay"], "msg": f"give one delay per input ({k})", "type": "delay_count"}],
         )
+    if params.criterion == "validation" and record.validation is None:
+        raise SubmissionError(
+            "criterion=validation needs validation data: give validation (a fraction or start_time of the "
+            "record) or validation_record_id",
+            [{"loc": ["params", "criterion"], "msg": "no validation data", "type": "validation_missing"}],
+        )
     if params.estimator == "fmls" and k > 1:
         raise SubmissionError(
             f"estimator=fmls takes one input; this job has {k} (use estimator=ls for several inputs)",
@@ -119,104 +126,91 @@ def check(
         )
 
 
-def compute(ctx: JobContext) -> Any:
+def compute(ctx: JobContext) -> dict[str, Any]:
+    """One (multi-input) sweep per output: ``{output name: OrderSweepResult}``."""
     from sysid.order_sweep import order_sweep
 
     p: OrderSweepParams = ctx.params  # type: ignore[assignment]
-    ctx.progress(0.1, "sweeping orders")
     u = ctx.u[:, 0] if len(ctx.inputs) == 1 else ctx.u
-    return order_sweep(u, ctx.y[:, 0], dt=ctx.dt, **p.model_dump())
+    v = ctx.validation
+    u_val = None if v is None else v.matrix(ctx.inputs)
+    if u_val is not None and len(ctx.inputs) == 1:
+        u_val = u_val[:, 0]
+    out = {}
+    for j, name in enumerate(ctx.outputs):
+        ctx.progress(0.1 + 0.6 * j / len(ctx.outputs), f"sweeping orders ({name})")
+        validation = None if v is None else (u_val, v.channels[name])
+        out[name] = order_sweep(u, ctx.channels[name], dt=ctx.dt, validation=validation, **p.model_dump())
+    return out
 
 
-def _db(h: np.ndarray) -> np.ndarray:
-    with np.errstate(divide="ignore"):
-        return 20.0 * np.log10(np.abs(h))
+def document(results: dict[str, Any]) -> dict[str, Any]:
+    """One output: the sweep's ``to_dict()``; several: ``{"outputs": {name: to_dict()}}``."""
+    docs = {name: r.to_dict() for name, r in results.items()}
+    return next(iter(docs.values())) if len(docs) == 1 else {"outputs": docs}
 
 
-def _deg(h: np.ndarray) -> np.ndarray:
-    return np.degrees(np.unwrap(np.angle(h)))
-
-
-def curves(result: Any, ctx: JobContext) -> list[Curve]:
+def _sweep_curves(result: Any) -> list[Curve]:
     m = result.model
     crit = result.criteria
     orders = np.asarray(result.orders, dtype=float)
     bound = float(m.acf_confidence)
     lags = np.asarray(m.acf_lags, dtype=float)
     fr = m.frequency_data
-    out = [
-        Curve(
-            "residuals",
-            "time",
-            np.asarray(m.residual_time),
-            {"residual": np.asarray(m.residuals)},
-            {"time": "s"},
-            "One-step prediction residuals of the selected model.",
-        ),
-        Curve(
-            "loss",
-            "order",
-            orders,
-            {
-                "loss": np.asarray(result.loss),
-                "aic": np.asarray(crit["aic"]),
-                "fpe": np.asarray(crit["fpe"]),
-                "bic": np.asarray(crit["bic"]),
-            },
-            {},
-            "Loss and order-selection criteria against model order.",
-        ),
-        Curve(
-            "simulated_output",
-            "time",
-            np.asarray(m.time),
-            {"measured": np.asarray(m.measured_output), "simulated": np.asarray(m.simulated_output)},
-            {"time": "s"},
-            "Measured output and the selected model's free-run simulation.",
-        ),
-        Curve(
-            "residual_autocorrelation",
-            "lag",
-            lags,
-            {
-                "acf": np.asarray(m.residual_acf),
-                "upper": np.full(lags.shape, bound),
-                "lower": np.full(lags.shape, -bound),
-            },
-            {"lag": "samples"},
-            "Normalised residual autocorrelation with its confidence bounds.",
-        ),
-        Curve(
-            "frequency_response",
-            "frequency_hz",
-            np.asarray(fr.frequency_hz),
-            {
-                "model_magnitude_db": _db(np.asarray(fr.model)),
-                "model_phase_deg": _deg(np.asarray(fr.model)),
-                "empirical_magnitude_db": _db(np.asarray(fr.empirical)),
-                "empirical_phase_deg": _deg(np.asarray(fr.empirical)),
-            },
-            {
-                "frequency_hz": "Hz",
-                "model_magnitude_db": "dB",
-                "model_phase_deg": "deg",
-                "empirical_magnitude_db": "dB",
-                "empirical_phase_deg": "deg",
-            },
-            "Selected model's and the empirical frequency response.",
-        ),
+    loss_series = {"loss": np.asarray(result.loss), "aic": np.asarray(crit["aic"]),
+                   "fpe": np.asarray(crit["fpe"]), "bic": np.asarray(crit["bic"])}
+    if "validation" in crit:
+        loss_series["validation_loss"] = np.asarray(crit["validation"])
+    lib = m.curves()  # step/impulse responses and the Bode band from the library
+    freq = lib["frequency_response"]
+    step, imp = lib["step_response"], lib["impulse_response"]
+    return [
+        Curve("residuals", "time", np.asarray(m.residual_time), {"residual": np.asarray(m.residuals)},
+              {"time": "s"}, "One-step prediction residuals of the selected model."),
+        Curve("loss", "order", orders, loss_series, {},
+              "Loss and order-selection criteria against model order (validation_loss: one-step loss on "
+              "the validation data)."),
+        Curve("simulated_output", "time", np.asarray(m.time),
+              {"measured": np.asarray(m.measured_output), "simulated": np.asarray(m.simulated_output)},
+              {"time": "s"}, "Measured output and the selected model's free-run simulation."),
+        Curve("residual_autocorrelation", "lag", lags,
+              {"acf": np.asarray(m.residual_acf), "upper": np.full(lags.shape, bound),
+               "lower": np.full(lags.shape, -bound)},
+              {"lag": "samples"}, "Normalised residual autocorrelation with its confidence bounds."),
+        Curve("frequency_response", "frequency_hz", np.asarray(fr.frequency_hz),
+              {k: np.asarray(x) for k, x in freq["series"].items() if not k.startswith("coherence")},
+              {k: u for k, u in freq["units"].items() if not k.startswith("coherence")},
+              "Selected model's frequency response with its 2-sigma band from the parameter covariance "
+              "(_upper/_lower), and the empirical (Welch H1) response."),
+        Curve("step_response", "time", np.asarray(step["x"]),
+              {k: np.asarray(x) for k, x in step["series"].items()}, {"time": "s"},
+              "Selected model's response to a unit step of each input (deviations)."),
+        Curve("impulse_response", "time", np.asarray(imp["x"]),
+              {k: np.asarray(x) for k, x in imp["series"].items()}, {"time": "s"},
+              "Selected model's response to a unit pulse of each input (deviations)."),
     ]
+
+
+def curves(results: dict[str, Any], ctx: JobContext) -> list[Curve]:
+    """The selected model's curves per output (names suffixed ``_out<i>`` when there are several)."""
+    out = []
+    for i, r in enumerate(results.values()):
+        for c in _sweep_curves(r):
+            out.append(c if len(results) == 1 else dataclasses.replace(c, name=f"{c.name}_out{i}"))
     return out
 
 
 KIND = JobKind(
     name="order_sweep",
-    summary="ARX order sweep (order-recursive least squares) with AIC/FPE/BIC/F-test order selection.",
+    summary="ARX order sweep (least squares of every order, one or several inputs; one sweep per output) "
+    "with AIC/FPE/BIC/F-test/validation order selection.",
     params_model=OrderSweepParams,
     inputs=(1, None),
-    outputs=(1, 1),
+    outputs=(1, None),
     references=(0, 0),
     check=check,
     compute=compute,
+    document=document,
     curves=curves,
+    model_of=lambda results: {name: r.model for name, r in results.items()},
 )
