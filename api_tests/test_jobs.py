@@ -19,6 +19,8 @@ ORDER_SWEEP_CURVES = {
     "simulated_output",
     "residual_autocorrelation",
     "frequency_response",
+    "step_response",
+    "impulse_response",
 }
 
 
@@ -59,6 +61,10 @@ def test_order_sweep_end_to_end(api, good_record):
         "model_phase_deg",
         "empirical_magnitude_db",
         "empirical_phase_deg",
+        "model_magnitude_db_upper",
+        "model_magnitude_db_lower",
+        "model_phase_deg_upper",
+        "model_phase_deg_lower",
     }
     # DC gain of the true system: (1 + 0.5) / (1 - 1.5 + 0.7) = 7.5 -> 17.5 dB at the lowest frequency
     assert abs(fr["series"]["model_magnitude_db"][0] - 20 * np.log10(7.5)) < 0.5
@@ -194,7 +200,7 @@ REFUSED = {
     "unknown record": ({"record_id": "rec_doesnotexist"}, ["rec_doesnotexist"]),
     "unknown input channel": ({"inputs": ["volts"]}, ["'volts'", "not in record"]),
     "unknown output channel": ({"outputs": ["speed"]}, ["'speed'"]),
-    "two outputs": ({"outputs": ["y", "u"]}, ["exactly 1 outputs"]),
+    "output also an input": ({"outputs": ["y", "u"]}, ["listed as outputs and as inputs"]),
     "no input": ({"inputs": []}, ["at least 1 inputs"]),
     "unknown param": ({"params": {"max_order": 3, "order": 2}}, ["order", "extra"]),
     "bad param type": ({"params": {"max_order": "ten"}}, ["max_order"]),
