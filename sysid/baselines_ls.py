@@ -9,6 +9,10 @@ for FMLS and as timing baselines (``bench/fmls.py``).
 - :func:`msls` -- direct multi-step least squares (Hsia's MSLS, the paper's reference [1]): LS of the
   auxiliary model ``E y = F u + e`` of order ``m + n`` with the ``(N - t0) x 2(m + n)`` regressor ``Phi``
   (eq 8, ``numpy.linalg.lstsq``), then LS of ``G theta = g`` (eq 19) with ``G`` built explicitly.
+- :func:`pem_ararx` -- the prediction-error ARARX fit ``A y = B u + e / C`` the straightforward way:
+  the residual vector ``eps = C (A y - B u)`` built from the data with ``scipy.signal.lfilter`` and
+  minimised by ``scipy.optimize.least_squares`` (finite-difference Jacobian) from several starts: the
+  independent reference for :func:`sysid.fmls` with ``refine="pem"``.
 - :func:`cor_ls` -- COR-LS, "correlation analysis + least squares", the two-step method of Isermann's
   comparison of identification methods (the paper's reference [3], Isermann et al., Automatica 10,
   1974). What is implemented:
@@ -31,12 +35,14 @@ for FMLS and as timing baselines (``bench/fmls.py``).
 from __future__ import annotations
 
 import numpy as np
+import scipy.optimize
+import scipy.signal
 
 from sysid._validation import siso_record
 from sysid.arx import ArxModel, regressor_matrix
 from sysid.fmls import RUU_DIRECT, FmlsModel, _check_orders
 
-__all__ = ["cor_ls", "ls_arx", "msls", "regressor_matrix"]
+__all__ = ["cor_ls", "ls_arx", "msls", "pem_ararx", "regressor_matrix"]
 
 
 def ls_arx(u: np.ndarray, y: np.ndarray, *, order: int, delay: int = 1, dt: float = 1.0) -> ArxModel:
@@ -226,3 +232,73 @@ def cor_ls(
     model = ArxModel(order=n, a=a, b=theta[n:], delay=d, dt=dt)
     w = model.one_step_residuals(u, y)
     return ArxModel(order=n, a=a, b=theta[n:], delay=d, loss=float(np.mean(w * w)), dt=dt)
+
+
+def pem_ararx(
+    u: np.ndarray,
+    y: np.ndarray,
+    *,
+    order: int,
+    noise_order: int,
+    delay: int = 1,
+    first_row: int | None = None,
+    starts: int = 4,
+    dt: float = 1.0,
+) -> FmlsModel:
+    """Prediction-error fit of ``A y = B u(t - delay) + e / C`` on data-level residuals.
+
+    Parameters
+    ----------
+    u, y : array_like
+        Input and output records.
+    order, noise_order : int
+        ``n`` and ``m``.
+    delay : int
+        Input delay in samples.
+    first_row : int, optional
+        First sample of the residuals ``eps(t) = C (A y - B u)(t)``, ``t = first_row .. N-1`` (default and
+        minimum: ``n + m + max(delay - 1, 0)``, where every term is measured).
+    starts : int
+        Least squares with ``C = 1`` and ``starts - 1`` seeded random noise models ``C`` (roots inside
+        the unit circle), each started with the LS of ``A, B`` prewhitened by that ``C``.
+    dt : float
+        Sample time in seconds.
+
+    Returns
+    -------
+    FmlsModel
+        The lowest end point, ``estimator="pem"``; ``loss`` is ``mean eps^2`` over the rows.
+    """
+    u, y = siso_record(u, y)
+    n, m, d = _check_orders(order, noise_order, delay)
+    t0 = n + m + max(d - 1, 0)
+    t0 = t0 if first_row is None else max(t0, int(first_row))
+
+    def split(x):
+        return np.r_[1.0, x[:n]], x[n : 2 * n], np.r_[1.0, x[2 * n :]]
+
+    def residuals(x):
+        a, b, c = split(x)
+        w = scipy.signal.lfilter(a, [1.0], y) - scipy.signal.lfilter(np.r_[np.zeros(d), b], [1.0], u)
+        return scipy.signal.lfilter(c, [1.0], w)[t0:]
+
+    def prewhitened_ls(c):
+        yf, uf = scipy.signal.lfilter(c, [1.0], y), scipy.signal.lfilter(c, [1.0], u)
+        Phi = regressor_matrix(uf, yf, n, n, d, t0)
+        theta = np.linalg.lstsq(Phi, yf[t0:], rcond=None)[0]
+        return np.concatenate([theta, c[1:]])
+
+    rng = np.random.default_rng(0)
+    x0s = [prewhitened_ls(np.r_[1.0, np.zeros(m)])]
+    for _ in range(starts - 1 if m else 0):
+        x0s.append(prewhitened_ls(np.real(np.poly(rng.uniform(-0.9, 0.9, m)))))
+    best = None
+    for x0 in x0s:
+        sol = scipy.optimize.least_squares(residuals, x0, method="trf", x_scale="jac", xtol=1e-12,
+                                           ftol=1e-12, gtol=1e-12, max_nfev=200 * (x0.size + 1))
+        if best is None or sol.cost < best.cost:
+            best = sol
+    a, b, c = split(best.x)
+    eps = residuals(best.x)
+    return FmlsModel(order=n, a=a, b=b, delay=d, loss=float(np.mean(eps**2)), dt=dt, noise_order=m, c=c,
+                     residuals=eps, n_used=int(eps.size), estimator="pem", refinement="pem")

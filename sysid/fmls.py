@@ -40,10 +40,12 @@ Note: the package exports the *function* as ``sysid.fmls``; import the module's 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 import scipy.signal
 from numba import njit
 
@@ -51,7 +53,15 @@ from sysid._jsonable import jsonable
 from sysid._validation import choice, integer, siso_record
 from sysid.arx import ArxModel
 
-__all__ = ["FmlsModel", "detect_mseq", "fmls", "fmls_orders", "reduce_auxiliary", "required_samples"]
+__all__ = [
+    "FmlsModel",
+    "detect_mseq",
+    "fmls",
+    "fmls_orders",
+    "reduce_auxiliary",
+    "required_samples",
+    "sweep_notes",
+]
 
 RUU_CLOSED_FORM = "mseq_closed_form"
 RUU_SOLVE = "general_solve"
@@ -90,6 +100,20 @@ class FmlsModel(ArxModel):
         ``"fmls"`` or ``"msls"``.
     refine_steps : int
         Prewhitened LS refinement steps applied after FMLS (0: the paper's estimate).
+    refinement : str
+        ``"none"`` (the paper's one-pass estimate), ``"gls"`` (``refine_steps`` prewhitened LS steps) or
+        ``"pem"`` (the minimiser of the white loss, :func:`fmls` with ``refine="pem"``).
+    start : str
+        Under ``"pem"``: the start the minimum was reached from, ``"fmls"`` (the one-pass estimate) or
+        ``"ls"`` (least squares with ``C = 1``); ``""`` otherwise.
+    one_pass : FmlsModel or None
+        Under ``"pem"``: the paper's one-pass FMLS estimate on the same rows (``None`` where its normal
+        equations are singular and least squares is not).
+    least_squares : FmlsModel or None
+        Under ``"pem"``: the least-squares model of the same order with ``C = 1`` on the same rows
+        (its ``loss`` is the bound the white loss never exceeds), with its ``covariance``.
+    covariance : ndarray or None
+        Under ``"pem"``: ``sigma^2 (J^T J)^+`` of ``x = [a1..an, b0..b_{n-1}, c1..cm]`` at the minimum.
     """
 
     noise_order: int = 0
@@ -104,9 +128,18 @@ class FmlsModel(ArxModel):
     n_used: int = 0
     estimator: str = "fmls"
     refine_steps: int = 0
+    refinement: str = "none"
+    start: str = ""
+    one_pass: FmlsModel | None = None
+    least_squares: FmlsModel | None = None
+    covariance: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.covariance is not None:
+            cov = np.array(self.covariance, dtype=float)
+            cov.flags.writeable = False
+            object.__setattr__(self, "covariance", cov)
         c = np.array([1.0]) if self.c is None else np.asarray(self.c, dtype=float).copy()
         if c.ndim != 1 or c[0] != 1.0:
             raise ValueError("FmlsModel.c must be a 1-D array starting with 1: [1, c1, ..., cm]")
@@ -124,6 +157,26 @@ class FmlsModel(ArxModel):
         """First sample at which ``eps = C (A y - B u)`` uses measured data only."""
         return super().initial_samples + (self.c.size - 1)
 
+    @property
+    def std_errors(self) -> dict | None:
+        """Standard errors ``{"a": [a1..an], "b": [b0..], "c": [c1..cm]}`` from ``covariance`` (or None)."""
+        if self.covariance is None:
+            return None
+        se = np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
+        n = self.order
+        return {"a": se[:n], "b": se[n : 2 * n], "c": se[2 * n :]}
+
+    @property
+    def dc_gain_std_error(self) -> float:
+        """Standard error of ``B(1) / A(1)`` from ``covariance`` (delta method; ``nan`` without one)."""
+        if self.covariance is None:
+            return float("nan")
+        n = self.order
+        a1, b1 = float(np.sum(self.a)), float(np.sum(self.b))
+        grad = np.r_[np.full(n, -b1 / a1**2), np.full(n, 1.0 / a1)]
+        cov = self.covariance[: 2 * n, : 2 * n]
+        return float(np.sqrt(max(grad @ cov @ grad, 0.0)))
+
     def one_step_residuals(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
         """One-step prediction errors of ``A y = B u + e / C``: ``eps(t) = C(q^-1) [A y - B u](t)``.
 
@@ -139,6 +192,40 @@ class FmlsModel(ArxModel):
         """
         w = self._equation_error(u, y)
         return scipy.signal.lfilter(self.c, [1.0], w)[self.initial_samples :]
+
+    def rescaled(self, s_u: float, s_y: float) -> FmlsModel:
+        """This model fitted to ``u / s_u``, ``y / s_y``, in the units of ``u`` and ``y``.
+
+        Parameters
+        ----------
+        s_u, s_y : float
+            The scales the record was divided by.
+
+        Returns
+        -------
+        FmlsModel
+            ``b``, ``F`` times ``s_y / s_u``, losses and residuals in ``y``'s units, the covariance's ``b``
+            rows and columns scaled alike; the one-pass and least-squares references likewise.
+        """
+        g = s_y / s_u
+        aux = self.auxiliary
+        aux = None if aux is None else dataclasses.replace(aux, b=aux.b * g, loss=aux.loss * s_y**2)
+        cov = self.covariance
+        if cov is not None:
+            n = self.order
+            w = np.ones(cov.shape[0])
+            w[n : 2 * n] = g
+            cov = cov * w[:, None] * w[None, :]
+        return dataclasses.replace(
+            self,
+            b=self.b * g,
+            loss=self.loss * s_y**2,
+            auxiliary=aux,
+            residuals=self.residuals * s_y,
+            covariance=cov,
+            one_pass=None if self.one_pass is None else self.one_pass.rescaled(s_u, s_y),
+            least_squares=None if self.least_squares is None else self.least_squares.rescaled(s_u, s_y),
+        )
 
     def to_dict(self) -> dict:
         """JSON-ready summary: the ARX fields plus noise model, auxiliary model and which path ran."""
@@ -165,11 +252,23 @@ class FmlsModel(ArxModel):
                     "window": self.window,
                     "n_used": self.n_used,
                     "refine_steps": self.refine_steps,
+                    "refinement": self.refinement,
+                    "start": self.start,
+                    "std_errors": self.std_errors,
+                    "dc_gain_std_error": self.dc_gain_std_error,
+                    "one_pass": None if self.one_pass is None else _brief(self.one_pass),
+                    "least_squares": None if self.least_squares is None else _brief(self.least_squares),
                     "n_residuals": int(self.residuals.size),
                 }
             )
         )
         return d
+
+
+def _brief(model: FmlsModel) -> dict:
+    """``a``, ``b``, ``c``, ``loss`` and DC gain of a reference model (the one-pass or LS estimate)."""
+    return {"a": model.a, "b": model.b, "c": model.c, "loss": model.loss, "dc_gain": model.dc_gain,
+            "dc_gain_std_error": model.dc_gain_std_error}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -421,6 +520,164 @@ def _noise_model_from_gram(
 
 
 # --------------------------------------------------------------------------------------------------
+# prediction-error refinement: the minimiser of the white loss the model reports
+#
+# The ARARX model A y = B u + e / C has the one-step prediction error eps = C (A y - B u) (C is FIR:
+# the predictor needs no recursion). Over the rows of the sums Z (z(t) as in _gram, order p = n + m),
+# eps(t) = h^T z(t) with h = [C*A, -C*B] (polynomial products), so sum eps^2 = h^T Z h = |S h|^2 for
+# any square root S^T S = Z: a least-squares problem with 2p + 1 residuals, exact at every record
+# length, whose Jacobian S dh/dx is linear in the parameters x = [a1..an, b0..b_{n-1}, c1..cm].
+# S is computed once per fit (_record_sqrt); no pass over the data during the search.
+
+
+_QR_WORK = 2e8  # rows x columns^2 up to which the square root comes from a QR of the data rows
+_GRAM_CONDITION = 1e8  # equilibrated Gram condition beyond which the QR is used at any length
+_QR_CHUNK = 1 << 16  # rows per block of the chunked QR (memory: one block)
+
+
+def _record_sqrt(u: np.ndarray, y: np.ndarray, p: int, d: int, t0: int, exact: bool) -> np.ndarray:
+    """``S`` with ``S^T S = sum_t z(t) z(t)^T`` over ``t = t0 .. N-1`` (``z`` as in :func:`_gram`).
+
+    From the correlation sums (an equilibrated eigen root of the Gram matrix) on long, well-conditioned
+    records; from a QR of the rows ``z(t)`` (block by block, ``R`` of ``[R; next block]``, so memory stays
+    one block) on short ones and wherever the Gram matrix is ill-conditioned, since squaring the
+    condition number there loses the digits of a small white loss (flutter: order 10's loss 45 % low
+    through the Gram matrix). ``window="correlation"`` always uses its Toeplitz sums.
+    """
+    Z = _gram(u, y, p, d, t0, exact)
+    s = np.sqrt(np.clip(np.diag(Z), 0.0, None))
+    s[s == 0] = 1.0
+    w, V = np.linalg.eigh(Z / s[:, None] / s[None, :])
+    k, rows = 2 * p + 1, y.size - t0
+    well = w[0] > w[-1] / _GRAM_CONDITION
+    if not exact or (well and rows * k * k > _QR_WORK):
+        return (np.sqrt(np.clip(w, 0.0, None))[:, None] * V.T) * s[None, :]
+    R = np.zeros((0, k))
+    for start in range(t0, y.size, _QR_CHUNK):
+        stop = min(start + _QR_CHUNK, y.size)
+        block = np.column_stack([y[start - i : stop - i] for i in range(p + 1)]
+                                + [u[start - d - j : stop - d - j] for j in range(p)])
+        R = scipy.linalg.qr(np.vstack([R, block]), mode="r", check_finite=False)[0][:k]
+    return R
+
+
+def _split(x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``a = [1, a1..an]``, ``b``, ``c = [1, c1..cm]`` from ``x = [a1..an, b0..b_{n-1}, c1..cm]``."""
+    return np.r_[1.0, x[:n]], x[n : 2 * n], np.r_[1.0, x[2 * n :]]
+
+
+def _ararx_h(x: np.ndarray, n: int, m: int) -> np.ndarray:
+    """``h`` with ``eps(t) = h^T z(t)``: ``C A`` on ``y(t..t-p)``, ``-C B`` on ``u(t-d..t-d-p+1)``."""
+    a, b, c = _split(x, n)
+    p = n + m
+    return np.concatenate([np.convolve(c, a), -np.convolve(c, b)]) if p else np.ones(1)
+
+
+def _ararx_dh(x: np.ndarray, n: int, m: int) -> np.ndarray:
+    """``dh / dx``: ``(2p + 1) x (2n + m)``, columns in the order of ``x``."""
+    a, b, c = _split(x, n)
+    p = n + m
+    D = np.zeros((2 * p + 1, 2 * n + m))
+    for i in range(1, n + 1):
+        D[i : i + m + 1, i - 1] = c  # d(C A)/d a_i: C shifted by i
+    for j in range(n):
+        D[p + 1 + j : p + 2 + j + m, n + j] = -c  # d(-C B)/d b_j
+    for k in range(1, m + 1):
+        D[k : k + n + 1, 2 * n + k - 1] = a  # d(C A)/d c_k: A shifted by k
+        D[p + 1 + k : p + 1 + k + n, 2 * n + k - 1] = -b
+    return D
+
+
+_C_GRID = (-0.9, -0.6, -0.3, 0.3, 0.6, 0.9)  # roots r of the extra start points C = (1 - r q^-1)^m
+
+
+def _theta_given_c(S: np.ndarray, c_tail: np.ndarray, n: int) -> np.ndarray:
+    """``x = [a, b, c]`` whose ``a, b`` minimise ``|S h|`` for the fixed noise model ``C`` (minimum norm).
+
+    ``h`` is linear in ``a, b`` once ``C`` is fixed: ``h = h(0, 0, c) + dh/d(a, b) [a; b]`` (the prewhitened
+    least squares of Clarke's GLS, solved exactly on the sums).
+    """
+    m = c_tail.size
+    x = np.concatenate([np.zeros(2 * n), c_tail])
+    D = S @ _ararx_dh(x, n, m)[:, : 2 * n]
+    theta = np.linalg.lstsq(D, -(S @ _ararx_h(x, n, m)), rcond=None)[0]
+    return np.concatenate([theta, c_tail])
+
+
+def _projected_jacobian(S: np.ndarray, x: np.ndarray, n: int) -> np.ndarray:
+    """Kaufman's variable-projection Jacobian of ``S h(theta(c), c)`` in ``c``: ``(I - D D^+) S dh/dc``."""
+    J = S @ _ararx_dh(x, n, x.size - 2 * n)
+    D, Jc = J[:, : 2 * n], J[:, 2 * n :]
+    return Jc - D @ np.linalg.lstsq(D, Jc, rcond=None)[0]
+
+
+@dataclass(frozen=True)
+class _PemFit:
+    """The white-loss minimiser: parameters, loss, which start it came from (``"fmls"``, ``"ls"`` or
+    ``"grid"``) and the Gauss-Newton covariance; the least-squares model (``C = 1``) alike."""
+
+    x: np.ndarray
+    loss: float
+    start: str
+    covariance: np.ndarray
+    ls: np.ndarray
+    ls_loss: float
+    ls_covariance: np.ndarray
+
+
+def _pem_from_sqrt(S: np.ndarray, n: int, m: int, L: int, one_pass: np.ndarray | None) -> _PemFit:
+    """Minimise ``mean eps^2`` (``eps = C (A y - B u)``) from the FMLS and least-squares starts.
+
+    Variable projection: ``a, b`` are the exact least squares for a given ``C`` (:func:`_theta_given_c`),
+    so the search runs over the ``m`` coefficients of ``C`` alone (``scipy.optimize.least_squares``,
+    Levenberg-Marquardt on the projected residual ``S h(theta(c), c)``): the full problem is ill-conditioned
+    near pole-zero cancellations (hundreds of joint LM steps), the projected one is not. It runs from the
+    one-pass FMLS ``C`` and from ``C = 1`` (least squares). Every accepted step lowers the loss, and the
+    lowest end point wins, so the result's loss is at most that of both starts, in particular of the
+    least-squares model with ``C = 1`` on the same rows. ``covariance`` is ``sigma^2 (J^T J)^+`` of the
+    full Jacobian at the minimum, ``sigma^2`` the loss times ``L / (L - 2n - m)``.
+    """
+    k = 2 * n + m
+
+    def loss_of(x):
+        r = S @ _ararx_h(x, n, m)
+        return float(r @ r) / L
+
+    ls = _theta_given_c(S, np.zeros(m), n)
+    best_x, best_loss, best_start = ls, loss_of(ls), "ls"
+    ls_loss = best_loss
+    starts = [("ls", np.zeros(m))] + ([] if one_pass is None else [("fmls", one_pass[2 * n :])])
+    if m:
+        # the white loss is not convex in C: also start from the best two of C = (1 - r q^-1)^m on a grid
+        grid = [np.poly(np.full(m, r))[1:] for r in _C_GRID]
+        grid_loss = [loss_of(_theta_given_c(S, c, n)) for c in grid]
+        starts += [("grid", grid[i]) for i in np.argsort(grid_loss)[:2]]
+    for name, c0 in starts if m else ():
+        sol = scipy.optimize.least_squares(lambda c: S @ _ararx_h(_theta_given_c(S, c, n), n, m), c0,
+                                           jac=lambda c: _projected_jacobian(S, _theta_given_c(S, c, n), n),
+                                           method="lm", xtol=1e-13, ftol=1e-13, gtol=1e-13)
+        candidates = [_theta_given_c(S, sol.x, n)] + ([one_pass] if name == "fmls" else [])
+        for x in candidates:
+            v = loss_of(x)
+            if np.isfinite(v) and v < best_loss:
+                best_x, best_loss, best_start = x, v, name
+
+    def cov(x, v, cols):
+        J = (S @ _ararx_dh(x, n, m))[:, cols]
+        return v * L / max(L - cols.size, 1) * scipy.linalg.pinvh(J.T @ J)
+
+    return _PemFit(
+        x=best_x,
+        loss=best_loss,
+        start=best_start,
+        covariance=cov(best_x, best_loss, np.arange(k)),
+        ls=ls,
+        ls_loss=ls_loss,
+        ls_covariance=cov(ls, ls_loss, np.arange(2 * n)),
+    )
+
+
+# --------------------------------------------------------------------------------------------------
 # the numpy path
 
 
@@ -429,11 +686,15 @@ def _core_numpy(
 ) -> tuple:
     """FMLS on numpy arrays, step by step as the paper writes it (the reference for the numba kernel)."""
     p = n + m
-    N = y.size
     t0 = max(p, d + p - 1)
-    L = N - t0
     # eq 10: correlation sums (scaled by 1/L as in eq 9).
     Z = _gram(u, y, p, d, t0, exact)
+    return _fmls_from_gram(Z, n, m, y.size - t0, ruu, mseq)
+
+
+def _fmls_from_gram(Z: np.ndarray, n: int, m: int, L: int, ruu: str, mseq: tuple | None) -> tuple:
+    """Both FMLS stages and the white loss from the sums ``Z`` of :func:`_gram` (order ``p = n + m``)."""
+    p = n + m
     Ryy = Z[1 : p + 1, 1 : p + 1] / L
     Ruy = Z[1 : p + 1, p + 1 :] / L  # rows: y lags 1..p; columns: u lags d..d+p-1
     Ruu = Z[p + 1 :, p + 1 :] / L
@@ -789,18 +1050,18 @@ def fmls_orders(
     noise_order: int,
     delay: int = 1,
     dt: float = 1.0,
-    refine: int = 1,
+    refine: int | str = "pem",
     engine: str = "numba",
 ) -> tuple[list[FmlsModel], int, tuple[int, int]]:
     """FMLS of every order ``min_order..max_order`` on one common sample range (for order selection).
 
     Each order's ``loss`` is its white one-step prediction error ``mean (C (A y - B u))^2`` over the same
     equations ``t = t0 .. N-1``, ``t0 = max_order + noise_order + max(delay - 1, 0)`` (the start-up of the
-    largest order), so criteria compare like with like. By default each FMLS estimate gets one
-    prewhitened LS step (``refine=1``): the plain FMLS loss sits above its minimum by an amount of the
-    order of the estimation error, which on the paper's example (m = 1, max_order 6, 40 seeded runs)
-    made BIC pick order 3 instead of 2 in 13 of 40 runs at N = 450 and 4 of 40 at N = 4500; after one
-    step it picked 2 in 40 of 40 at both lengths (plain LS picks 3 in all of them).
+    largest order), so criteria compare like with like. By default (``refine="pem"``) each loss is the
+    minimum of the white loss, reached from the one-pass FMLS estimate and from least squares: it is at
+    most the loss of the LS model (``C = 1``) of the same order on the same rows, so a criterion never
+    sees FMLS fit worse than LS (the one-pass loss sits above its minimum by the estimation error, and
+    on a record the ARARX model does not describe, above LS's).
 
     Parameters
     ----------
@@ -814,8 +1075,8 @@ def fmls_orders(
         Input delay in samples.
     dt : float
         Sample time in seconds.
-    refine : int
-        Prewhitened LS steps after FMLS (see :func:`fmls`).
+    refine : int or "pem"
+        As in :func:`fmls`.
     engine : {"numba", "numpy"}
         As in :func:`fmls`.
 
@@ -855,6 +1116,45 @@ def fmls_orders(
     return models, int(y.size - t0c), (int(t0c), int(y.size - 1))
 
 
+DC_GAIN_Z = 3.0  # |g_fmls - g_ls| beyond this many standard errors of the difference: a warning
+
+
+def sweep_notes(models: list[FmlsModel], selected: FmlsModel) -> list[str]:
+    """Warnings about an FMLS order sweep: orders without a one-pass estimate; DC gain against LS.
+
+    Parameters
+    ----------
+    models : list of FmlsModel
+        Every order's model (``refine="pem"``).
+    selected : FmlsModel
+        The selected order's model.
+
+    Returns
+    -------
+    list of str
+        Plain-language notes. The DC-gain note appears when ``|g - g_LS|`` exceeds ``DC_GAIN_Z`` times
+        ``sqrt(se^2 + se_LS^2)`` (both standard errors by the delta method from each model's covariance;
+        the two estimates come from one record, so this is a screen, not an exact test).
+    """
+    notes = []
+    singular = [mod.order for mod in models if mod.refinement == "pem" and mod.one_pass is None]
+    if singular:
+        notes.append(f"fmls: the one-pass normal equations of orders {', '.join(map(str, singular))} are "
+                     "singular (input not persistently exciting of order n + noise_order); their white-loss "
+                     "minimum was searched from least squares alone")
+    ls = selected.least_squares
+    if ls is not None:
+        g, g_ls = selected.dc_gain, ls.dc_gain
+        se = float(np.hypot(selected.dc_gain_std_error, ls.dc_gain_std_error))
+        if np.isfinite(g) and np.isfinite(g_ls) and not abs(g - g_ls) <= DC_GAIN_Z * se:
+            notes.append(f"fmls and least squares disagree in DC gain at order {selected.order}: "
+                         f"{g:.4g} +- {selected.dc_gain_std_error:.2g} against {g_ls:.4g} +- "
+                         f"{ls.dc_gain_std_error:.2g} (more than {DC_GAIN_Z:g} standard errors apart): "
+                         "either the noise is coloured and least squares is biased, or the noise model C "
+                         "takes low-frequency behaviour of the plant; compare both on validation data")
+    return notes
+
+
 def required_samples(order: int, noise_order: int, delay: int = 1) -> int:
     """Shortest record :func:`fmls` accepts: the ``t0 = p + max(d-1, 0)`` start-up samples plus ``4p + 1``.
 
@@ -886,7 +1186,7 @@ def fmls(
     ruu: str = "auto",
     residuals: bool = True,
     engine: str = "numba",
-    refine: int = 0,
+    refine: int | str = 0,
 ) -> FmlsModel:
     """Fast multi-step least squares (paper 001): consistent ARX estimates under coloured noise.
 
@@ -919,11 +1219,16 @@ def fmls(
     engine : {"numba", "numpy"}
         ``numba``: one compiled kernel for the sums and the small matrix algebra (fast at every N);
         ``numpy``: the same steps in numpy, written equation by equation (the reference).
-    refine : int
-        Prewhitened least-squares steps after FMLS (0 = the paper's FMLS): filter ``u``, ``y`` by the
-        fitted ``C``, re-solve ``A``, ``B`` by LS, refit ``C`` (Clarke's generalised LS, started at the
-        consistent FMLS estimate). Each step lowers the white loss towards its minimum, which is what an
-        order-selection criterion needs; :func:`sysid.order_sweep` with ``estimator="fmls"`` uses 1.
+    refine : int or "pem"
+        An int: prewhitened least-squares steps after FMLS (0 = the paper's FMLS): filter ``u``, ``y`` by
+        the fitted ``C``, re-solve ``A``, ``B`` by LS, refit ``C`` (Clarke's generalised LS, started at the
+        consistent FMLS estimate); each step lowers the white loss. ``"pem"``: the minimiser of the white
+        loss itself (prediction-error ARARX fit by Levenberg-Marquardt, ``scipy.optimize.least_squares``,
+        on the same correlation sums), started from the one-pass FMLS estimate and from least squares
+        with ``C = 1``; its loss is at most that of both. The one-pass estimate is kept in ``one_pass``,
+        the LS model in ``least_squares``; where the one-pass normal equations are singular the minimiser
+        starts from LS alone (no error where LS solves). :func:`sysid.order_sweep` with
+        ``estimator="fmls"`` uses ``"pem"``.
 
     Returns
     -------
@@ -936,6 +1241,10 @@ def fmls(
     window = choice("window", window, ("exact", "correlation"))
     ruu = choice("ruu", ruu, ("auto", "closed_form", "solve"))
     engine = choice("engine", engine, ("numba", "numpy"))
+    pem = isinstance(refine, str)
+    if pem:
+        choice("refine", refine, ("pem",))
+        refine = 0
     refine = integer("refine", refine, minimum=0)
     p = m + n
     N = y.size
@@ -959,14 +1268,27 @@ def fmls(
             )
         if p >= mseq[1] + 1:
             raise ValueError(f"the m-sequence period {mseq[1]} is too short for auxiliary order {p}")
-    if engine == "numba":
-        out = _core_numba_call(u, y, n, m, d, exact, ruu, mseq)
+    core = _core_numba_call if engine == "numba" else _core_numpy
+    try:
+        out = core(u, y, n, m, d, exact, ruu, mseq)
+    except ValueError:
+        if not pem:
+            raise
+        out = None  # the one-pass normal equations are singular: the minimiser starts from LS alone
+    extra: dict = {}
+    if out is None:
+        a, b, c = np.r_[1.0, np.zeros(n)], np.zeros(n), np.r_[1.0, np.zeros(m)]
+        auxiliary, path, deviation, mseq_a, mseq_Np = None, RUU_SOLVE, float("nan"), float("nan"), None
     else:
-        out = _core_numpy(u, y, n, m, d, exact, ruu, mseq)
-    e_coef, f_coef, aux_loss, a, b, c, loss, path, deviation, mseq_a, mseq_Np = out
-    auxiliary = ArxModel(order=p, a=e_coef, b=f_coef, delay=d, loss=aux_loss, dt=dt)
+        e_coef, f_coef, aux_loss, a, b, c, loss, path, deviation, mseq_a, mseq_Np = out
+        auxiliary = ArxModel(order=p, a=e_coef, b=f_coef, delay=d, loss=aux_loss, dt=dt)
     if refine:
         a, b, c, loss = _prewhitened_refinement(u, y, a, b, c, n, m, d, t0, exact, refine)
+    if pem:
+        one_pass = None if out is None else FmlsModel(order=n, a=a, b=b, delay=d, loss=loss, dt=dt,
+                                                      noise_order=m, c=c, n_used=L)
+        S = _record_sqrt(u, y, p, d, t0, exact)
+        a, b, c, loss, extra = _pem_model_fields(S, n, m, d, L, dt, one_pass)
     if residuals:
         CA = np.convolve(c, a)
         CB = np.convolve(c, np.concatenate([np.zeros(d), b]))
@@ -993,7 +1315,23 @@ def fmls(
         n_used=L,
         estimator="fmls",
         refine_steps=refine,
+        refinement="pem" if pem else ("gls" if refine else "none"),
+        **extra,
     )
+
+
+def _pem_model_fields(
+    S: np.ndarray, n: int, m: int, d: int, L: int, dt: float, one_pass: FmlsModel | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, dict]:
+    """``a, b, c, loss`` of the white-loss minimiser and the ``FmlsModel`` fields that describe it."""
+    x0 = None if one_pass is None else np.concatenate([one_pass.a[1:], one_pass.b, one_pass.c[1:]])
+    fit = _pem_from_sqrt(S, n, m, L, x0)
+    a, b, c = _split(fit.x, n)
+    a_ls, b_ls, _ = _split(fit.ls, n)
+    ls = FmlsModel(order=n, a=a_ls, b=b_ls, delay=d, loss=fit.ls_loss, dt=dt, noise_order=0, n_used=L,
+                   estimator="ls", covariance=fit.ls_covariance)
+    return a, b, c, fit.loss, {"start": fit.start, "one_pass": one_pass, "least_squares": ls,
+                               "covariance": fit.covariance}
 
 
 def _prewhitened_refinement(

@@ -102,6 +102,7 @@ from sysid.correlation import lagged_products
 from sysid.delay import DelayEstimate, estimate_delay
 from sysid.fmls import FmlsModel, fmls_orders
 from sysid.fmls import required_samples as fmls_required_samples
+from sysid.fmls import sweep_notes as fmls_sweep_notes
 
 __all__ = [
     "CRITERIA",
@@ -961,6 +962,8 @@ def order_sweep(
             notes.append(f"levinson: the selected model's one-step loss on the data ({chosen.loss:.4g}) "
                          f"differs from the recursion's ({j:.4g}); the record is too short or too "
                          "ill-conditioned for the windowed estimate. Use method='exact'")
+    if fmls_models is not None:
+        notes.extend(fmls_sweep_notes(models, chosen))
     if not fit.is_stable:
         notes.append("the selected model is unstable (a pole on or outside the unit circle): its free-run "
                      "simulation and fit are not meaningful")
@@ -1002,7 +1005,7 @@ def _fmls_fits(
     us: np.ndarray, ys: np.ndarray, n_max: int, m: int, delay: int, dt: float
 ) -> tuple[list[FmlsModel], _Fits]:
     """FMLS of orders 1..n_max on one common range (``sysid.fmls.fmls_orders``) in the ``_Fits`` shape."""
-    models, M, srange = fmls_orders(us, ys, max_order=n_max, noise_order=m, delay=delay, dt=dt, refine=1)
+    models, M, srange = fmls_orders(us, ys, max_order=n_max, noise_order=m, delay=delay, dt=dt)
     theta = []
     for mod in models:
         th = np.empty(2 * mod.order)
@@ -1012,20 +1015,11 @@ def _fmls_fits(
     loss = np.array([mod.loss for mod in models])
 
     def covariance(n: int) -> np.ndarray:
-        # FMLS (refined) is the least squares of A (C y) = B (C u) + eps with C its noise model: the
-        # prewhitened-LS covariance sigma_eps^2 (Phi_f^T Phi_f)^-1, Phi_f the regressors of the
-        # C-filtered record (its Gram from correlation sums, as the exact method's)
-        # both on the sweep's common range srange (as the estimate and its loss)
-        mod = models[n - 1]
-        k, m_c = 2 * n, mod.c.size - 1
-        eps = mod.one_step_residuals(us, ys)[srange[0] - mod.initial_samples:]
-        start = srange[0] - (n + max(delay - 1, 0))  # _exact_gram's range begins n + delay - 1 in
-        yf = scipy.signal.lfilter(mod.c, [1.0], ys)[start:]
-        uf = scipy.signal.lfilter(mod.c, [1.0], us)[start:]
-        R = _r_factor_from_gram(_exact_gram(yf, uf, n, delay))[:k, :k]
-        sigma2 = float(np.sum(eps**2)) / (eps.size - k - m_c)
-        Rinv = scipy.linalg.pinv(R)
-        return sigma2 * (Rinv @ Rinv.T)
+        # the Gauss-Newton covariance of the white-loss minimiser (a, b and C jointly), of its a, b in the
+        # order and signs of theta = [-a1, b0, -a2, b1, ...]
+        x_index = np.ravel(np.column_stack([np.arange(n), n + np.arange(n)]))
+        sign = np.tile([-1.0, 1.0], n)
+        return models[n - 1].covariance[np.ix_(x_index, x_index)] * sign[:, None] * sign[None, :]
 
     return models, _Fits(theta=theta, loss=loss, n_equations=M, sample_range=srange, solver="fmls",
                          covariance=covariance)
@@ -1034,8 +1028,4 @@ def _fmls_fits(
 def _rescale_fmls(model: FmlsModel, s_u: float, s_y: float, offsets: tuple = (0.0, 0.0)) -> FmlsModel:
     """An FMLS model fitted in RMS units, in record units (``b``, ``F`` times ``s_y/s_u``, loss ``s_y^2``),
     around the operating point ``offsets = (u_offset, y_offset)``."""
-    g = s_y / s_u
-    aux = model.auxiliary
-    aux = dataclasses.replace(aux, b=aux.b * g, loss=aux.loss * s_y**2) if aux is not None else None
-    return dataclasses.replace(model, b=model.b * g, loss=model.loss * s_y**2, auxiliary=aux,
-                               residuals=model.residuals * s_y, u_offset=offsets[0], y_offset=offsets[1])
+    return dataclasses.replace(model.rescaled(s_u, s_y), u_offset=offsets[0], y_offset=offsets[1])

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.signal
 
-from sysid.baselines_ls import cor_ls, ls_arx, msls, regressor_matrix
+from sysid.baselines_ls import cor_ls, ls_arx, msls, pem_ararx, regressor_matrix
 from sysid.fmls import FmlsModel, detect_mseq, fmls, reduce_auxiliary
+from sysid.order_sweep import order_sweep
 from sysid.signals import prbs
 
 # Paper 001's example: (1 - 1.5 q^-1 + 0.7 q^-2) y = (q^-1 + 0.5 q^-2) u + xi, (1 + 0.5 q^-1) xi = e.
@@ -443,3 +445,148 @@ def test_fmls_never_builds_a_regressor_matrix():
     assert peak(lambda: fmls(u, y, order=3, noise_order=3, residuals=False)) < 0.2
     assert peak(lambda: fmls(u, y, order=3, noise_order=3)) < 4.5
     assert peak(lambda: msls(u, y, order=3, noise_order=3, residuals=False)) > 12  # Phi is N x 12
+
+
+# ---------------------------------------------------------------------------------------------------
+# the white-loss minimiser (refine="pem") against an independent prediction-error fit and LS, on the
+# paper's system and on measured records
+
+DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+DAISY_SISO = {  # file -> (input column, output column)
+    "flutter": (0, 1), "robot_arm": (0, 1), "dryer": (0, 1), "ballbeam": (0, 1), "exchanger": (1, 2),
+    "heating_system": (1, 2),
+}
+
+
+def _daisy(name: str) -> tuple[np.ndarray, np.ndarray]:
+    path = DATA / "daisy" / f"{name}.dat"
+    if not path.exists():
+        pytest.skip(f"{path} not available")
+    cols = np.loadtxt(path)
+    i, o = DAISY_SISO[name]
+    return cols[:, i], cols[:, o]
+
+
+def _cascaded_tanks() -> tuple[np.ndarray, ...]:
+    path = DATA / "benchmarks" / "dataBenchmark.csv"
+    if not path.exists():
+        pytest.skip(f"{path} not available")
+    t = np.genfromtxt(path, delimiter=",", skip_header=1)
+    return t[:, 0], t[:, 2], t[:, 1], t[:, 3]  # uEst, yEst, uVal, yVal
+
+
+def _ls_loss_on_rows(u, y, n, delay, t0):
+    Phi = regressor_matrix(u, y, n, n, delay, t0)
+    theta = np.linalg.lstsq(Phi, y[t0:], rcond=None)[0]
+    return float(np.mean((y[t0:] - Phi @ theta) ** 2))
+
+
+def test_pem_refinement_equals_an_independent_prediction_error_fit():
+    for seed in range(3):
+        u, y = paper_record(1000, 500 + seed)
+        f = fmls(u, y, order=2, noise_order=1, refine="pem")
+        g = pem_ararx(u, y, order=2, noise_order=1, first_row=3)
+        # same rows t = 3..N-1, same criterion: the same minimum
+        assert f.loss == pytest.approx(g.loss, rel=1e-9)
+        np.testing.assert_allclose(np.r_[f.a, f.b, f.c], np.r_[g.a, g.b, g.c], atol=1e-5)
+        assert f.loss == pytest.approx(np.mean(f.residuals**2), rel=1e-9)
+        assert f.refinement == "pem" and f.start in ("fmls", "ls", "grid")
+        # the paper's one-pass estimate is kept, and is no better than the minimum
+        assert f.one_pass is not None and f.one_pass.loss >= f.loss
+        assert f.least_squares.loss >= f.loss and f.least_squares.estimator == "ls"
+        assert rel_error(f) < 0.1
+        d = f.to_dict()
+        assert d["one_pass"]["loss"] == pytest.approx(f.one_pass.loss) and d["refinement"] == "pem"
+        assert len(d["std_errors"]["c"]) == 1 and d["dc_gain_std_error"] > 0
+        json.dumps(d)
+
+
+def test_pem_standard_errors_match_the_monte_carlo_spread():
+    est, se = [], []
+    for seed in range(60):
+        f = fmls(*paper_record(4000, 800 + seed), order=2, noise_order=1, refine="pem", residuals=False)
+        est.append(np.r_[f.a[1:], f.b, f.c[1:]])
+        se.append(np.r_[f.std_errors["a"], f.std_errors["b"], f.std_errors["c"]])
+    ratio = np.std(est, axis=0) / np.mean(se, axis=0)
+    assert np.all((ratio > 0.75) & (ratio < 1.3)), ratio
+
+
+def test_pem_where_the_one_pass_equations_are_singular_starts_from_least_squares():
+    # noise-free data with a whitening filter: the one-pass FMLS refuses (E, F share a factor) ...
+    u = np.random.default_rng(3).standard_normal(400)
+    y = scipy.signal.lfilter(np.r_[0.0, B], A, u)
+    with pytest.raises(ValueError, match="singular"):
+        fmls(u, y, order=2, noise_order=2)
+    # ... the minimiser does not: least squares solves it, and the fit is exact
+    f = fmls(u, y, order=2, noise_order=2, refine="pem")
+    assert f.one_pass is None and f.start == "ls"
+    np.testing.assert_allclose(np.r_[f.a, f.b], np.r_[A, B], atol=1e-8)
+    assert f.loss < 1e-20
+
+
+@pytest.mark.parametrize("name", list(DAISY_SISO))
+def test_sweep_white_loss_is_never_above_least_squares_on_daisy(name):
+    u, y = _daisy(name)
+    r = order_sweep(u, y, max_order=10, estimator="fmls", noise_order=1)  # flutter: no refusal at 8..10
+    ud, yd = u - u.mean(), y - y.mean()
+    t0 = r.sample_range[0]
+    for n, loss, mod in zip(r.orders, r.loss, r.models, strict=True):
+        ls = _ls_loss_on_rows(ud, yd, int(n), 1, t0)  # numpy lstsq, C = 1, the sweep's rows
+        assert loss <= ls * (1 + 1e-9), (n, loss, ls)
+        eps = mod.one_step_residuals(u, y)[t0 - mod.initial_samples :]  # the model holds the offsets
+        assert loss == pytest.approx(np.mean(eps**2), rel=1e-6)  # the reported loss is the data's
+        assert mod.least_squares.loss == pytest.approx(ls, rel=1e-6)
+    if name == "flutter":
+        assert any("one-pass normal equations of orders" in w for w in r.warnings)
+
+
+def test_cascaded_tanks_fmls_model_validates_like_least_squares():
+    ue, ye, uv, yv = _cascaded_tanks()
+    r = order_sweep(ue, ye, dt=4.0, max_order=10, estimator="fmls", noise_order=1)
+    ls = order_sweep(ue, ye, dt=4.0, max_order=10, method="exact")
+    m, m_ls = r.models[r.selected_order - 1], ls.models[ls.selected_order - 1]
+
+    def validation_fit(mod):  # simulated on the validation input, estimation offsets put back
+        y_sim = scipy.signal.lfilter(np.r_[np.zeros(mod.delay), mod.b], mod.a, uv - ue.mean()) + ye.mean()
+        return 100 * (1 - np.linalg.norm(yv - y_sim) / np.linalg.norm(yv - yv.mean()))
+
+    assert validation_fit(m) >= 60.0, (r.selected_order, validation_fit(m))
+    assert abs(m.dc_gain - m_ls.dc_gain) <= 0.2 * abs(m_ls.dc_gain), (m.dc_gain, m_ls.dc_gain)
+    # against an independent prediction-error fit of the selected order on the same rows
+    ud, yd = ue - ue.mean(), ye - ye.mean()
+    g = pem_ararx(ud, yd, order=r.selected_order, noise_order=1, first_row=r.sample_range[0])
+    assert m.loss <= g.loss * (1 + 1e-9)
+
+
+def test_sweep_warns_when_fmls_and_least_squares_disagree_in_dc_gain():
+    # coloured noise, long record: LS is biased (DC gain 8.06 for a true 7.5), FMLS is not
+    u, y = paper_record(20000, 5, ratio=1.0)
+    r = order_sweep(u, y, min_order=2, max_order=2, estimator="fmls", noise_order=1)
+    m = r.models[0]
+    assert abs(m.dc_gain - 7.5) < 3 * m.dc_gain_std_error
+    assert any("disagree in DC gain at order 2" in w for w in r.warnings)
+    # white equation noise (LS is right too): no such warning
+    rng = np.random.default_rng(1)
+    u = rng.standard_normal(20000)
+    e = 0.3 * rng.standard_normal(u.size)
+    y = scipy.signal.lfilter(np.r_[0.0, B], A, u) + scipy.signal.lfilter([1.0], A, e)
+    r = order_sweep(u, y, min_order=2, max_order=2, estimator="fmls", noise_order=1)
+    assert not any("DC gain" in w for w in r.warnings)
+
+
+def test_sweep_with_a_five_sample_dead_time_picks_order_2():
+    true = np.sort_complex(np.roots(A))
+    picks, err, err_ls = [], [], []
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        u = np.sign(rng.standard_normal(1000))
+        x = scipy.signal.lfilter(np.r_[np.zeros(5), B], A, u)
+        v = scipy.signal.lfilter([1.0], np.convolve(A, C), rng.standard_normal(u.size))
+        y = x + v * 0.3 * x.std() / v.std()
+        r = order_sweep(u, y, max_order=6, delay=5, criterion="ftest", estimator="fmls", noise_order=1)
+        ls = order_sweep(u, y, min_order=2, max_order=2, delay=5, method="exact")
+        picks.append(r.selected_order)
+        err.append(np.abs(np.sort_complex(r.models[1].poles) - true).max())
+        err_ls.append(np.abs(np.sort_complex(ls.models[0].poles) - true).max())
+    assert picks.count(2) >= 19, picks
+    assert np.median(err) < 0.5 * np.median(err_ls), (np.median(err), np.median(err_ls))
