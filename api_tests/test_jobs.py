@@ -393,3 +393,45 @@ def test_wait_answers_when_the_job_ends_or_the_time_is_up(api, stack, good_recor
     assert_problem(api.get(f"/v1/jobs/{job['id']}", params={"wait": -1}), 422, "wait")
     assert_problem(api.get(f"/v1/jobs/{job['id']}", params={"wait": 61}), 422, "wait")
     assert_problem(api.get("/v1/jobs/job_nothere", params={"wait": 1}), 404)
+
+
+def test_the_worker_runs_only_the_service_task(api, stack, good_record, tmp_path):
+    """A job put on the queue directly through RQ naming another callable is refused; nothing runs."""
+    import redis
+    from rq import Queue
+    from rq.job import Job
+    from rq.serializers import JSONSerializer
+
+    marker = tmp_path / "pwned"
+    conn = redis.Redis.from_url(stack.redis_url)
+    rq_queue = Queue("sysid", connection=conn, serializer=JSONSerializer)
+    evil = rq_queue.enqueue("os.system", f"touch {marker}")
+    wrong_args = rq_queue.enqueue("worker.tasks.run_job", "job_x", "1; rm -rf /")
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        jobs = [Job.fetch(j.id, connection=conn, serializer=JSONSerializer) for j in (evil, wrong_args)]
+        if all(j.get_status().value == "failed" for j in jobs):
+            break
+        time.sleep(0.1)
+    for j in (evil, wrong_args):
+        job = Job.fetch(j.id, connection=conn, serializer=JSONSerializer)
+        assert job.get_status().value == "failed"
+        assert "refused by the sysid worker" in job.latest_result().exc_string
+    time.sleep(0.5)
+    assert not marker.exists()
+    log = (stack.data_dir / "workers.log").read_text()
+    assert f"refused RQ job {evil.id}" in log and "os.system" in log
+    still_healthy(api, good_record["id"])
+
+
+def test_a_failed_job_shows_an_error_id_not_a_traceback(api, stack, good_record):
+    job = submit(api, good_record["id"], kind="sleep", params={"seconds": 0.1, "steps": 2, "fail_at": 0.5})
+    err = wait_for(api, job["id"])["error"]
+    assert err["error_id"] and "traceback" not in err and "Traceback" not in json.dumps(err)
+    assert "/" not in err["detail"]  # no install paths
+    deadline = time.monotonic() + 10
+    while err["error_id"] not in (log := (stack.data_dir / "workers.log").read_text()):
+        assert time.monotonic() < deadline, "the error_id is not in the worker log"
+        time.sleep(0.1)
+    after = log[log.index(err["error_id"]) :]
+    assert "Traceback" in after and "LinAlgError" in after

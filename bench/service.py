@@ -1,17 +1,19 @@
-"""Service benchmark: job latency/throughput and upload times against a real local stack.
+"""Service benchmark: what a job costs through the service against the same job in-process.
 
-Starts its own broker (free port), uvicorn and 2 RQ workers on a temporary data directory, then:
+Starts its own broker (free port), uvicorn and the workers (``SYSID_WORKERS``, default 2) on a temporary
+data directory, uploads a 10^4-sample ARX record and runs ``order_sweep`` jobs (max order 20) on it:
 
-1. latency: 200 order-sweep jobs (default params) on a 10^4-sample record, one at a time,
-   submit -> succeeded as seen by a client polling every 10 ms; p50 / p95;
-2. throughput: 200 such jobs submitted in one batch; jobs/s until all have succeeded;
-3. uploads: a 10^6-sample, 4-channel record as CSV (with a time column) and as MCAP (one JSON message
-   per sample); seconds from request to 201.
+1. baseline, in this process: the library call ``sysid.order_sweep`` and the whole job as a worker runs
+   it (``compute`` + result document + curves), the median of 30 runs each;
+2. latency: one client, one job at a time, ``POST /v1/jobs`` then ``GET /v1/jobs/{id}?wait=30`` (the
+   answer comes when the job ends, no polling); p50 / p95 end to end;
+3. throughput: 16 clients, each submitting a job and waiting for it (``?wait=``), again and again until
+   ``--jobs`` jobs have succeeded; jobs/s and the latency under that load.
 
-Baseline measured in the same run: the same ``sysid.order_sweep`` call in-process (the compute part of
-each job), so the service overhead is latency - baseline. Targets: p50 < 150 ms, CSV upload < 3 s.
+Targets (issue 17): 2 workers and 16 clients >= 60 jobs/s; one client p50 <= 25 ms.
+``--uploads`` also times uploads of a 10^6 x 4 record as CSV and as MCAP.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/service.py [--jobs 200]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/service.py [--jobs 400] [--clients 16] [--workers 2]
 """
 
 from __future__ import annotations
@@ -19,10 +21,11 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import shutil
 import sys
 import tempfile
+import threading
 import time
-from datetime import datetime
 from pathlib import Path
 
 import httpx
@@ -32,6 +35,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from service.run import child_env, free_port, start_api, start_broker, start_workers, stop  # noqa: E402
+
+PARAMS = {"max_order": 20}
 
 
 def arx(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -44,15 +49,82 @@ def arx(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return u, y
 
 
-def wait(c: httpx.Client, job_id: str, poll: float = 0.01, timeout: float = 120) -> dict:
-    deadline = time.monotonic() + timeout
+def baseline_ms(u: np.ndarray, y: np.ndarray, reps: int = 30) -> tuple[float, float]:
+    """Median ms of the library call and of the whole job as the worker runs it (same params)."""
+    from service.kinds import JobContext, get_kind
+    from sysid.order_sweep import order_sweep
+
+    kind = get_kind("order_sweep")
+    params = kind.params_model(**PARAMS)
+
+    def library() -> None:
+        order_sweep(u, y, dt=0.01, max_order=PARAMS["max_order"])
+
+    def job() -> None:
+        ctx = JobContext("job_b", "rec_b", 0.01, 0.0, {"u": u, "y": y}, ["u"], ["y"], [], params)
+        result = kind.compute(ctx)
+        json.dumps(kind.document(result), default=float)
+        for c in kind.curves(result, ctx):
+            c.to_npz_bytes()
+
+    out = []
+    for fn in (library, job):
+        fn()
+        times = []
+        for _ in range(reps):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+        out.append(float(np.median(times)) * 1e3)
+    return out[0], out[1]
+
+
+def run_job(c: httpx.Client, spec: dict) -> float:
+    """Submit one job and wait for it (``?wait=``); seconds end to end."""
+    t = time.perf_counter()
+    r = c.post("/v1/jobs", json=spec)
+    assert r.status_code == 202, r.text
+    job_id = r.json()["id"]
     while True:
-        j = c.get(f"/v1/jobs/{job_id}").json()
+        j = c.get(f"/v1/jobs/{job_id}", params={"wait": 30}).json()
         if j["status"] in ("succeeded", "failed", "canceled"):
-            return j
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"job {job_id} stuck: {j}")
-        time.sleep(poll)
+            break
+    assert j["status"] == "succeeded", j
+    return time.perf_counter() - t
+
+
+def load(url: str, spec: dict, n_jobs: int, n_clients: int) -> tuple[float, list[float]]:
+    """``n_clients`` threads submit-and-wait until ``n_jobs`` jobs are done; (jobs/s, latencies)."""
+    left = [n_jobs]
+    lock = threading.Lock()
+    lat: list[float] = []
+    errors: list[BaseException] = []
+
+    def client() -> None:
+        with httpx.Client(base_url=url, timeout=60) as c:
+            while True:
+                with lock:
+                    if left[0] <= 0:
+                        return
+                    left[0] -= 1
+                try:
+                    s = run_job(c, spec)
+                except BaseException as exc:  # noqa: BLE001 - reported after the run
+                    errors.append(exc)
+                    return
+                with lock:
+                    lat.append(s)
+
+    threads = [threading.Thread(target=client) for _ in range(n_clients)]
+    t = time.perf_counter()
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    elapsed = time.perf_counter() - t
+    if errors:
+        raise RuntimeError(f"{len(errors)} clients failed; first: {errors[0]!r}")
+    return len(lat) / elapsed, lat
 
 
 def csv_body(n: int) -> bytes:
@@ -69,7 +141,7 @@ def mcap_body(n: int) -> bytes:
     from mcap.writer import Writer
 
     rng = np.random.default_rng(2)
-    v = rng.standard_normal((n, 4))
+    rows = rng.standard_normal((n, 4)).tolist()
     buf = io.BytesIO()
     w = Writer(buf)
     w.start()
@@ -77,7 +149,6 @@ def mcap_body(n: int) -> bytes:
     sid = w.register_schema(name="rig", encoding=SchemaEncoding.JSONSchema, data=json.dumps(schema).encode())
     cid = w.register_channel(topic="/rig", message_encoding=MessageEncoding.JSON, schema_id=sid)
     t0 = 1_700_000_000_000_000_000
-    rows = v.tolist()
     for i in range(n):
         a, b, c, d = rows[i]
         msg = f'{{"u":{a!r},"y1":{b!r},"y2":{c!r},"y3":{d!r}}}'.encode()
@@ -86,103 +157,70 @@ def mcap_body(n: int) -> bytes:
     return buf.getvalue()
 
 
+def uploads(c: httpx.Client, n: int) -> None:
+    for label, body, ctype in (
+        ("CSV", csv_body(n), "text/csv"),
+        ("MCAP", mcap_body(n), "application/x-mcap"),
+    ):
+        t = time.perf_counter()
+        r = c.post("/v1/records", content=body, headers={"content-type": ctype})
+        took = time.perf_counter() - t
+        assert r.status_code == 201, r.text[:300]
+        print(f"upload {n} x 4 {label} ({len(body) / 1e6:.0f} MB): {took:6.2f} s", flush=True)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--jobs", type=int, default=200)
+    ap.add_argument("--jobs", type=int, default=400, help="jobs of the throughput run")
+    ap.add_argument("--latency-jobs", type=int, default=100, help="jobs of the one-client run")
+    ap.add_argument("--clients", type=int, default=16)
+    ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--samples", type=int, default=10_000)
-    ap.add_argument("--upload-samples", type=int, default=1_000_000)
+    ap.add_argument("--uploads", action="store_true", help="also time 10^6 x 4 CSV and MCAP uploads")
     args = ap.parse_args()
 
-    from sysid.order_sweep import order_sweep
-
     u, y = arx(args.samples)
-    t = time.perf_counter()
-    reps = 20
-    for _ in range(reps):
-        order_sweep(u, y, dt=0.01)
-    base_ms = (time.perf_counter() - t) / reps * 1e3
+    lib_ms, job_ms = baseline_ms(u, y)
 
     tmp = Path(tempfile.mkdtemp(prefix="sysid-bench-"))
     broker, url = start_broker(tmp)
     port = free_port()
-    env = child_env({"REDIS_URL": url, "SYSID_DATA_DIR": str(tmp), "SYSID_WORKERS": "2"})
+    env = child_env({"REDIS_URL": url, "SYSID_DATA_DIR": str(tmp), "SYSID_WORKERS": str(args.workers)})
     api = start_api(env, "127.0.0.1", port, log_file=tmp / "api.log")
     workers = start_workers(env, log_file=tmp / "workers.log")
+    base = f"http://127.0.0.1:{port}"
     try:
-        c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=120)
+        c = httpx.Client(base_url=base, timeout=60)
         while c.get("/readyz").status_code != 200:
             time.sleep(0.1)
         rec = c.post("/v1/records", json={"dt": 0.01, "channels": {"u": u.tolist(), "y": y.tolist()}}).json()
-        spec = {
-            "kind": "order_sweep",
-            "record_id": rec["id"],
-            "inputs": ["u"],
-            "outputs": ["y"],
-            "params": {},
-        }
-        time.sleep(2.0)  # let both workers come up
-        for _ in range(5):  # warm-up
-            wait(c, c.post("/v1/jobs", json=spec).json()["id"])
-        lat, submit, pickup, run = [], [], [], []
-        for _ in range(args.jobs):
-            t = time.perf_counter()
-            j = c.post("/v1/jobs", json=spec).json()
-            submit.append(time.perf_counter() - t)
-            done = wait(c, j["id"])
-            lat.append(time.perf_counter() - t)
-            assert done["status"] == "succeeded", done
-            ts = {
-                k: datetime.fromisoformat(done[k].replace("Z", "+00:00")).timestamp()
-                for k in ("created_at", "started_at", "finished_at")
-            }
-            pickup.append(ts["started_at"] - ts["created_at"])
-            run.append(ts["finished_at"] - ts["started_at"])
-        lat_ms = np.array(lat) * 1e3
-        p50, p95 = np.percentile(lat_ms, [50, 95])
-        print(f"order_sweep on {args.samples} samples, default params, 2 workers, {args.jobs} jobs")
-        print(f"  baseline in-process order_sweep: {base_ms:8.1f} ms")
+        spec = {"kind": "order_sweep", "record_id": rec["id"], "inputs": ["u"], "outputs": ["y"]}
+        spec["params"] = PARAMS
+        load(base, spec, 4 * args.workers, args.workers)  # every worker up and warm
+        lat = np.array([run_job(c, spec) for _ in range(args.latency_jobs)]) * 1e3
+        thr, under_load = load(base, spec, args.jobs, args.clients)
+        loaded = np.array(under_load) * 1e3
+
+        print(f"order_sweep, {args.samples} samples, max_order {PARAMS['max_order']}; {args.workers} workers")
+        print(f"  in-process, sysid.order_sweep:              {lib_ms:7.1f} ms")
+        print(f"  in-process, whole job (compute+doc+curves):  {job_ms:7.1f} ms")
         print(
-            f"  latency submit->succeeded p50:   {p50:8.1f} ms  (target < 150; {p50 / base_ms:.1f}x baseline)"
+            f"  1 client, end to end ({args.latency_jobs} jobs): p50 {np.percentile(lat, 50):6.1f} ms, "
+            f"p95 {np.percentile(lat, 95):6.1f} ms  (target p50 <= 25; "
+            f"{np.percentile(lat, 50) / job_ms:.1f}x the in-process job)"
         )
-        print(f"  latency submit->succeeded p95:   {p95:8.1f} ms")
-        print(f"  service overhead at p50:         {p50 - base_ms:8.1f} ms")
         print(
-            f"  of which (medians): POST /v1/jobs {np.median(submit) * 1e3:.1f} ms, queued -> running "
-            f"{np.median(pickup) * 1e3:.1f} ms (dequeue + fork), "
-            f"running -> succeeded {np.median(run) * 1e3:.1f} ms",
+            f"  {args.clients} clients ({args.jobs} jobs): {thr:6.1f} jobs/s (target >= 60; in-process job "
+            f"on {args.workers} cores would be {args.workers * 1e3 / job_ms:.0f}/s), latency "
+            f"p50 {np.percentile(loaded, 50):6.1f} ms, p99 {np.percentile(loaded, 99):6.1f} ms",
             flush=True,
         )
-        t = time.perf_counter()
-        r = c.post("/v1/jobs/batch", json={"jobs": [spec] * args.jobs})
-        assert r.status_code == 202, r.text
-        ids = [j["id"] for j in r.json()["jobs"]]
-        for jid in ids:
-            assert wait(c, jid, poll=0.02)["status"] == "succeeded"
-        thr = args.jobs / (time.perf_counter() - t)
-        print(f"  throughput (batch of {args.jobs}):       {thr:8.1f} jobs/s", flush=True)
-
-        body = csv_body(args.upload_samples)
-        t = time.perf_counter()
-        r = c.post("/v1/records", content=body, headers={"content-type": "text/csv"})
-        csv_s = time.perf_counter() - t
-        assert r.status_code == 201, r.text[:300]
-        print(
-            f"upload {args.upload_samples} x 4 CSV ({len(body) / 1e6:.0f} MB): {csv_s:6.2f} s (target < 3)",
-            flush=True,
-        )
-        mbody = mcap_body(args.upload_samples)
-        t = time.perf_counter()
-        r = c.post("/v1/records", content=mbody, headers={"content-type": "application/x-mcap"})
-        mcap_s = time.perf_counter() - t
-        assert r.status_code == 201, r.text[:300]
-
-        print(f"upload {args.upload_samples} x 4 MCAP ({len(mbody) / 1e6:.0f} MB): {mcap_s:6.2f} s")
+        if args.uploads:
+            uploads(c, 1_000_000)
     finally:
         stop(workers, 30)
         stop(api)
         stop(broker)
-        import shutil
-
         shutil.rmtree(tmp, ignore_errors=True)
     return 0
 

@@ -43,6 +43,11 @@ def connection(settings: Settings | None = None) -> redis.Redis:
     return _connection(redis_url(settings))
 
 
+def forget_connections() -> None:
+    """Drop the shared clients (in a forked child, so it never uses its parent's sockets)."""
+    _connection.cache_clear()
+
+
 def queue(settings: Settings | None = None, conn: redis.Redis | None = None) -> Queue:
     settings = settings or get_settings()
     return Queue(

@@ -5,31 +5,48 @@ Layout::
     records/<record_id>/summary.json      the record's summary (name, dt, t0, channels with stats)
     records/<record_id>/data.npz          one float64 array per channel (keys c0, c1, ... in summary order)
     jobs/<job_id>/job.json                the job document (the API's source of truth for status)
-    jobs/<job_id>/out/result.json         the kind's result document
-    jobs/<job_id>/out/curves/<name>.npz   one curve (x, series, labels, units)
-    jobs/<job_id>/out/artifacts/<name>    binary artifacts (e.g. .npz)
+    jobs/<job_id>/outcome.zip             a succeeded job's outcome, one uncompressed zip file:
+        job.json                          the job document as it ended
+        result.json                       the kind's result document
+        curves/<name>.npz                 one curve (x, series, labels, units)
+        artifacts/<name>                  binary artifacts (e.g. .npz)
 
-Every write is atomic: files are written to a temporary name and ``os.replace``-d into place, and
-multi-file objects (a record, a job's outputs) are assembled in a temporary directory that is renamed
-into place in one step, so a reader never sees half an object and a crash leaves nothing half-written.
+Every write is atomic: files are written to a temporary name and ``os.replace``-d into place, and a
+record is assembled in a temporary directory that is renamed into place in one step, so a reader never
+sees half an object and a crash leaves nothing half-written.
+
+A job's outcome is one durable write: the ending job document and all outputs go into ``outcome.zip``,
+which is fsynced once and renamed into place; ``job.json`` is then rewritten without an fsync. After a
+crash either both are there, or the bundle is and ``job.json`` still shows the job running (then
+``load_job`` answers from the bundle), or neither is (the job is re-run). Progress is not written here
+(it is kept in the broker, ``service/notify.py``).
+
 Read-modify-write of a job document happens under a lock (a POSIX record lock on the job's lock file
-plus a per-process thread lock), so API, workers and the reaper may update it concurrently.
+plus a per-process thread lock), so API, workers and the reaper may update it concurrently; every write
+of a job document goes through ``_write_job_doc``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
+import io
 import json
 import os
 import shutil
 import threading
 import uuid
-from collections.abc import Callable, Iterator
+import zipfile
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from service.jobs import TERMINAL
+
+OUTCOME = "outcome.zip"
 
 
 class NotFound(KeyError):  # noqa: N818 - reads better at call sites
@@ -70,6 +87,22 @@ def read_json(path: Path) -> Any:
         raise NotFound(str(path)) from exc
 
 
+@dataclass(frozen=True)
+class JobOutputs:
+    """What a succeeded job leaves besides its document: the result document and the files to serve.
+
+    Attributes
+    ----------
+    result : the result document (JSON bytes).
+    curves : curve name -> ``.npz`` bytes (``Curve.to_npz_bytes()``).
+    artifacts : file name -> bytes.
+    """
+
+    result: bytes
+    curves: Mapping[str, bytes] = field(default_factory=dict)
+    artifacts: Mapping[str, bytes] = field(default_factory=dict)
+
+
 class Storage:
     """Records, jobs and job outputs in a directory tree (see the module docstring)."""
 
@@ -93,14 +126,6 @@ class Storage:
         trash = self.root / "trash" / uuid.uuid4().hex
         os.replace(path, trash)
         shutil.rmtree(trash, ignore_errors=True)
-
-    def _install_dir(self, tmp: Path, final: Path) -> None:
-        """Rename the assembled directory ``tmp`` to ``final`` (replacing an older one)."""
-        final.parent.mkdir(parents=True, exist_ok=True)
-        if final.exists():
-            self._remove_tree(final)
-        os.replace(tmp, final)
-        _fsync_dir(final.parent)
 
     def check_writable(self) -> None:
         """Raise ``OSError`` unless the data directory accepts an atomic write."""
@@ -178,15 +203,29 @@ class Storage:
         return True
 
     def load_job(self, job_id: str) -> dict[str, Any]:
+        """The job document; a succeeded job's from its outcome if ``job.json`` lost that write in a crash."""
         if not _safe_id(job_id):
             raise NotFound(job_id)
-        return read_json(self.job_dir(job_id) / "job.json")
+        d = self.job_dir(job_id)
+        try:
+            doc = read_json(d / "job.json")
+        except json.JSONDecodeError:
+            doc = None
+        if doc is None or doc.get("status") not in TERMINAL:
+            with (
+                contextlib.suppress(FileNotFoundError, KeyError, zipfile.BadZipFile),
+                zipfile.ZipFile(d / OUTCOME) as z,
+            ):
+                return json.loads(z.read("job.json"))
+        if doc is None:
+            raise NotFound(job_id)
+        return doc
 
     def list_jobs(self) -> list[dict[str, Any]]:
         out = []
         for d in (self.root / "jobs").iterdir():
             with contextlib.suppress(NotFound, json.JSONDecodeError, NotADirectoryError):
-                out.append(read_json(d / "job.json"))
+                out.append(self.load_job(d.name))
         return out
 
     @contextlib.contextmanager
@@ -207,21 +246,54 @@ class Storage:
                 os.close(fd)  # releases the lock
 
     def update_job(
-        self, job_id: str, change: Callable[[dict[str, Any]], dict[str, Any] | None], *, fsync: bool = True
+        self,
+        job_id: str,
+        change: Callable[[dict[str, Any]], dict[str, Any] | None],
+        *,
+        fsync: bool = True,
+        outputs: JobOutputs | None = None,
     ) -> dict[str, Any]:
-        """Apply ``change`` to the job document under the lock.
+        """Apply ``change`` to the job document under the lock: every status change goes through here.
 
         ``change`` receives the current document and returns the new one, or ``None`` to leave it
-        unchanged. Returns the document as stored afterwards. ``fsync=False`` for updates that may be
-        lost in a power cut (progress): the write is still atomic.
+        unchanged. Returns the document as stored afterwards. ``fsync=False`` for changes that may be
+        lost in a power cut (running): the write is still atomic. With ``outputs`` (a job that
+        succeeded) the new document and the outputs are installed together in one durable write
+        (``outcome.zip``, see the module docstring).
         """
         with self.job_lock(job_id):
             doc = self.load_job(job_id)
             new = change(dict(doc))
             if new is None:
                 return doc
-            atomic_write_json(self.job_dir(job_id) / "job.json", new, fsync=fsync)
+            if outputs is not None:
+                self._install_outcome(job_id, new, outputs)
+                fsync = False  # the bundle holds the durable copy of this document
+            self._write_job_doc(job_id, new, fsync=fsync)
             return new
+
+    def _write_job_doc(self, job_id: str, doc: dict[str, Any], *, fsync: bool) -> None:
+        """Write the job document (the one place a job document is written after its creation)."""
+        atomic_write_json(self.job_dir(job_id) / "job.json", doc, fsync=fsync)
+
+    def _install_outcome(self, job_id: str, doc: dict[str, Any], outputs: JobOutputs) -> None:
+        """Write ``outcome.zip`` (document + outputs) with one fsync; rename it into the job's directory."""
+        tmp = self.root / "tmp" / f"{uuid.uuid4().hex}.zip"
+        try:
+            with open(tmp, "wb") as f:
+                with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED) as z:
+                    z.writestr("job.json", json.dumps(doc, allow_nan=False, separators=(",", ":")))
+                    z.writestr("result.json", outputs.result)
+                    for name, data in outputs.curves.items():
+                        z.writestr(f"curves/{name}.npz", data)
+                    for name, data in outputs.artifacts.items():
+                        z.writestr(f"artifacts/{name}", data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.job_dir(job_id) / OUTCOME)
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
 
     def delete_job(self, job_id: str) -> None:
         if not _safe_id(job_id) or not self.job_dir(job_id).exists():
@@ -229,51 +301,85 @@ class Storage:
         self._remove_tree(self.job_dir(job_id))
 
     # ------------------------------------------------------------------ job outputs
-    def new_output_dir(self) -> Path:
-        """A fresh temporary directory in which a worker assembles a job's outputs."""
-        return self._tmpdir()
-
-    def install_outputs(self, job_id: str, tmp: Path) -> None:
-        """Install an assembled output directory as the job's outputs (call under the job lock)."""
-        self._install_dir(tmp, self.job_dir(job_id) / "out")
-
-    def discard(self, tmp: Path) -> None:
-        shutil.rmtree(tmp, ignore_errors=True)
+    def _outputs(self, job_id: str) -> _Outputs:
+        if not _safe_id(job_id):
+            raise NotFound(job_id)
+        return _Outputs(self.job_dir(job_id))
 
     def result_bytes(self, job_id: str) -> bytes:
         """The job's result document as stored (JSON bytes)."""
-        try:
-            return (self.job_dir(job_id) / "out" / "result.json").read_bytes()
-        except FileNotFoundError as exc:
-            raise NotFound(job_id) from exc
+        return self._outputs(job_id).read("result.json")
 
     def curve_names(self, job_id: str) -> list[str]:
-        d = self.job_dir(job_id) / "out" / "curves"
-        if not d.is_dir():
-            return []
-        return sorted(p.stem for p in d.glob("*.npz"))
+        return sorted(n.removesuffix(".npz") for n in self._outputs(job_id).names("curves/"))
 
-    def curve_path(self, job_id: str, name: str) -> Path:
+    def curve_file(self, job_id: str, name: str) -> io.BytesIO:
+        """One curve's ``.npz`` as a file object (``Curve.load`` reads it); ``NotFound`` if there is none."""
         if not _safe_id(name):
             raise NotFound(name)
-        path = self.job_dir(job_id) / "out" / "curves" / f"{name}.npz"
-        if not path.is_file():
-            raise NotFound(name)
-        return path
+        return io.BytesIO(self._outputs(job_id).read(f"curves/{name}.npz"))
 
     def artifact_names(self, job_id: str) -> list[str]:
-        d = self.job_dir(job_id) / "out" / "artifacts"
-        if not d.is_dir():
-            return []
-        return sorted(p.name for p in d.iterdir() if p.is_file())
+        return sorted(self._outputs(job_id).names("artifacts/"))
 
-    def artifact_path(self, job_id: str, name: str) -> Path:
+    def artifact_size(self, job_id: str, name: str) -> int:
         if not _safe_id(name, allow_dot=True):
             raise NotFound(name)
-        path = self.job_dir(job_id) / "out" / "artifacts" / name
-        if not path.is_file():
+        return self._outputs(job_id).size(f"artifacts/{name}")
+
+    def artifact_bytes(self, job_id: str, name: str) -> bytes:
+        if not _safe_id(name, allow_dot=True):
             raise NotFound(name)
-        return path
+        return self._outputs(job_id).read(f"artifacts/{name}")
+
+
+class _Outputs:
+    """A job's outputs: members of ``outcome.zip``, or files under ``out/`` (data written before it)."""
+
+    def __init__(self, job_dir: Path) -> None:
+        self.bundle = job_dir / OUTCOME
+        self.tree = job_dir / "out"
+
+    def _zip(self) -> zipfile.ZipFile | None:
+        try:
+            return zipfile.ZipFile(self.bundle)
+        except FileNotFoundError:
+            return None
+
+    def names(self, prefix: str) -> list[str]:
+        """Member names under ``prefix`` (``curves/``, ``artifacts/``), without it."""
+        z = self._zip()
+        if z is not None:
+            with z:
+                return [n[len(prefix) :] for n in z.namelist() if n.startswith(prefix) and n != prefix]
+        d = self.tree / prefix
+        return [p.name for p in d.iterdir() if p.is_file()] if d.is_dir() else []
+
+    def read(self, member: str) -> bytes:
+        z = self._zip()
+        if z is not None:
+            with z:
+                try:
+                    return z.read(member)
+                except KeyError:
+                    raise NotFound(member) from None
+        try:
+            return (self.tree / member).read_bytes()
+        except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
+            raise NotFound(member) from None
+
+    def size(self, member: str) -> int:
+        z = self._zip()
+        if z is not None:
+            with z:
+                try:
+                    return z.getinfo(member).file_size
+                except KeyError:
+                    raise NotFound(member) from None
+        try:
+            return (self.tree / member).stat().st_size
+        except (FileNotFoundError, NotADirectoryError):
+            raise NotFound(member) from None
 
 
 def _safe_id(value: str, *, allow_dot: bool = False) -> bool:

@@ -1,33 +1,122 @@
-"""One RQ worker process (fork-per-job work horse) on the sysid queue: ``python -m worker.main``."""
+"""One RQ worker process on the sysid queue: ``python -m worker.main``.
+
+The RQ worker does not fork per job: :class:`SysidWorker` (an RQ ``SimpleWorker``) runs the job function
+in this process, and the job function hands the attempt to the worker's executor, a child process forked
+once after the warm-up (``worker/executor.py``). RQ's stop-job command and cold shutdown kill that child
+(``kill_horse``), RQ's timeout interrupts the wait for it, and the wait sends RQ's heartbeats.
+
+Only the service's own task function runs: an RQ job naming any other callable (or arguments that are
+not ``(job_id, attempt)``) is refused, logged and marked failed, without importing or calling anything.
+"""
 
 from __future__ import annotations
 
 import logging
 import os
+import signal
 import socket
 import sys
+from typing import Any
 
 import worker  # noqa: F401  (one BLAS thread, before numpy)
 
+log = logging.getLogger("sysid.worker")
+
+
+def refusal(job: Any) -> str | None:
+    """Why the RQ job ``job`` may not run here (``None``: it is the service's task with valid arguments).
+
+    Reads only the job's stored data (JSON): nothing is imported or called.
+    """
+    from rq.exceptions import DeserializationError
+
+    from service.queue import TASK
+
+    try:
+        func_name, instance, args, kwargs = job.func_name, job.instance, job.args, job.kwargs
+    except (DeserializationError, ValueError, TypeError) as exc:
+        return f"its data cannot be read ({type(exc).__name__})"
+    if func_name != TASK or instance is not None:
+        return f"it names the callable {str(func_name)[:200]!r}; this worker runs only {TASK}"
+    if (
+        kwargs
+        or len(args) != 2
+        or not isinstance(args[0], str)
+        or not isinstance(args[1], int)
+        or isinstance(args[1], bool)
+    ):
+        return f"its arguments {str(args)[:200]!r} are not (job_id, attempt)"
+    return None
+
+
+def make_worker_class() -> type:
+    from rq.utils import now
+    from rq.worker import SimpleWorker, WorkerStatus
+
+    from worker.executor import active
+
+    class SysidWorker(SimpleWorker):
+        """RQ ``SimpleWorker`` whose "horse" is the persistent executor process (see the module doc)."""
+
+        def execute_job(self, job: Any, queue: Any) -> None:
+            why = refusal(job)
+            if why is not None:
+                self._refuse(job, queue, why)
+                return
+            executor = active()
+            if executor is not None:
+                executor.tick = lambda: self.maintain_heartbeats(job)
+            try:
+                super().execute_job(job, queue)
+            finally:
+                if executor is not None:
+                    executor.tick = None
+
+        def _refuse(self, job: Any, queue: Any, why: str) -> None:
+            log.error("refused RQ job %s from queue %s: %s; nothing was run", job.id, queue.name, why)
+            self.prepare_execution(job)
+            self.prepare_job_execution(job, remove_from_intermediate_queue=len(self.queues) == 1)
+            job.started_at = job.ended_at = now()
+            self.handle_job_failure(job, queue, exc_string=f"refused by the sysid worker: {why}")
+            self.set_state(WorkerStatus.IDLE)
+
+        @property
+        def horse_pid(self) -> int:
+            executor = active()
+            return executor.pid if executor is not None and executor.busy else 0
+
+        def kill_horse(self, sig: signal.Signals = signal.SIGKILL) -> None:
+            executor = active()
+            if executor is not None:
+                executor.kill()
+
+        def wait_for_horse(self) -> tuple[None, None, None]:
+            executor = active()
+            if executor is not None and not executor.busy:
+                executor.reap()
+            return None, None, None
+
+    return SysidWorker
+
 
 def main() -> int:
-    import numpy  # noqa: F401  preload so each forked work horse starts warm
+    import numpy  # noqa: F401  preload: the executor process starts warm
     import redis
     import scipy.linalg  # noqa: F401
     import scipy.signal  # noqa: F401
-    from rq import Worker
     from rq.serializers import JSONSerializer
 
     import sysid  # noqa: F401
-    import worker.tasks  # noqa: F401
+    import worker.tasks
     from service import queue as q
     from service.kinds import registry
     from service.settings import get_settings
+    from worker.executor import Executor, set_active
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     settings = get_settings()
     kinds = registry()  # import every kind module before forking
-    if settings.worker_warmup:  # before registering: every forked horse inherits the compiled kernels
+    if settings.worker_warmup:  # before the executor is forked: it inherits the compiled kernels
         from worker.warmup import warm_up
 
         try:
@@ -36,7 +125,12 @@ def main() -> int:
             logging.getLogger("sysid.warmup").exception("warm-up failed; the worker starts without it")
     conn = redis.Redis.from_url(q.redis_url(settings), socket_connect_timeout=5, health_check_interval=15)
     name = f"sysid-{socket.gethostname()}-{os.getpid()}"
-    w = Worker(
+    os.environ["RQ_WORKER_ID"] = name  # the executor's runner record names its RQ worker
+    executor = Executor(worker.tasks.run_attempt, after_fork=q.forget_connections)
+    executor.tick_every = settings.heartbeat_interval_s
+    executor.start()  # before RQ starts its pub/sub thread: the first fork has no threads to copy
+    set_active(executor)
+    w = make_worker_class()(
         [q.queue(settings, conn)],
         connection=conn,
         serializer=JSONSerializer,
@@ -45,7 +139,11 @@ def main() -> int:
         job_monitoring_interval=settings.heartbeat_interval_s,
         default_result_ttl=3600,
     )
-    w.work(with_scheduler=False, logging_level="WARNING")
+    try:
+        w.work(with_scheduler=False, logging_level="WARNING")
+    finally:
+        set_active(None)
+        executor.stop()
     return 0
 
 

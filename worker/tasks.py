@@ -1,10 +1,14 @@
 """The RQ job function: ``run_job(job_id, attempt)`` runs one attempt of one job of any kind.
 
-Load the job document and the record, call the kind's ``compute``, turn the result into the result
-document, curves and artifacts, assemble them in a temporary directory and install it atomically,
-then mark the job ``succeeded``. A failure inside the kind ends the job ``failed`` with a problem
-document; the worker lives on. RQ's ``JobTimeoutException`` is recorded and re-raised, never swallowed.
-Attempts are fenced: an attempt that is no longer the job's current one writes nothing.
+In an RQ worker, ``run_job`` hands the attempt to the worker's executor process and waits
+(``worker/executor.py``); the executor runs :func:`run_attempt`: mark the job running (a document write
+without fsync), load the record, call the kind's ``compute``, turn the result into the result document,
+curves and artifacts, and install them with the ``succeeded`` document in one durable write
+(``Storage.update_job(..., outputs=...)``). Progress goes to the broker (``service/notify.py``), not to
+the document. A failure inside the kind ends the job ``failed`` with a problem document (``title``,
+``detail`` without file paths, ``error_id``; the traceback goes to the worker log under that id); the
+worker lives on. RQ's ``JobTimeoutException`` is recorded and re-raised, never swallowed. Attempts are
+fenced: an attempt that is no longer the job's current one writes nothing.
 """
 
 from __future__ import annotations
@@ -13,11 +17,11 @@ import contextlib
 import json
 import logging
 import os
+import re
 import socket
 import time
-import traceback
+import uuid
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import redis
@@ -27,9 +31,11 @@ from rq.timeouts import JobTimeoutException
 from service import notify
 from service import queue as q
 from service.jobs import is_current, job_problem, now_iso, timeout_problem
-from service.kinds import Curve, JobCanceled, JobContext, get_kind
+from service.kinds import JobCanceled, JobContext, get_kind
 from service.settings import get_settings
-from service.storage import NotFound, Storage, atomic_write_bytes
+from service.storage import JobOutputs, NotFound, Storage
+from worker.executor import ExecutorLostError
+from worker.executor import active as active_executor
 
 log = logging.getLogger("sysid.worker")
 
@@ -60,7 +66,33 @@ def _versions() -> dict[str, str]:
 
 
 def run_job(job_id: str, attempt: int) -> dict[str, Any]:
-    """Run attempt ``attempt`` of job ``job_id`` (the RQ entry point; JSON-serialisable return)."""
+    """Run attempt ``attempt`` of job ``job_id``: the RQ entry point (JSON-serialisable return).
+
+    In an RQ worker the attempt runs in the worker's executor process (``worker/executor.py``); this
+    function waits for it there. Elsewhere (tests, a notebook) it runs inline (:func:`run_attempt`).
+    """
+    executor = active_executor()
+    if executor is None:
+        return run_attempt(job_id, attempt)
+    try:
+        return executor.run(job_id, attempt)
+    except JobTimeoutException:  # RQ's alarm in this process; the executor process was killed
+        _finish(storage(), job_id, attempt, "failed", error=timeout_problem(get_settings().job_timeout_s))
+        raise  # RQ must see its own timeout (never swallowed)
+    except ExecutorLostError:
+        try:
+            doc = storage().load_job(job_id)
+        except NotFound:
+            return _outcome(job_id, attempt, "superseded")
+        if doc["status"] == "canceled":  # the cancel killed the executor process, as it should
+            return _outcome(job_id, attempt, "canceled")
+        if not is_current(doc, attempt):
+            return _outcome(job_id, attempt, "superseded")
+        raise  # killed from outside (OOM ...): RQ marks the attempt failed, the reaper re-runs it
+
+
+def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
+    """Run attempt ``attempt`` of job ``job_id`` in this process (see the module docstring)."""
     st = storage()
     t_start = time.monotonic()
     try:
@@ -83,21 +115,21 @@ def run_job(job_id: str, attempt: int) -> dict[str, Any]:
         report(0.9, "writing results", force=True)
         elapsed = time.monotonic() - t_start
         document = _result_document(doc, body, elapsed)
-        tmp = st.new_output_dir()
-        try:
-            _write_outputs(tmp, document, curves, artifacts)
-            _finish(
-                st,
-                job_id,
-                attempt,
-                "succeeded",
-                tmp=tmp,
-                elapsed=elapsed,
-                curves=[c.name for c in curves],
-                artifacts=sorted(artifacts),
-            )
-        finally:
-            st.discard(tmp)
+        outputs = JobOutputs(
+            result=json.dumps(document, allow_nan=False).encode(),
+            curves={c.name: c.to_npz_bytes() for c in curves},
+            artifacts=artifacts,
+        )
+        _finish(
+            st,
+            job_id,
+            attempt,
+            "succeeded",
+            outputs=outputs,
+            elapsed=elapsed,
+            curves=[c.name for c in curves],
+            artifacts=sorted(artifacts),
+        )
         return _outcome(job_id, attempt, "succeeded")
     except JobTimeoutException:
         _finish(st, job_id, attempt, "failed", error=timeout_problem(get_settings().job_timeout_s))
@@ -117,17 +149,26 @@ def run_job(job_id: str, attempt: int) -> dict[str, Any]:
         _finish(st, job_id, attempt, "failed", error=error)
         return _outcome(job_id, attempt, "failed")
     except Exception as exc:  # the kind failed: the job fails, the worker lives on
-        log.warning("job %s attempt %s failed: %s", job_id, attempt, exc)
+        error_id = uuid.uuid4().hex[:16]
+        log.error("job %s attempt %s failed (error_id %s)", job_id, attempt, error_id, exc_info=True)
         error = job_problem(
             "Job failed",
-            f"{type(exc).__name__}: {exc}",
+            _without_paths(f"{type(exc).__name__}: {exc}"),
             "job-failed",
             status=422,
             exception=type(exc).__name__,
-            traceback=traceback.format_exc(limit=5),
+            error_id=error_id,
         )
         _finish(st, job_id, attempt, "failed", error=error)
         return _outcome(job_id, attempt, "failed")
+
+
+_PATH = re.compile(r"(?<![\w.])(?:[A-Za-z]:)?(?:[/\\][\w.@+-]+){2,}[/\\]?")
+
+
+def _without_paths(text: str) -> str:
+    """``text`` with file system paths replaced by ``<path>`` (a problem shown to clients names none)."""
+    return _PATH.sub("<path>", text)[:2000]
 
 
 def _outcome(job_id: str, attempt: int, outcome: str) -> dict[str, Any]:
@@ -245,18 +286,6 @@ def _result_document(doc: dict[str, Any], body: dict[str, Any], elapsed: float) 
     return jsonable({**envelope, **body})
 
 
-def _write_outputs(
-    tmp: Path, document: dict[str, Any], curves: list[Curve], artifacts: dict[str, bytes]
-) -> None:
-    """Write the result document, curves and artifacts into the output directory ``tmp`` (fsynced)."""
-    atomic_write_bytes(tmp / "result.json", json.dumps(document, allow_nan=False).encode(), fsync=False)
-    for c in curves:
-        atomic_write_bytes(tmp / "curves" / f"{c.name}.npz", c.to_npz_bytes(), fsync=False)
-    for name, data in artifacts.items():
-        atomic_write_bytes(tmp / "artifacts" / name, data, fsync=False)
-    _fsync_tree(tmp)
-
-
 def _announce(doc: dict[str, Any], *, terminal: bool = False) -> None:
     """Publish the stored state of the job (best effort: waiters fall back to reading the document)."""
     with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
@@ -267,23 +296,13 @@ def _announce(doc: dict[str, Any], *, terminal: bool = False) -> None:
             notify.publish(conn, notify.JobEvent.from_doc(doc))
 
 
-def _fsync_tree(root: Path) -> None:
-    for dirpath, _dirs, files in os.walk(root):
-        for f in files:
-            fd = os.open(os.path.join(dirpath, f), os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-
-
 def _finish(
     st: Storage,
     job_id: str,
     attempt: int,
     status: str,
     *,
-    tmp: Path | None = None,
+    outputs: JobOutputs | None = None,
     elapsed: float | None = None,
     curves: list[str] | None = None,
     artifacts: list[str] | None = None,
@@ -294,8 +313,6 @@ def _finish(
     def change(doc: dict[str, Any]) -> dict[str, Any] | None:
         if not is_current(doc, attempt):
             return None
-        if tmp is not None:
-            st.install_outputs(job_id, tmp)
         ts = now_iso()
         doc.update(
             status=status,
@@ -313,7 +330,7 @@ def _finish(
         return doc
 
     try:
-        doc = st.update_job(job_id, change)
+        doc = st.update_job(job_id, change, outputs=outputs)
     except NotFound:
         return
     if doc["status"] == status:

@@ -9,7 +9,7 @@ from typing import Annotated, Any, Literal
 import redis
 from fastapi import APIRouter, Depends, Header, Query, Response
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import JSONResponse
 
 from service import curves, notify, pagination, submission
 from service import queue as q
@@ -238,7 +238,7 @@ def list_curves(storage: StorageDep, doc: FinishedJob) -> dict[str, Any]:
     job_id = doc["id"]
     entries = []
     for name in storage.curve_names(job_id):
-        c = Curve.load(storage.curve_path(job_id, name))
+        c = Curve.load(storage.curve_file(job_id, name))
         entries.append(curves.listing_entry(c, name, href=f"/v1/jobs/{job_id}/curves/{name}"))
     return {"job_id": job_id, "curves": entries}
 
@@ -274,7 +274,7 @@ def get_curve(
     # looked up here, not as a dependency: a malformed query (422) is answered before the lookup (404/409)
     finished_job(load_job(storage, job_id))
     try:
-        c = Curve.load(storage.curve_path(job_id, name))
+        c = Curve.load(storage.curve_file(job_id, name))
     except NotFound:
         names = storage.curve_names(job_id)
         raise ProblemError(
@@ -302,7 +302,7 @@ def list_artifacts(storage: StorageDep, doc: FinishedJob) -> dict[str, Any]:
         items.append(
             {
                 "name": n,
-                "size": storage.artifact_path(job_id, n).stat().st_size,
+                "size": storage.artifact_size(job_id, n),
                 "href": f"/v1/jobs/{job_id}/artifacts/{n}",
             }
         )
@@ -319,9 +319,9 @@ def list_artifacts(storage: StorageDep, doc: FinishedJob) -> dict[str, Any]:
         409: {},
     },
 )
-def get_artifact(storage: StorageDep, job_id: str, name: str) -> FileResponse:
+def get_artifact(storage: StorageDep, job_id: str, name: str) -> Response:
     try:
-        path = storage.artifact_path(job_id, name)
+        data = storage.artifact_bytes(job_id, name)
     except NotFound:
         raise ProblemError(
             404,
@@ -330,4 +330,4 @@ def get_artifact(storage: StorageDep, job_id: str, name: str) -> FileResponse:
             type_=TYPE_BASE + "artifact-not-found",
         ) from None
     media = "application/json" if name.endswith(".json") else "application/octet-stream"
-    return FileResponse(path, media_type=media, filename=name)
+    return Response(data, media_type=media, headers={"Content-Disposition": f'attachment; filename="{name}"'})

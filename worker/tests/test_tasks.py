@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -58,9 +59,48 @@ def test_success_writes_result_and_curves(st, monkeypatch):
     assert tasks.run_job("job_1", 1)["outcome"] == "succeeded"
     doc = st.load_job("job_1")
     assert doc["status"] == "succeeded" and doc["curves"] == ["c"] and doc["progress"]["fraction"] == 1.0
-    res = json.loads((st.job_dir("job_1") / "out" / "result.json").read_text())
+    res = json.loads(st.result_bytes("job_1"))
     assert res["value"] == 1225.0 and res["kind"] == "probe" and res["channels"]["outputs"] == ["y"]
-    assert Curve.load(st.curve_path("job_1", "c")).series["v"][2] == 3.0
+    assert Curve.load(st.curve_file("job_1", "c")).series["v"][2] == 3.0
+
+
+def test_the_outcome_is_one_durable_write(st, monkeypatch):
+    """Document and outputs go into one bundle with one fsync; job.json is rewritten without one."""
+    _kind(monkeypatch, lambda ctx: float(ctx.y.sum()))
+    _job(st)
+    fsyncs = []
+    real_fsync = os.fsync
+
+    def counting_fsync(fd: int) -> None:
+        fsyncs.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", counting_fsync)
+    assert tasks.run_job("job_1", 1)["outcome"] == "succeeded"
+    assert len(fsyncs) == 1 and fsyncs[0].endswith(".zip"), fsyncs
+    assert sorted(p.name for p in st.job_dir("job_1").iterdir()) == [".lock", "job.json", "outcome.zip"]
+    assert not list((st.root / "tmp").iterdir())
+    # a crash that lost the (unsynced) job.json rewrite: the bundle answers
+    doc = st.load_job("job_1")
+    (st.job_dir("job_1") / "job.json").write_text(json.dumps({**doc, "status": "running"}))
+    assert st.load_job("job_1") == doc and st.load_job("job_1")["status"] == "succeeded"
+    (st.job_dir("job_1") / "job.json").write_text("")  # ... or left it empty
+    assert st.load_job("job_1") == doc
+
+
+def test_failed_job_shows_a_problem_with_an_error_id_and_logs_the_traceback(st, monkeypatch, caplog):
+    def boom(ctx):
+        raise ValueError("cannot read /opt/site-packages/sysid/secret_place.py at line 3")
+
+    _kind(monkeypatch, boom)
+    _job(st)
+    with caplog.at_level("ERROR", logger="sysid.worker"):
+        assert tasks.run_job("job_1", 1)["outcome"] == "failed"
+    err = st.load_job("job_1")["error"]
+    assert set(err) == {"type", "title", "status", "detail", "exception", "error_id"}
+    assert err["detail"] == "ValueError: cannot read <path> at line 3"
+    logged = [r for r in caplog.records if err["error_id"] in r.getMessage()]
+    assert logged and "Traceback" in caplog.text and "secret_place.py" in caplog.text
 
 
 def test_failure_becomes_a_problem(st, monkeypatch):

@@ -1,0 +1,122 @@
+"""The executor process: job after job in one child, killed and replaced only when it must be."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import pytest
+
+from worker.executor import Executor, ExecutorFailedError, ExecutorLostError
+
+
+def _work(job_id: str, attempt: int) -> dict:
+    if job_id == "sleep":
+        time.sleep(attempt)
+    if job_id == "raise":
+        raise OSError("no space left on device")
+    return {"job_id": job_id, "attempt": attempt, "pid": os.getpid()}
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie does not)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.fixture
+def executor():
+    ex = Executor(_work)
+    yield ex
+    ex.stop()
+
+
+def test_jobs_run_one_after_another_in_the_same_child(executor):
+    outs = [executor.run(f"job_{i}", 1) for i in range(20)]
+    assert [o["job_id"] for o in outs] == [f"job_{i}" for i in range(20)]
+    assert {o["pid"] for o in outs} == {executor.pid} and executor.pid != os.getpid()
+    assert executor.forks == 1
+
+
+def test_an_exception_of_the_job_function_is_raised_in_the_parent_and_the_child_lives_on(executor):
+    with pytest.raises(ExecutorFailedError, match="no space left"):
+        executor.run("raise", 1)
+    assert executor.run("ok", 1)["pid"] == executor.pid and executor.forks == 1
+
+
+def test_a_kill_from_another_thread_ends_the_wait_and_a_new_child_takes_the_next_job(executor):
+    executor.start()
+    first = executor.pid
+    threading.Timer(0.3, executor.kill).start()  # what RQ's stop-job command does (pub/sub thread)
+    t = time.monotonic()
+    with pytest.raises(ExecutorLostError, match="SIGKILL"):
+        executor.run("sleep", 30)
+    assert time.monotonic() - t < 5 and not _alive(first)
+    out = executor.run("next", 1)
+    assert out["pid"] != first and executor.forks == 2
+
+
+def test_an_exception_raised_into_the_wait_kills_the_child(executor):
+    class Timeout(Exception):  # noqa: N818 - like RQ's JobTimeoutException
+        pass
+
+    def alarm(signum, frame):
+        raise Timeout
+
+    old = signal.signal(signal.SIGALRM, alarm)
+    try:
+        executor.start()
+        child = executor.pid
+        signal.setitimer(signal.ITIMER_REAL, 0.3)  # RQ's job timeout is such an alarm in the parent
+        with pytest.raises(Timeout):
+            executor.run("sleep", 30)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+    assert not _alive(child) and executor.pid == 0
+
+
+def test_the_wait_ticks_while_an_attempt_runs(executor):
+    ticks = []
+    executor.tick = lambda: ticks.append(time.monotonic())
+    executor.tick_every = 0.1
+    executor.run("sleep", 1)
+    assert 5 <= len(ticks) <= 12
+
+
+def test_a_child_killed_between_jobs_is_replaced(executor):
+    executor.start()
+    first = executor.pid
+    os.kill(first, signal.SIGKILL)
+    time.sleep(0.2)
+    assert executor.run("ok", 1)["pid"] != first
+
+
+def test_the_child_dies_with_its_parent(tmp_path):
+    script = textwrap.dedent(
+        """
+        import sys, time
+        from worker.executor import Executor
+        ex = Executor(lambda job_id, attempt: time.sleep(60) or {})
+        ex.start()
+        print(ex.pid, flush=True)
+        ex.run("sleep", 1)
+        """
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    child = int(parent.stdout.readline())
+    assert _alive(child)
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 5
+    while _alive(child) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(child)
