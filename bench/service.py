@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -77,6 +78,28 @@ def baseline_ms(u: np.ndarray, y: np.ndarray, reps: int = 30) -> tuple[float, fl
             times.append(time.perf_counter() - t)
         out.append(float(np.median(times)) * 1e3)
     return out[0], out[1]
+
+
+def cpu_seconds(root: int) -> float:
+    """CPU seconds (user + system) used so far by the live processes of the tree under ``root``."""
+    tick = os.sysconf("SC_CLK_TCK")
+    stats = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            stats[int(d.name)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / tick)
+    tree, total = {root}, 0.0
+    while True:
+        more = {pid for pid, (ppid, _) in stats.items() if ppid in tree} - tree
+        if not more:
+            break
+        tree |= more
+    for pid in tree:
+        total += stats.get(pid, (0, 0.0))[1]
+    return total
 
 
 def run_job(c: httpx.Client, spec: dict) -> float:
@@ -198,7 +221,10 @@ def main() -> int:
         spec["params"] = PARAMS
         load(base, spec, 4 * args.workers, args.workers)  # every worker up and warm
         lat = np.array([run_job(c, spec) for _ in range(args.latency_jobs)]) * 1e3
+        procs = {"api": api.pid, "workers": workers.pid, "broker": broker.pid}
+        cpu0 = {k: cpu_seconds(p) for k, p in procs.items()}
         thr, under_load = load(base, spec, args.jobs, args.clients)
+        cpu = {k: (cpu_seconds(p) - cpu0[k]) / args.jobs * 1e3 for k, p in procs.items()}
         loaded = np.array(under_load) * 1e3
 
         print(f"order_sweep, {args.samples} samples, max_order {PARAMS['max_order']}; {args.workers} workers")
@@ -213,6 +239,12 @@ def main() -> int:
             f"  {args.clients} clients ({args.jobs} jobs): {thr:6.1f} jobs/s (target >= 60; in-process job "
             f"on {args.workers} cores would be {args.workers * 1e3 / job_ms:.0f}/s), latency "
             f"p50 {np.percentile(loaded, 50):6.1f} ms, p99 {np.percentile(loaded, 99):6.1f} ms",
+            flush=True,
+        )
+        print(
+            "  CPU per job under load (ms; independent of other load on the machine): "
+            + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items())
+            + f"; total {sum(cpu.values()):.1f} -> {2e3 / sum(cpu.values()):.0f} jobs/s on 2 idle cores",
             flush=True,
         )
         if args.uploads:

@@ -23,11 +23,14 @@ Use from synchronous code (worker, API handlers in the threadpool)::
 
 and from ``async`` code (SSE, ``?wait=``), with a ``redis.asyncio`` client (:func:`async_client`)::
 
-    async with notify.subscription(client, jobs=[job_id]) as sub:
+    async with notify.subscription(client, jobs=[job_id]) as sub:   # or tenants=[...], everything=True
         doc = load()                              # read after subscribing
-        event = await sub.next_event(timeout=5)   # -> JobEvent | None (timeout)
+        event = await sub.next_event(timeout=5)   # -> JobEvent | None (timeout); BrokerLost: re-read
 
     doc = await notify.wait_for_job(client, job_id, timeout=10, load=load)   # terminal or timed out
+
+In a process, all subscriptions of one client share a single broker subscription (to
+``sysid:events:all``) that fans events out to local queues: waiting costs no broker round trip.
 """
 
 from __future__ import annotations
@@ -159,11 +162,15 @@ def report_progress(
         pipe.execute()
 
 
-def finish(conn: redis.Redis, doc: dict[str, Any]) -> None:
-    """After a job's outcome is stored: drop its live progress and publish the terminal event."""
-    with conn.pipeline(transaction=False) as pipe:
-        pipe.delete(progress_key(doc["id"]))
-        publish(conn, JobEvent.from_doc(doc), pipeline=pipe)
+def finish(conn: redis.Redis, doc: dict[str, Any], *, pipeline: Any = None) -> None:
+    """After a job's outcome is stored: drop its live progress and publish the terminal event.
+
+    One round trip, or queued on ``pipeline`` if given.
+    """
+    pipe = pipeline if pipeline is not None else conn.pipeline(transaction=False)
+    pipe.delete(progress_key(doc["id"]))
+    publish(conn, JobEvent.from_doc(doc), pipeline=pipe)
+    if pipeline is None:
         pipe.execute()
 
 
@@ -215,29 +222,97 @@ async def async_live_progress(client: aioredis.Redis, job_id: str) -> dict[str, 
     return _parse_progress(await client.get(progress_key(job_id)))
 
 
-class Subscription:
-    """Events of the subscribed channels, in order (see :func:`subscription`)."""
+class BrokerLost(redis.ConnectionError):  # noqa: N818 - a redis.ConnectionError
+    """The process lost its subscription; events may have been missed: re-read what you watch."""
 
-    def __init__(self, pubsub: aioredis.client.PubSub) -> None:
-        self._pubsub = pubsub
+
+class Subscription:
+    """Events of the subscribed jobs / tenants / everything, in order (see :func:`subscription`)."""
+
+    def __init__(self, queue: asyncio.Queue) -> None:
+        self._queue = queue
 
     async def next_event(self, timeout: float) -> JobEvent | None:
-        """The next event, or ``None`` if none came within ``timeout`` seconds."""
-        deadline = time.monotonic() + max(timeout, 0.0)
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return None
-            msg = await self._pubsub.get_message(ignore_subscribe_messages=True, timeout=left)
-            if msg is None or msg.get("type") not in ("message", "pmessage"):
-                continue
-            with contextlib.suppress(ValueError, KeyError, TypeError):
-                return JobEvent.from_json(msg["data"])
+        """The next event, or ``None`` if none came within ``timeout`` seconds.
+
+        Raises :class:`BrokerLost` if the broker connection dropped meanwhile (events may be lost).
+        """
+        try:
+            item = await asyncio.wait_for(self._queue.get(), max(timeout, 0.0))
+        except TimeoutError:
+            return None
+        if item is _LOST:
+            raise BrokerLost("the broker connection dropped; events may have been missed")
+        return item
 
     async def events(self, timeout: float) -> AsyncIterator[JobEvent]:
         """Every event until none came for ``timeout`` seconds."""
         while (event := await self.next_event(timeout)) is not None:
             yield event
+
+
+_LOST = object()
+QUEUE_LIMIT = 10_000  # events kept for a subscriber that does not read (beyond: dropped)
+
+
+class _Hub:
+    """One subscription to every event per client (so per process and event loop), fanned out locally.
+
+    A waiter registers a queue under the channels it watches; nothing goes to the broker per waiter.
+    If the connection drops, every waiter gets ``BrokerLost`` and the hub reconnects.
+    """
+
+    def __init__(self, client: aioredis.Redis) -> None:
+        self.client = client
+        self.queues: dict[str, set[asyncio.Queue]] = {}
+        self.ready = asyncio.Event()
+        self.task: asyncio.Task | None = None
+
+    async def start(self, timeout: float = 2.0) -> None:
+        if self.task is None or self.task.done():
+            self.ready.clear()
+            self.task = asyncio.get_running_loop().create_task(self._run())
+        try:
+            await asyncio.wait_for(self.ready.wait(), timeout)
+        except TimeoutError:
+            raise redis.ConnectionError("cannot subscribe to job events on the broker") from None
+
+    async def _run(self) -> None:
+        while True:
+            pubsub = self.client.pubsub()
+            try:
+                await pubsub.subscribe(ALL_CHANNEL)
+                self.ready.set()
+                while True:
+                    msg = await pubsub.get_message(ignore_subscribe_messages=True, timeout=30.0)
+                    if msg is not None and msg.get("type") == "message":
+                        self._dispatch(msg["data"])
+            except (redis.RedisError, OSError):
+                self.ready.clear()
+                self._broadcast(_LOST)
+                await asyncio.sleep(0.5)
+            finally:
+                with contextlib.suppress(Exception):
+                    await pubsub.aclose()
+
+    def _dispatch(self, data: bytes) -> None:
+        try:
+            event = JobEvent.from_json(data)
+        except (ValueError, KeyError, TypeError):
+            return
+        for ch in event.channels():
+            for q in self.queues.get(ch, ()):
+                with contextlib.suppress(asyncio.QueueFull):
+                    q.put_nowait(event)
+
+    def _broadcast(self, item: object) -> None:
+        for qs in self.queues.values():
+            for q in qs:
+                with contextlib.suppress(asyncio.QueueFull):
+                    q.put_nowait(item)
+
+
+_hubs: weakref.WeakKeyDictionary[aioredis.Redis, _Hub] = weakref.WeakKeyDictionary()
 
 
 @contextlib.asynccontextmanager
@@ -250,22 +325,31 @@ async def subscription(
 ) -> AsyncIterator[Subscription]:
     """Subscribe to the events of ``jobs``, of ``tenants``' jobs, and (``everything``) of all jobs.
 
-    Raises ``redis.RedisError`` if the broker cannot be reached.
+    Once entered, every event published afterwards is delivered. All subscriptions of a client share
+    one broker subscription (the first one starts it). Raises ``redis.RedisError`` if the broker cannot
+    be reached.
     """
     channels = [job_channel(j) for j in jobs] + [tenant_channel(t) for t in tenants]
     if everything:
         channels.append(ALL_CHANNEL)
     if not channels:
         raise ValueError("subscription() needs at least one job, tenant or everything=True")
-    pubsub = client.pubsub()
+    hub = _hubs.get(client)
+    if hub is None:
+        hub = _hubs[client] = _Hub(client)
+    await hub.start()
+    queue: asyncio.Queue = asyncio.Queue(QUEUE_LIMIT)
+    for ch in channels:
+        hub.queues.setdefault(ch, set()).add(queue)
     try:
-        await pubsub.subscribe(*channels)
-        yield Subscription(pubsub)
+        yield Subscription(queue)
     finally:
-        with contextlib.suppress(Exception):
-            await pubsub.unsubscribe()
-        with contextlib.suppress(Exception):
-            await pubsub.aclose()
+        for ch in channels:
+            qs = hub.queues.get(ch)
+            if qs is not None:
+                qs.discard(queue)
+                if not qs:
+                    del hub.queues[ch]
 
 
 async def wait_for_job(

@@ -80,6 +80,27 @@ def make_worker_class() -> type:
             self.handle_job_failure(job, queue, exc_string=f"refused by the sysid worker: {why}")
             self.set_state(WorkerStatus.IDLE)
 
+        # RQ talks to the broker several times around every job; the three methods below drop the
+        # round trips that change nothing (with jobs of a few ms they were most of a job's cost).
+        def heartbeat(self, timeout: int | None = None, pipeline: Any = None) -> None:
+            """RQ's worker heartbeat, at most once a second unless it sets a TTL; one round trip."""
+            if pipeline is not None:
+                super().heartbeat(timeout, pipeline=pipeline)
+                return
+            if timeout is None and self.last_heartbeat and (now() - self.last_heartbeat).total_seconds() < 1:
+                return  # the worker key was refreshed less than a second ago (its TTL is SYSID_WORKER_TTL_S)
+            with self.connection.pipeline(transaction=False) as pipe:
+                super().heartbeat(timeout, pipeline=pipe)
+                pipe.execute()
+
+        def set_state(self, state: str, pipeline: Any = None) -> None:
+            if pipeline is None and state == self.get_state():
+                return
+            super().set_state(state, pipeline=pipeline)
+
+        def handle_execution_ended(self, job: Any, queue: Any, heartbeat_ttl: int) -> None:
+            job.ended_at = now()  # (RQ also stamps a last heartbeat here: the job ends now anyway)
+
         @property
         def horse_pid(self) -> int:
             executor = active()

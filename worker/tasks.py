@@ -116,7 +116,7 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
         elapsed = time.monotonic() - t_start
         document = _result_document(doc, body, elapsed)
         outputs = JobOutputs(
-            result=json.dumps(document, allow_nan=False).encode(),
+            result=_result_bytes(document),
             curves={c.name: c.to_npz_bytes() for c in curves},
             artifacts=artifacts,
         )
@@ -268,9 +268,7 @@ def _context(
 
 
 def _result_document(doc: dict[str, Any], body: dict[str, Any], elapsed: float) -> dict[str, Any]:
-    """The kind's document under the envelope every result carries (JSON-ready)."""
-    from sysid._jsonable import jsonable
-
+    """The kind's document under the envelope every result carries."""
     envelope = {
         "kind": doc["kind"],
         "job_id": doc["id"],
@@ -283,17 +281,23 @@ def _result_document(doc: dict[str, Any], body: dict[str, Any], elapsed: float) 
     clash = sorted(set(envelope) & set(body))
     if clash:
         raise RuntimeError(f"kind {doc['kind']} result document uses envelope keys {clash}")
-    return jsonable({**envelope, **body})
+    return {**envelope, **body}
 
 
-def _announce(doc: dict[str, Any], *, terminal: bool = False) -> None:
+def _result_bytes(document: dict[str, Any]) -> bytes:
+    """The result document as JSON; values JSON cannot carry (numpy, NaN) converted only if there are any."""
+    from sysid._jsonable import jsonable
+
+    try:
+        return json.dumps(document, allow_nan=False).encode()
+    except (TypeError, ValueError):
+        return json.dumps(jsonable(document), allow_nan=False).encode()
+
+
+def _announce(doc: dict[str, Any]) -> None:
     """Publish the stored state of the job (best effort: waiters fall back to reading the document)."""
     with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
-        conn = q.connection()
-        if terminal:
-            notify.finish(conn, doc)
-        else:
-            notify.publish(conn, notify.JobEvent.from_doc(doc))
+        notify.publish(q.connection(), notify.JobEvent.from_doc(doc))
 
 
 def _finish(
@@ -333,7 +337,10 @@ def _finish(
         doc = st.update_job(job_id, change, outputs=outputs)
     except NotFound:
         return
-    if doc["status"] == status:
-        _announce(doc, terminal=True)
-    with contextlib.suppress(Exception):  # the reaper also drops terminal jobs from the set
-        q.deactivate(job_id)
+    with contextlib.suppress(redis.RedisError, OSError, RuntimeError):  # the reaper also deactivates it
+        conn = q.connection()
+        with conn.pipeline(transaction=False) as pipe:
+            if doc["status"] == status:
+                notify.finish(conn, doc, pipeline=pipe)
+            pipe.srem(q.ACTIVE_SET, job_id)
+            pipe.execute()

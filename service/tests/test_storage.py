@@ -61,3 +61,31 @@ def test_pagination_is_stable_and_bound_to_filters():
     _, token = paginate(items, 3, None, {"k": 1})
     with pytest.raises(ProblemError):
         paginate(items, 3, token, {"k": 2})
+
+
+def test_job_outputs_are_read_from_the_outcome_bundle_or_an_older_out_tree(tmp_path):
+    from service.storage import JobOutputs
+
+    st = Storage(tmp_path)
+    for job_id in ("job_new", "job_old"):
+        st.create_job({"id": job_id, "status": "running", "attempt": 1})
+    outputs = JobOutputs(b'{"a": 1}', {"loss": b"npz-bytes"}, {"model.npz": b"12345"})
+    st.update_job("job_new", lambda d: {**d, "status": "succeeded"}, outputs=outputs)
+    old = st.job_dir("job_old") / "out"  # the layout before outcome.zip
+    (old / "curves").mkdir(parents=True)
+    (old / "artifacts").mkdir()
+    (old / "result.json").write_bytes(b'{"a": 1}')
+    (old / "curves" / "loss.npz").write_bytes(b"npz-bytes")
+    (old / "artifacts" / "model.npz").write_bytes(b"12345")
+    for job_id in ("job_new", "job_old"):
+        assert st.result_bytes(job_id) == b'{"a": 1}'
+        assert st.curve_names(job_id) == ["loss"] and st.curve_file(job_id, "loss").read() == b"npz-bytes"
+        assert st.artifact_names(job_id) == ["model.npz"] and st.artifact_size(job_id, "model.npz") == 5
+        assert st.artifact_bytes(job_id, "model.npz") == b"12345"
+        with pytest.raises(NotFound):
+            st.curve_file(job_id, "nope")
+        with pytest.raises(NotFound):
+            st.artifact_bytes(job_id, "../x")
+    assert st.load_job("job_new")["status"] == "succeeded"
+    with pytest.raises(NotFound):
+        st.result_bytes("job_missing")

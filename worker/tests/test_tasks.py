@@ -134,7 +134,7 @@ def test_stale_attempt_writes_nothing(st, monkeypatch):
     _job(st, attempt=2)
     assert tasks.run_job("job_1", 1)["outcome"] == "superseded"
     assert st.load_job("job_1")["status"] == "queued"
-    assert not (st.job_dir("job_1") / "out").exists()
+    assert sorted(p.name for p in st.job_dir("job_1").iterdir()) == [".lock", "job.json"]
 
 
 def test_cancel_is_noticed_at_a_progress_step(st, monkeypatch):
