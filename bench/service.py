@@ -50,8 +50,9 @@ def arx(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return u, y
 
 
-def baseline_ms(u: np.ndarray, y: np.ndarray, reps: int = 30) -> tuple[float, float]:
-    """Median ms of the library call and of the whole job as the worker runs it (same params)."""
+def baseline_ms(u: np.ndarray, y: np.ndarray, reps: int = 30) -> tuple[float, float, float]:
+    """Median ms of the library call and of the whole job as the worker runs it (same params), and the
+    job's mean CPU ms (what it costs whatever else runs on the machine)."""
     from service.kinds import JobContext, get_kind
     from sysid.order_sweep import order_sweep
 
@@ -72,12 +73,14 @@ def baseline_ms(u: np.ndarray, y: np.ndarray, reps: int = 30) -> tuple[float, fl
     for fn in (library, job):
         fn()
         times = []
+        cpu = time.process_time()
         for _ in range(reps):
             t = time.perf_counter()
             fn()
             times.append(time.perf_counter() - t)
         out.append(float(np.median(times)) * 1e3)
-    return out[0], out[1]
+    job_cpu_ms = (time.process_time() - cpu) / reps * 1e3
+    return out[0], out[1], job_cpu_ms
 
 
 def cpu_seconds(root: int) -> float:
@@ -203,7 +206,7 @@ def main() -> int:
     args = ap.parse_args()
 
     u, y = arx(args.samples)
-    lib_ms, job_ms = baseline_ms(u, y)
+    lib_ms, job_ms, job_cpu_ms = baseline_ms(u, y)
 
     tmp = Path(tempfile.mkdtemp(prefix="sysid-bench-"))
     broker, url = start_broker(tmp)
@@ -241,10 +244,12 @@ def main() -> int:
             f"p50 {np.percentile(loaded, 50):6.1f} ms, p99 {np.percentile(loaded, 99):6.1f} ms",
             flush=True,
         )
+        total = sum(cpu.values())
         print(
-            "  CPU per job under load (ms; independent of other load on the machine): "
+            "  CPU ms per job in the throughput run: "
             + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items())
-            + f"; total {sum(cpu.values()):.1f} -> {2e3 / sum(cpu.values()):.0f} jobs/s on 2 idle cores",
+            + f"; total {total:.1f} = {total / job_cpu_ms:.2f}x the in-process job's {job_cpu_ms:.1f}"
+            f" -> at most {2e3 / total:.0f} jobs/s on 2 cores of their own",
             flush=True,
         )
         if args.uploads:

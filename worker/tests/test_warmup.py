@@ -114,7 +114,7 @@ def test_a_failing_case_is_logged_and_the_others_still_run(caplog):
 
 
 class _FakeWorker:
-    """Stands in for rq.Worker in ``worker.main.main``: records that the worker went on to take jobs."""
+    """Stands in for the RQ worker in ``worker.main.main``: records that the worker went on to take jobs."""
 
     started: list[str] = []
 
@@ -127,9 +127,9 @@ class _FakeWorker:
 
 @pytest.fixture
 def fake_worker(monkeypatch):
-    import rq
+    from worker import main
 
-    monkeypatch.setattr(rq, "Worker", _FakeWorker)
+    monkeypatch.setattr(main, "make_worker_class", lambda: _FakeWorker)
     monkeypatch.setenv("REDIS_URL", "redis://127.0.0.1:1/0")  # never connected to: the worker is a fake
     _FakeWorker.started = []
     get_settings.cache_clear()
