@@ -95,7 +95,7 @@ def get_model(
     """Polynomials, delay, sample time, operating point and state-space form of each output's model."""
     job_id = doc["id"]
     try:
-        path = storage.artifact_path(job_id, MODEL_ARTIFACT)
+        data = storage.artifact_bytes(job_id, MODEL_ARTIFACT)
     except NotFound:
         raise ProblemError(
             404,
@@ -104,7 +104,6 @@ def get_model(
             "leaves the service",
             type_=TYPE_BASE + "model-not-found",
         ) from None
-    data = path.read_bytes()
     if format == "json":
         return Response(data, media_type="application/json")
     return Response(
