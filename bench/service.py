@@ -105,16 +105,21 @@ def cpu_seconds(root: int) -> float:
     return total
 
 
+POLL_S: float | None = None  # --poll: poll every POLL_S s instead of ?wait= (servers without it)
+
+
 def run_job(c: httpx.Client, spec: dict) -> float:
-    """Submit one job and wait for it (``?wait=``); seconds end to end."""
+    """Submit one job and wait for it (``?wait=``, or polling with ``--poll``); seconds end to end."""
     t = time.perf_counter()
     r = c.post("/v1/jobs", json=spec)
     assert r.status_code == 202, r.text
     job_id = r.json()["id"]
     while True:
-        j = c.get(f"/v1/jobs/{job_id}", params={"wait": 30}).json()
+        j = c.get(f"/v1/jobs/{job_id}", params={} if POLL_S else {"wait": 30}).json()
         if j["status"] in ("succeeded", "failed", "canceled"):
             break
+        if POLL_S:
+            time.sleep(POLL_S)
     assert j["status"] == "succeeded", j
     return time.perf_counter() - t
 
@@ -203,7 +208,10 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--samples", type=int, default=10_000)
     ap.add_argument("--uploads", action="store_true", help="also time 10^6 x 4 CSV and MCAP uploads")
+    ap.add_argument("--poll", type=float, default=None, help="poll every POLL s instead of ?wait=")
     args = ap.parse_args()
+    global POLL_S
+    POLL_S = args.poll
 
     u, y = arx(args.samples)
     lib_ms, job_ms, job_cpu_ms = baseline_ms(u, y)
