@@ -184,3 +184,13 @@ def test_criterion_validation_and_auto_delay(api: httpx.Client):
     loss = api.get(f"/v1/jobs/{job['id']}/curves/loss").json()["series"]
     assert res["selected_order"] == int(np.argmin(loss["validation_loss"])) + 1
     assert res["selected_order"] in (2, 3)  # the validation loss of order 2 and 3 differ by noise only
+
+
+def test_a_kind_without_a_model_has_no_model_document(api: httpx.Client, good_record: dict):
+    r = api.post("/v1/jobs", json={"kind": "sleep", "record_id": good_record["id"], "inputs": [],
+                                   "outputs": ["y"], "params": {"seconds": 0.01}})
+    assert r.status_code == 202, r.text
+    job = wait_for(api, r.json()["id"])
+    assert job["status"] == "succeeded"
+    assert_problem(api.get(f"/v1/jobs/{job['id']}/model"), 404, "no model document")
+    assert_problem(api.get("/v1/jobs/job_nope/model"), 404, "no job")

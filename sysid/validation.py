@@ -11,7 +11,7 @@
 Any model with ``simulate(u)`` works; ``predict(u, y, k)`` and ``one_step_residuals(u, y)`` are used when
 the model has them (:class:`sysid.arx.ArxModel` and its subclasses), otherwise the residual is the
 simulation error. ``scipy.signal.lti`` / ``dlti`` systems (e.g. the LP check's continuous models) are
-simulated with ``lsim`` / ``dlsim`` from rest.
+simulated with ``lsim`` / ``dlsim`` from rest; :class:`ContinuousModel` adds an operating point.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from sysid._validation import integer, number, signal, signal_2d
 from sysid.arx import simulation_fit_percent
 from sysid.correlation import residual_tests
 
-__all__ = ["ValidationResult", "split_record", "validate"]
+__all__ = ["ContinuousModel", "ValidationResult", "split_record", "validate"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,6 +95,37 @@ class ValidationResult:
                                      "x": self.residual_time,
                                      "series": {"residual": self.residuals}, "units": {"time": "s"}},
         }
+
+
+@dataclass(frozen=True, eq=False)
+class ContinuousModel:
+    """A continuous-time transfer function ``B(s) / A(s)`` about an operating point, run on a sample grid.
+
+    Attributes
+    ----------
+    system : scipy.signal.lti
+        The transfer function of the deviations.
+    dt : float
+        Sample time of the records it is run on, in s.
+    u_offset, y_offset : float
+        Operating point (removed from ``u``, added to the output).
+    """
+
+    system: scipy.signal.lti
+    dt: float
+    u_offset: float = 0.0
+    y_offset: float = 0.0
+
+    def simulate(self, u: np.ndarray) -> np.ndarray:
+        """Response from rest to ``u`` sampled every ``dt`` (``scipy.signal.lsim``, input held linearly)."""
+        u = np.asarray(u, dtype=float)
+        t = self.dt * np.arange(u.size)
+        y = scipy.signal.lsim(self.system, u - self.u_offset, t)[1]
+        return np.asarray(y, dtype=float) + self.y_offset
+
+    def to_tf(self) -> scipy.signal.lti:
+        """The transfer function (``num``, ``den`` in descending powers of ``s``)."""
+        return self.system
 
 
 def _simulate(model, u: np.ndarray) -> np.ndarray:

@@ -281,10 +281,12 @@ def model_document(models: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
             import scipy.signal
 
             tf = model.to_tf() if hasattr(model, "to_tf") else model
-            continuous = isinstance(model, scipy.signal.lti)
+            continuous = isinstance(tf, scipy.signal.lti)
             entry.update({"type": "transfer_function", "domain": "continuous" if continuous else "discrete",
                           "num": np.atleast_1d(tf.num), "den": np.atleast_1d(tf.den),
-                          "dt": None if continuous else tf.dt})
+                          "dt": None if continuous else tf.dt,
+                          "u_offset": getattr(model, "u_offset", 0.0),
+                          "y_offset": getattr(model, "y_offset", 0.0)})
         out.append(entry)
     return jsonable({"job_id": ctx.job_id, "record_id": ctx.record_id, "models": out})
 

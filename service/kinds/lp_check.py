@@ -143,6 +143,28 @@ def curves(result: Any, ctx: JobContext) -> list[Curve]:
     ]
 
 
+def model_of(result: Any) -> Any:
+    """The refit (else the over-parameterised) model with the removed offsets, for validation and export:
+    an ``ArxModel`` (discrete domain) or a ``ContinuousModel`` (``lti(b reversed, a)``, as lp_check runs it).
+    """
+    import scipy.signal
+
+    from sysid.arx import ArxModel
+    from sysid.validation import ContinuousModel
+
+    fit = result.refit if result.refit is not None else result
+    a, b = np.asarray(fit.a, dtype=float), np.asarray(fit.b, dtype=float)
+    off = getattr(result, "offsets", None) or {"u": 0.0, "y": 0.0}
+    if b.ndim != 1 or a.ndim != 1 or not np.all(np.isfinite(a)) or a.size < 1 or a[0] == 0:
+        return None  # several inputs or a model that cannot be simulated: nothing to validate or export
+    if result.domain == "discrete":
+        return ArxModel(order=a.size - 1, a=a / a[0], b=b / a[0], delay=0, dt=result.dt, u_offset=off["u"],
+                        y_offset=off["y"])
+    if b.size > a.size:  # improper: it cannot be simulated
+        return None
+    return ContinuousModel(scipy.signal.lti(b[::-1], a), result.dt, off["u"], off["y"])
+
+
 KIND = JobKind(
     name="lp_check",
     summary="Continuous-time model and its true order by L1 linear programming (paper 003).",
@@ -153,4 +175,5 @@ KIND = JobKind(
     check=check,
     compute=compute,
     curves=curves,
+    model_of=model_of,
 )
