@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import io
+import json
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -129,3 +131,68 @@ def test_known_change_points_through_the_api(api: httpx.Client) -> None:
     assert_problem(api.post("/v1/jobs", json=spec), 422, "forget_at")
     spec["params"]["forget_at"] = [-1]
     assert_problem(api.post("/v1/jobs", json=spec), 422, "forget_at")
+
+
+# ---- real records, mode="batch" (bench/subspace_peers.py has the peers' figures on the same splits) ----
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+
+
+def _real_records() -> dict[str, dict]:
+    """name -> (upload body, channels of the job, params) for Silverbox, robot_arm and the cart-pole MCAP."""
+    out = {}
+    sb = np.genfromtxt(DATA / "benchmarks" / "SNLS80mV.csv", delimiter=",", skip_header=1, max_rows=60_000)
+    sb = sb[40_000:, :2]  # the multisine part: 10 000 samples estimate, 10 000 validate
+    dt = 2**14 / 1e7
+    out["silverbox"] = ({"name": "silverbox", "dt": dt, "channels": {"V1": sb[:, 0].tolist(),
+                                                                    "V2": sb[:, 1].tolist()}},
+                        ["V1"], ["V2"], {"order": 4, "hankel_rows": 20, "validation_start": 10_000 * dt})
+    ra = np.loadtxt(DATA / "daisy" / "robot_arm.dat")
+    out["robot_arm"] = ({"name": "robot_arm", "dt": 1.0, "channels": {"u": ra[:, 0].tolist(),
+                                                                     "y": ra[:, 1].tolist()}},
+                        ["u"], ["y"], {"order": 6, "hankel_rows": 20, "validation_start": 600.0})
+    from mcap.reader import make_reader
+
+    rows = []
+    with open(DATA / "mcap" / "cartpole_simulation_example.mcap", "rb") as fh:
+        for _, _, message in make_reader(fh).iter_messages(topics=["/cartpole/state"]):
+            rows.append(json.loads(message.data))
+    ch = {k: [row[k] for row in rows] for k in ("cart_acceleration", "pole_angle", "pole_angular_velocity")}
+    out["cartpole"] = ({"name": "cartpole", "dt": 0.1, "channels": ch}, ["cart_acceleration"],
+                       ["pole_angle", "pole_angular_velocity"],
+                       {"order": 4, "hankel_rows": 10, "validation_start": 26.0})
+    return out
+
+
+@pytest.mark.skipif(not (DATA / "daisy" / "robot_arm.dat").exists(), reason="shared data not available")
+def test_batch_mode_on_real_records_through_the_api(api: httpx.Client) -> None:
+    # measured (bench/subspace_peers.py, same splits): Silverbox 85.9 % (peers 85.7 %), robot_arm 92.6 %
+    # (SIPPY N4SID 94.7, MOESP 87.2, CVA 90.0, nfoursid 94.8), cart-pole (pole angle, angular velocity
+    # from the cart acceleration) 97.0 / 95.8 %
+    jobs = {}
+    for name, (body, refs, outs, params) in _real_records().items():
+        record = upload_json(api, body)
+        spec = {"kind": "closed_loop_subspace", "record_id": record["id"], "references": refs,
+                "outputs": outs, "params": params | {"mode": "batch"}}
+        r = api.post("/v1/jobs", json=spec)
+        assert r.status_code == 202, r.text
+        jobs[name] = r.json()["id"]
+    for name, job_id in jobs.items():
+        job = wait_for(api, job_id, timeout=180)
+        assert job["status"] == "succeeded", (name, job.get("error"))
+        doc = api.get(f"/v1/jobs/{job_id}/result").json()
+        assert doc["mode"] == "batch" and min(doc["fit_percent"]) > 0, (name, doc["fit_percent"])
+        if name == "robot_arm":
+            assert doc["fit_percent"][0] >= 90.0, doc["fit_percent"]
+        if name == "silverbox":  # n = 4 but one resonance: the other pair is dropped, no low-damping mode
+            assert len(doc["modes"]) == 1 and len(doc["dropped_modes"]) == 1
+            assert doc["modes"][0]["mean_frequency_hz"] == pytest.approx(69.6, abs=0.3)
+            assert all(m["mean_damping_ratio"] > 0.01 for m in doc["modes"])
+        names = {c["name"] for c in api.get(f"/v1/jobs/{job_id}/curves").json()["curves"]}
+        assert names == {"simulated_output", "residuals", "singular_values"}
+        r = api.get(f"/v1/jobs/{job_id}/artifacts/state_space.npz")
+        with np.load(io.BytesIO(r.content)) as npz:
+            assert npz["A"].shape == (doc["info"]["order_after_check"],) * 2
+    # a record too short for the batch estimate before validation_start: 422 naming the parameter
+    spec["params"] = {"order": 4, "hankel_rows": 20, "mode": "batch", "validation_start": 5.0}
+    assert_problem(api.post("/v1/jobs", json=spec), 422, "hankel_rows", "estimation samples")
