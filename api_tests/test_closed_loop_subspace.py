@@ -1,4 +1,5 @@
-"""Job kind ``closed_loop_subspace`` through the real API on the simulated two-link arm (issue 6)."""
+"""Job kind ``closed_loop_subspace`` through the real API: the simulated two-link arm and
+spring-mass (recursive) and real records (batch)."""
 
 from __future__ import annotations
 

@@ -4,7 +4,12 @@
 and 26.29 / 36.96 / 52.68 s (TV-ERA). Targets: API at M = 20 <= 0.15 s on one core and >= 10x faster
 than TV-ERA in the same run; memory not growing with N beyond the per-sample results.
 
+Also printed: the per-sample cost of both B routes at M = 10 / 20 / 30 (issue 17: the Markov route at M = 30
+within 2x of M = 10) and the bytes per sample of the stored result (the kind's state_space.npz and curves),
+with a WH2009-size job (188 000 samples) written through the kind.
+
 Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/subspace.py
+     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/subspace.py routes storage   (those parts only)
      OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/subspace.py lag   (the tracking-lag decomposition of
      docs/subspace.md: where the ~90-sample lag of the arm's w_d1 comes from; ~40 s)
 """
@@ -15,8 +20,10 @@ import os
 import sys
 import time
 import tracemalloc
+from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the service package, not bench/service.py
 
 import numpy as np  # noqa: E402
 
@@ -87,6 +94,84 @@ def main() -> None:
     print(f"memory: peak {peaks[10_000] / 1e6:.1f} MB at N=10k, {peaks[40_000] / 1e6:.1f} MB at N=40k; "
           f"growth {growth:.0f} B/sample vs {per_sample:.0f} B/sample of returned results "
           f"(ratio {growth / per_sample:.2f}: the rest is transient per-sample work arrays, eigenvalues)")
+
+
+def routes() -> None:
+    """Per-sample cost of the direct and Markov B routes on the same record (the arm: 4 outputs = order, so
+    both routes apply), M = 10 / 20 / 30; the Markov B step alone (a numba loop over ``markov_b``)."""
+    from numba import njit
+
+    from sysid.subspace.realisation import markov_b
+
+    @njit(cache=False)
+    def b_steps(W, G, m, r, M, B, k):  # noqa: ANN001, ANN202
+        for _ in range(k):
+            markov_b(W, G, m, r, M, B)
+
+    rec = ex.two_link_arm(0, snr=50, n_samples=N)
+    for route in ("direct", "markov"):
+        closed_loop_subspace(rec.r[:2000], rec.y[:2000], dt=rec.dt, order=4, hankel_rows=10, b_route=route)
+    print("B routes, per-sample cost of the whole loop (us, best of 5), arm, 4 outputs, 2 references, "
+          "order 4; markov_b alone on a 2-output basis:")
+    print(f"{'M':>3} {'direct us':>10} {'markov us':>10} {'markov/direct':>14} {'markov_b alone us':>18}")
+    cost = {}
+    rng = np.random.default_rng(0)
+    for M in (10, 20, 30):
+        t = {route: best_of(lambda route=route, M=M: closed_loop_subspace(
+            rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=M, b_route=route), 5) / N * 1e6
+            for route in ("direct", "markov")}
+        W, G, B = rng.standard_normal((2 * M, 4)), rng.standard_normal((2 * M, 2 * M + 1)), np.zeros((4, 2))
+        b_steps(W, G, 2, 2, M, B, 10)
+        t["alone"] = best_of(lambda W=W, G=G, B=B, M=M: b_steps(W, G, 2, 2, M, B, 2000), 5) / 2000 * 1e6
+        cost[M] = t
+        print(f"{M:>3} {t['direct']:>10.2f} {t['markov']:>10.2f} {t['markov'] / t['direct']:>14.2f} "
+              f"{t['alone']:>18.2f}")
+    ratio = cost[30]["markov"] / cost[10]["markov"]
+    print(f"Markov route M=30 / M=10: {ratio:.2f}x whole loop ({'met' if ratio <= 2 else 'NOT met'} <= 2x), "
+          f"{cost[30]['alone'] / cost[10]['alone']:.2f}x the B step alone; direct route "
+          f"{cost[30]['direct'] / cost[10]['direct']:.2f}x")
+
+
+def storage() -> None:
+    """Bytes per sample of what a job stores (state_space.npz + curves), n = 4, 2 outputs, 2 references,
+    10 000 samples; and a WH2009-size job (188 000 samples, SISO, n = 4) written through the kind."""
+    from service.kinds.base import JobContext
+    from service.kinds.closed_loop_subspace import KIND, ClosedLoopSubspaceParams
+
+    def job_bytes(r, y, dt, **params):  # noqa: ANN001, ANN202
+        ch = {f"r{i}": r[:, i] for i in range(r.shape[1])} | {f"y{i}": y[:, i] for i in range(y.shape[1])}
+        ctx = JobContext(job_id="b", record_id="b", dt=dt, t0=0.0, channels=ch, inputs=[],
+                         outputs=[f"y{i}" for i in range(y.shape[1])],
+                         references=[f"r{i}" for i in range(r.shape[1])],
+                         params=ClosedLoopSubspaceParams(**params))
+        t0 = time.perf_counter()
+        res = KIND.compute(ctx)
+        art = sum(len(b) for b in KIND.artifacts(res, ctx).values())
+        cur = sum(len(c.to_npz_bytes()) for c in KIND.curves(res, ctx))
+        return art, cur, time.perf_counter() - t0
+
+    rec = ex.two_link_arm(0, snr=50, n_samples=N)
+    print("stored result, bytes per sample (state_space.npz compressed; curves as the service stores them):")
+    for label, extra in (("default (float32)", {}),
+                         ("store_precision float64", {"store_precision": "float64"}),
+                         ("store_every 10", {"store_every": 10})):
+        art, cur, _ = job_bytes(rec.r, rec.y[:, :2], rec.dt, order=4, hankel_rows=20, **extra)
+        print(f"   n=4, 2 outputs, 2 references, {label:<24}: npz {art / N:6.1f} B/sample, curves "
+              f"{cur / N:6.1f} B/sample, total {(art + cur) / N:6.1f}")
+    n_wh = 188_000
+    path = Path(__file__).resolve().parents[2] / "shared" / "data" / "benchmarks"
+    path = path / "WienerHammerBenchmark.csv"
+    if path.exists():
+        a = np.genfromtxt(path, delimiter=",", skip_header=1, usecols=(0, 1))
+        r_wh, y_wh, dt_wh, what = a[:, :1], a[:, 1:], 1 / 51200, "WH2009"
+    else:
+        r_wh = np.random.default_rng(0).standard_normal((n_wh, 1))
+        y_wh = np.convolve(r_wh[:, 0], 0.9 ** np.arange(50))[:n_wh, None]
+        dt_wh, what = 1e-3, "a simulated record of WH2009's size"
+    art, cur, el = job_bytes(r_wh, y_wh, dt_wh, order=4, hankel_rows=20)
+    print(f"   {what} ({len(r_wh)} samples, SISO, n=4, M=20, defaults): npz {art / 1e6:.1f} MB + curves "
+          f"{cur / 1e6:.1f} MB = {(art + cur) / 1e6:.1f} MB ({'met' if art + cur <= 40e6 else 'NOT met'} "
+          f"<= 40 MB), compute + outputs {el:.1f} s")
 
 
 def _ramp_lag(rec, fd: np.ndarray, a: int = 2000, b: int = 3500) -> np.ndarray:
@@ -164,4 +249,6 @@ def lag() -> None:
 
 
 if __name__ == "__main__":
-    lag() if sys.argv[1:] == ["lag"] else main()
+    parts = {"main": main, "routes": routes, "storage": storage, "lag": lag}
+    for part in sys.argv[1:] or ["main", "routes", "storage"]:
+        parts[part]()

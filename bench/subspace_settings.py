@@ -3,10 +3,11 @@
 Each argument is a JSON object of keyword arguments for ``sysid.closed_loop_subspace`` (order 4 is fixed;
 ``hankel_rows`` defaults to 20, ``forgetting`` to 0.98). With ``--average`` the settings form one ensemble:
 the tracked modes of their runs are averaged sample by sample before the MAPE (docs/subspace.md,
-"Session 3": M = 15 / 20 / 25). For each setting and SNR (none, 100, 50, 30) it
+"Paper acceptance": M = 15 / 20 / 25). For each setting and SNR (none, 100, 50, 30) it
 prints the mean MAPE % of w_d1, zeta1, w_d2, zeta2 over the trials (after the first 5 % of samples) and
 the ratio to the target (the paper's Table 2 / 5; a ratio above 1 misses). This is the grid of
-docs/subspace.md ("Session 2"); the acceptance test (sysid/tests/test_subspace.py) checks three settings.
+docs/subspace.md ("Paper acceptance"); the acceptance test (sysid/tests/test_subspace.py) checks three
+settings.
 
 Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/subspace_settings.py \\
         '{"tracker": "trend", "forgetting": 0.9875, "projection_forgetting": 0.97, "horizon": 21}' [more ...]

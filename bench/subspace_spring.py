@@ -5,7 +5,7 @@ first 5 % of samples, and the fraction of samples with a tracked estimate. The r
 give the tracker the true jump times: no jump detector can know them better, so those rows bound what
 any detector could reach with that setting. ``decimate`` rows run the tracker on the record low-passed
 (causal 6th-order Butterworth at 0.8 of the new Nyquist frequency) and decimated by 10, holding each
-estimate for the 10 samples it covers. docs/subspace.md ("Session 3") quotes this run.
+estimate for the 10 samples it covers. docs/subspace.md ("Paper acceptance") quotes this run.
 
 Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/subspace_spring.py [--seeds K]   (about 2 min)
 """
