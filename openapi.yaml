@@ -104,9 +104,9 @@ paths:
           - type: string
             maxLength: 200
           - type: 'null'
-          description: Record name.
+          description: 'Record name (default: a JSON body''s name, or a multipart file''s stem).'
           title: Name
-        description: Record name.
+        description: 'Record name (default: a JSON body''s name, or a multipart file''s stem).'
       - name: resample
         in: query
         required: false
@@ -639,7 +639,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '422':
-          description: Validation Error
+          description: Unprocessable Entity
           content:
             application/problem+json:
               schema:

@@ -7,6 +7,7 @@ go through ``Storage.update_job`` (locked), and a terminal status is never overw
 
 from __future__ import annotations
 
+import re
 import time
 from datetime import UTC, datetime
 from typing import Any
@@ -92,6 +93,20 @@ def public_view(doc: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+_STATUS_PHRASES = {
+    "queued": "is queued",
+    "running": "is running",
+    "succeeded": "has succeeded",
+    "failed": "has failed",
+    "canceled": "was canceled",
+}
+
+
+def status_phrase(status: str) -> str:
+    """The status as it reads after "job X": ``has succeeded``, ``was canceled``, ``is running``."""
+    return _STATUS_PHRASES.get(status, f"is {status}")
+
+
 def is_terminal(doc: dict[str, Any]) -> bool:
     return doc["status"] in TERMINAL
 
@@ -106,6 +121,29 @@ def job_problem(title: str, detail: str, slug: str, *, status: int = 500, **ext:
     from service.problems import TYPE_BASE
 
     return {"type": TYPE_BASE + slug, "title": title, "status": status, "detail": detail, **ext}
+
+
+_ROLES = {"u": ("input", "inputs"), "y": ("output", "outputs"), "r": ("reference", "references")}
+# the library's argument names as its messages use them: "u must vary", "r (channel 0) is ...",
+# "input u is zero"; a letter followed by "(" or "=" (formulas such as u(t-d), r=2) is left alone
+_LIBRARY_NAME = re.compile(
+    r"\b(?:(?:input|output|reference) )?([uyr])(?: \(channel (\d+)\))?(?= (?:must|is|has|and|contains)\b)"
+)
+
+
+def in_channel_terms(message: str, doc: dict[str, Any]) -> str:
+    """A library message with its argument names (``u``, ``y``, ``r``, ``u (channel 1)``) replaced by the
+    job's channel names: ``u must vary`` -> ``input channel 'voltage' must vary``."""
+
+    def name(m: re.Match[str]) -> str:
+        role, key = _ROLES[m.group(1)]
+        channels = doc.get(key) or []
+        j = int(m.group(2)) if m.group(2) is not None else (0 if len(channels) == 1 else None)
+        if j is None or j >= len(channels):
+            return m.group(0)
+        return f"{role} channel {channels[j]!r}"
+
+    return _LIBRARY_NAME.sub(name, message)
 
 
 def timeout_problem(timeout_s: int) -> dict[str, Any]:

@@ -680,6 +680,24 @@ def _fmt(values: Any) -> str:
     return ", ".join(f"{complex(v).real:.4g}{complex(v).imag:+.4g}j" for v in values)
 
 
+def _counted_fits(
+    report: Callable[[float, str], None], most: int
+) -> Callable[[Callable[[int, int], Any]], Callable[[int, int], Any]]:
+    """Wraps an order test's ``fit(n, r)`` so that each solve reports progress (0.35..0.8 over ``most``)."""
+    solved = 0
+
+    def wrap(fit: Callable[[int, int], Any]) -> Callable[[int, int], Any]:
+        def run(nc: int, rc: int) -> Any:
+            nonlocal solved
+            solved += 1
+            report(0.35 + 0.45 * min(solved / most, 1.0), f"testing order n={nc}, r={rc}")
+            return fit(nc, rc)
+
+        return run
+
+    return wrap
+
+
 def lp_check(
     u: Any,
     y: Any,
@@ -697,6 +715,7 @@ def lp_check(
     filter: str = "auto",
     bandwidth_hz: float | None = None,
     detrend: str = "auto",
+    progress: Callable[[float, str], None] | None = None,
 ) -> LpCheckResult:
     """Identify a continuous-time (or discrete ARX) model by L1 linear programming and detect its order.
 
@@ -744,6 +763,9 @@ def lp_check(
         and y hold still over the first 5 samples, else ``"mean"``. The model is of the detrended
         signals; ``simulated_output`` and ``offsets`` put the levels back.
 
+    progress : callable, optional
+        ``progress(fraction, stage)`` at each stage (filtering, the over-parameterised LP, each order
+        test, the refit); an exception it raises (e.g. a cancel) stops the check.
     Returns
     -------
     LpCheckResult
@@ -793,14 +815,18 @@ def lp_check(
     if not np.any(u):
         raise ValueError(f"u is zero after detrend={detrend!r}: the input does not excite the system")
 
+    report = progress or (lambda fraction, stage: None)
+    tested = _counted_fits(report, p + q + 2)  # at most p + q steps down and one failed try per side
     if domain == "discrete":
+        report(0.2, f"solving the over-parameterised LP (p={p}, q={q})")
         over = _fit_dt(u, y, p, q, nonnegative)
         m_over = max(p, q)
         n, r, tests, _ = _detect_order(
-            over, lambda nc, rc: _fit_dt(u, y, nc, rc, nonnegative, first_row=m_over), p, q, zero_tol,
-            proper=False,
+            over, tested(lambda nc, rc: _fit_dt(u, y, nc, rc, nonnegative, first_row=m_over)), p, q,
+            zero_tol, proper=False,
         )
         too_low = bool(n == p or r == q)
+        report(0.85, f"refitting at the detected order (n={n}, r={r})")
         # the refit on every row its lags allow (the order tests used the over-parameterised rows)
         fit_final = _fit_dt(u, y, n, r, nonnegative) if refit else over
         ref_obj, y_sim = _refit_dt(fit_final, u, y, dt)
@@ -812,12 +838,15 @@ def lp_check(
     else:
         path = filter if filter != "auto" else ("integral" if N <= AUTO_INTEGRAL_MAX_SAMPLES else "svf")
         bw, lam = _filter_bandwidth(path, bandwidth_hz, y, dt)
+        report(0.1, f"filtering the record ({path})")
         data = _ct_data(u, y, dt, p, lam, integration, b0, initial_conditions == "estimate", nonnegative)
+        report(0.2, f"solving the over-parameterised LP (p={p}, q={q})")
         over = _fit_ct(data, p, q)
         n, r, tests, fits = _detect_order(
-            over, lambda nc, rc: _fit_ct(data, nc, rc, same_rows=True), p, q, zero_tol, proper=True
+            over, tested(lambda nc, rc: _fit_ct(data, nc, rc, same_rows=True)), p, q, zero_tol, proper=True
         )
         too_low = bool(n == p or (q > 0 and r == q))
+        report(0.85, f"refitting at the detected order (n={n}, r={r})")
         # the refit: the order test's fit for the SVF; integrated max(n, r) times (the paper) otherwise
         reuse = fits.get((n, r)) if lam > 0 else (over if (n, r) == (p, q) else None)
         fit_final = (reuse or _fit_ct(data, n, r)) if refit else over

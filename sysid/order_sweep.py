@@ -87,6 +87,7 @@ record looks noise-free (the residual whiteness tests, run on rounding noise, ar
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -794,6 +795,7 @@ def order_sweep(
     estimator: str = "ls",
     noise_order: int = 1,
     validation: tuple | None = None,
+    progress: Callable[[float, str], None] | None = None,
 ) -> OrderSweepResult:
     """Fit ARX models of every order ``min_order..max_order`` and select one (paper 000).
 
@@ -839,6 +841,9 @@ def order_sweep(
     validation : (u_val, y_val), optional
         A validation record in the same units and channels: each order's one-step loss on it is
         ``criteria["validation"]`` (required by ``criterion="validation"``).
+    progress : callable, optional
+        ``progress(fraction, stage)`` at each stage (fitting the orders, selecting, diagnostics); an
+        exception it raises (e.g. a cancel) stops the sweep.
 
     Returns
     -------
@@ -889,6 +894,8 @@ def order_sweep(
     s_u = np.array([_rms(Ud[:, i]) for i in range(n_inputs)])
     s_y = _rms(yd)
     Us, ys = (Ud / s_u).T, yd / s_y  # Us: (k, N)
+    report = progress or (lambda fraction, stage: None)
+    report(0.1, f"fitting orders 1..{max_order} ({estimator})")
     fmls_models = None
     if estimator == "fmls":
         fmls_models, fits = _fmls_fits(Us[0], ys, max_order, m, delays[0], dt)
@@ -902,6 +909,7 @@ def order_sweep(
     # a loss at the rounding level is no fit difference: the criteria see at least the floor, so on a
     # noise-free record the smallest order that fits it exactly wins (not whichever rounds lowest)
     floor = LOSS_ROUNDING_FLOOR * s_y**2
+    report(0.6, f"selecting the order ({criterion})")
     criteria = _criteria(np.maximum(loss, floor), orders, fits.n_equations, extra=m, per_order=mc)
     if fmls_models is not None:  # keep the noise model C (and the white residual definition)
         models = [_rescale_fmls(fmls_models[n - 1], float(s_u[0]), s_y, offsets) for n in orders]
@@ -922,6 +930,7 @@ def order_sweep(
     else:
         scaled = _theta_to_model(fits.theta[selected - 1], selected, delay_arg, fits.loss[selected - 1], dt,
                                  n_inputs)
+    report(0.7, f"diagnostics of order {selected}")
     fit_s = fit_diagnostics(scaled, Us[0] if n_inputs == 1 else Us.T, ys, lags=lags, alpha=alpha)
     g = s_y / s_u
     fr = fit_s.frequency_data

@@ -30,7 +30,7 @@ from rq.timeouts import JobTimeoutException
 
 from service import notify
 from service import queue as q
-from service.jobs import is_current, job_problem, now_iso, timeout_problem
+from service.jobs import in_channel_terms, is_current, job_problem, now_iso, timeout_problem
 from service.kinds import JobCanceled, JobContext, get_kind
 from service.settings import get_settings
 from service.storage import JobOutputs, NotFound, Storage
@@ -153,7 +153,7 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
         log.error("job %s attempt %s failed (error_id %s)", job_id, attempt, error_id, exc_info=True)
         error = job_problem(
             "Job failed",
-            _without_paths(f"{type(exc).__name__}: {exc}"),
+            _without_paths(f"{type(exc).__name__}: {in_channel_terms(str(exc), doc)}"),
             "job-failed",
             status=422,
             exception=type(exc).__name__,
@@ -197,7 +197,8 @@ def _mark_running(doc: dict[str, Any], attempt: int) -> dict[str, Any]:
 
 
 class _ProgressReport:
-    """``JobContext.report``: progress to the broker at most every 0.2 s, a cancel check every 0.05 s.
+    """``JobContext.report``: progress to the broker at most every 0.2 s within a stage (a new stage at
+    once, after the first 0.2 s), a cancel check every 0.05 s.
 
     Progress is kept in the broker (``service.notify``), not in the job document; a job shorter than
     0.2 s publishes none. Raises ``JobCanceled`` once the client canceled, ``_Superseded`` once the
@@ -209,17 +210,22 @@ class _ProgressReport:
         self.job_id = doc["id"]
         self.tenant = doc.get("tenant")
         self.attempt = attempt
-        self.last_write = self.last_check = time.monotonic()
+        self.started = self.last_write = self.last_check = time.monotonic()
+        self.last_stage = ""
 
     def __call__(self, fraction: float, stage: str, *, force: bool = False) -> None:
         now = time.monotonic()
-        if not force and now - self.last_check < 0.05:
+        new_stage = stage != self.last_stage
+        if not force and not new_stage and now - self.last_check < 0.05:
             return
         self.last_check = now
         self._check()
-        if now - self.last_write < 0.2:
+        # a new stage goes out at once (a long step must not show the stage before it), except in a
+        # job's first 0.2 s, so that short jobs publish nothing
+        if now - self.started < 0.2 or (not new_stage and now - self.last_write < 0.2):
             return
         self.last_write = now
+        self.last_stage = stage
         with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
             notify.report_progress(
                 q.connection(), self.job_id, self.attempt, fraction, stage, tenant=self.tenant

@@ -103,8 +103,7 @@ def compute(ctx: JobContext) -> Any:
     from sysid.lp_check import lp_check
 
     p: LpCheckParams = ctx.params  # type: ignore[assignment]
-    ctx.progress(0.1, "solving the linear program")
-    return lp_check(ctx.u[:, 0], ctx.y[:, 0], dt=ctx.dt, **p.model_dump())
+    return lp_check(ctx.u[:, 0], ctx.y[:, 0], dt=ctx.dt, progress=ctx.progress, **p.model_dump())
 
 
 def curves(result: Any, ctx: JobContext) -> list[Curve]:

@@ -137,10 +137,16 @@ def compute(ctx: JobContext) -> dict[str, Any]:
     if u_val is not None and len(ctx.inputs) == 1:
         u_val = u_val[:, 0]
     out = {}
+    k = len(ctx.outputs)
     for j, name in enumerate(ctx.outputs):
-        ctx.progress(0.1 + 0.6 * j / len(ctx.outputs), f"sweeping orders ({name})")
+        def progress(fraction: float, stage: str, j: int = j, name: str = name) -> None:
+            # output j's sweep spans [j/k, (j+1)/k] of the job's 0.05 .. 0.75
+            ctx.progress(0.05 + 0.7 * (j + fraction) / k, stage if k == 1 else f"{name}: {stage}")
+
         validation = None if v is None else (u_val, v.channels[name])
-        out[name] = order_sweep(u, ctx.channels[name], dt=ctx.dt, validation=validation, **p.model_dump())
+        out[name] = order_sweep(
+            u, ctx.channels[name], dt=ctx.dt, validation=validation, progress=progress, **p.model_dump()
+        )
     return out
 
 

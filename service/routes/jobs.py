@@ -14,8 +14,8 @@ from fastapi.responses import JSONResponse
 from service import curves, notify, pagination, submission
 from service import queue as q
 from service.dependencies import SettingsDep, StorageDep
-from service.jobs import is_terminal, now_iso, public_view
-from service.kinds import Curve
+from service.jobs import is_terminal, now_iso, public_view, status_phrase
+from service.kinds import Curve, registry
 from service.problems import TYPE_BASE, ProblemError
 from service.routes.body import JSONBodyRoute
 from service.schemas import (
@@ -96,15 +96,24 @@ def submit_batch(storage: StorageDep, settings: SettingsDep, batch: BatchSpec) -
     return JSONResponse({"jobs": [public_view(d) for d in docs]}, status_code=202)
 
 
-@router.get("", response_model=JobPage, summary="List jobs (newest first)", responses={400: {}})
+@router.get("", response_model=JobPage, summary="List jobs (newest first)", responses={400: {}, 422: {}})
 def list_jobs(
     storage: StorageDep,
+    settings: SettingsDep,
     status: Annotated[JobStatus | None, Query()] = None,
     kind: Annotated[str | None, Query()] = None,
     record_id: Annotated[str | None, Query()] = None,
     page_size: Annotated[int, Query(ge=1, le=200)] = 50,
     page_token: Annotated[str | None, Query()] = None,
 ) -> dict[str, Any]:
+    if kind is not None and kind not in registry(settings):
+        known = sorted(registry(settings))
+        raise ProblemError(
+            422,
+            "Request validation failed",
+            f"unknown job kind {kind[:100]!r} in the filter; known kinds: {known}",
+            errors=[{"loc": ["query", "kind"], "msg": f"expected one of {known}", "type": "enum"}],
+        )
     docs = storage.list_jobs()
     filters = {"status": status, "kind": kind, "record_id": record_id}
     docs = [d for d in docs if all(v is None or d.get(k) == v for k, v in filters.items())]
@@ -165,7 +174,7 @@ def _cancel(storage: Storage, settings: Settings, job_id: str) -> dict[str, Any]
             raise ProblemError(
                 409,
                 "Job already finished",
-                f"job {job_id} is {doc['status']}; only queued or running jobs can be canceled",
+                f"job {job_id} {status_phrase(doc['status'])}; only queued or running jobs can be canceled",
                 type_=TYPE_BASE + "job-finished",
                 status_now=doc["status"],
             )
@@ -206,7 +215,7 @@ def finished_job(doc: JobDoc) -> dict[str, Any]:
     """The job document of the path's ``job_id`` if the job succeeded; ``409`` while it has no result."""
     if doc["status"] != "succeeded":
         job_id = doc["id"]
-        detail = f"job {job_id} is {doc['status']}"
+        detail = f"job {job_id} {status_phrase(doc['status'])}"
         if doc["status"] in ("queued", "running"):
             detail += "; poll GET /v1/jobs/{id} until it has succeeded".replace("{id}", job_id)
         elif doc["status"] == "failed" and doc.get("error"):

@@ -588,3 +588,17 @@ def test_offsets_warn_without_detrend_and_are_put_back():
     assert det.to_dict()["warnings"] == list(det.warnings)
     # the simulated curve is of the raw record: the offsets are put back
     assert np.mean(det.simulated_output) == pytest.approx(np.mean(y) + 10.0, rel=0.05)
+
+
+@pytest.mark.parametrize("domain", ["continuous", "discrete"])
+def test_progress_reports_every_order_test(domain):
+    rng = np.random.default_rng(2)
+    u = rng.standard_normal(600)
+    y = signal.lfilter([0, 1.0, 0.5], [1, -1.5, 0.7], u)
+    seen = []
+    res = lp_check(u, y, dt=0.01, p=4, q=3, domain=domain, progress=lambda f, s: seen.append((f, s)))
+    fractions = [f for f, _ in seen]
+    assert fractions == sorted(fractions) and fractions[0] > 0 and fractions[-1] < 1
+    tests = [s for _, s in seen if s.startswith("testing order")]
+    assert len(tests) == len(res.order_tests) >= 1  # one report per LP solved for the zero test
+    assert seen[-1][1].startswith("refitting at the detected order")

@@ -495,3 +495,15 @@ def test_noise_free_record_selects_the_smallest_exact_order():
         assert not any("not white" in w for w in r.warnings)
     noisy = y + 1e-3 * rng.standard_normal(y.size)
     assert not any("noise-free" in w for w in sysid.order_sweep(u, noisy, max_order=6).warnings)
+
+
+def test_progress_reports_named_stages_with_rising_fractions():
+    rng = np.random.default_rng(4)
+    u = rng.standard_normal(1000)
+    y = scipy.signal.lfilter([0, 1.0, 0.5], [1, -1.5, 0.7], u) + 0.05 * rng.standard_normal(1000)
+    for estimator in ("ls", "fmls"):
+        seen: list[tuple[float, str]] = []
+        sysid.order_sweep(u, y, max_order=6, estimator=estimator, progress=lambda *a, s=seen: s.append(a))
+        fractions = [f for f, _ in seen]
+        assert fractions == sorted(fractions) and len(set(fractions)) == len(seen) >= 3
+        assert [s.split(" ")[0] for _, s in seen] == ["fitting", "selecting", "diagnostics"]
