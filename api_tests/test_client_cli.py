@@ -14,7 +14,7 @@ import httpx
 import numpy as np
 import pytest
 
-from api_tests.helpers import arx_record, wait_for
+from api_tests.helpers import arx_record, upload_json, wait_for
 from api_tests.stack import Stack
 from sysid_client import ApiError, Client
 
@@ -123,17 +123,14 @@ class LoseFirstAnswer(httpx.BaseTransport):
         return response
 
 
-def test_client_retry_reuses_the_idempotency_key(stack: Stack, good_record: dict, api: httpx.Client):
+def test_client_retry_reuses_the_idempotency_key(stack: Stack, api: httpx.Client):
+    rid = upload_json(api, arx_record(n=500, seed=11))["id"]
     transport = LoseFirstAnswer()
     with Client(stack.url, retries=3, backoff=0.01, transport=transport) as c:
-        job = c.submit("order_sweep", good_record["id"], ["u"], ["y"], params={"max_order": 3})
+        job = c.submit("order_sweep", rid, ["u"], ["y"], params={"max_order": 3})
     assert len(transport.keys) == 2 and transport.keys[0] == transport.keys[1] and transport.keys[0]
-    same = [
-        j
-        for j in api.get("/v1/jobs", params={"record_id": good_record["id"]}).json()["items"]
-        if j["params"].get("max_order") == 3
-    ]
-    assert [j["id"] for j in same] == [job["id"]]  # one job, not two
+    jobs = api.get("/v1/jobs", params={"record_id": rid}).json()["items"]
+    assert [j["id"] for j in jobs] == [job["id"]]  # one job, not two
 
 
 def test_cli_upload_run_wait_result_curves(stack: Stack, tmp_path: Path):
@@ -269,7 +266,8 @@ def test_cli_wait_survives_a_worker_kill(stack: Stack, good_record: dict, api: h
         deadline = time.monotonic() + 60
         while True:
             jobs = api.get("/v1/jobs", params={"kind": "sleep", "status": "running"}).json()["items"]
-            doc = next((j for j in jobs if j["progress"]["fraction"] > 0.1), None)
+            live = [api.get(f"/v1/jobs/{j['id']}").json() for j in jobs]  # with the live progress
+            doc = next((j for j in live if j["progress"]["fraction"] > 0.1), None)
             if doc:
                 break
             assert time.monotonic() < deadline, "the job never ran"

@@ -51,10 +51,11 @@ def test_multipart_upload_is_named_after_its_file(api: httpx.Client):
 
 
 def test_order_sweep_and_lp_check_report_named_stages(api: httpx.Client):
-    rid = upload_json(api, arx_record(n=20_000, seed=9))["id"]
-    for kind, params in (
-        ("order_sweep", {"max_order": 30, "method": "exact"}),
-        ("lp_check", {"p": 6, "q": 5}),
+    long_rec = upload_json(api, arx_record(n=100_000, seed=9))["id"]  # ~1.5 s sweep, ~1 s of diagnostics
+    rec = upload_json(api, arx_record(n=20_000, seed=9))["id"]  # ~5 s of LPs
+    for rid, kind, params in (
+        (long_rec, "order_sweep", {"max_order": 40, "method": "exact"}),
+        (rec, "lp_check", {"p": 6, "q": 5}),
     ):
         job = submit(api, rid, kind=kind, params=params)
         stages, deadline = [], time.monotonic() + 120
