@@ -104,9 +104,9 @@ paths:
           - type: string
             maxLength: 200
           - type: 'null'
-          description: 'Record name (default: a JSON body''s name, or a multipart file''s stem).'
+          description: Record name.
           title: Name
-        description: 'Record name (default: a JSON body''s name, or a multipart file''s stem).'
+        description: Record name.
       - name: resample
         in: query
         required: false
