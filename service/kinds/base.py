@@ -13,6 +13,8 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
+COMPUTE_START, COMPUTE_SHARE = 0.05, 0.75  # a kind's 0..1 is the job's 0.05..0.8 (worker/tasks.py)
+
 
 class SubmissionError(ValueError):
     """A job spec the record cannot support; becomes a 422 problem at submission.
@@ -200,11 +202,13 @@ class JobContext:
         return self.matrix(self.references)
 
     def progress(self, fraction: float, stage: str) -> None:
-        """Report progress (0..1) and the current stage; raises ``JobCanceled`` if the job was canceled.
+        """Report the computation's progress (0..1) and stage; raises ``JobCanceled`` if the job was canceled.
 
-        Call it between the steps of a long computation: it is also where cancellation is noticed.
+        Call it between the steps of a long computation: it is also where cancellation is noticed. The
+        job shows ``fraction`` as 0.05..0.8 of its whole run (the worker loads the record before, and
+        builds curves and writes results after), so the job's fraction never goes back.
         """
-        self.report(float(min(max(fraction, 0.0), 1.0)), stage)
+        self.report(COMPUTE_START + COMPUTE_SHARE * float(min(max(fraction, 0.0), 1.0)), stage)
 
 
 def _no_check(

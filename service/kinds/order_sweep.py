@@ -139,9 +139,8 @@ def compute(ctx: JobContext) -> dict[str, Any]:
     out = {}
     k = len(ctx.outputs)
     for j, name in enumerate(ctx.outputs):
-        def progress(fraction: float, stage: str, j: int = j, name: str = name) -> None:
-            # output j's sweep spans [j/k, (j+1)/k] of the job's 0.05 .. 0.75
-            ctx.progress(0.05 + 0.7 * (j + fraction) / k, stage if k == 1 else f"{name}: {stage}")
+        def progress(fraction: float, stage: str, j: int = j, name: str = name) -> None:  # [j/k, (j+1)/k]
+            ctx.progress((j + fraction) / k, stage if k == 1 else f"{name}: {stage}")
 
         validation = None if v is None else (u_val, v.channels[name])
         out[name] = order_sweep(
