@@ -153,21 +153,14 @@ def test_cancel_is_noticed_at_a_progress_step(st, monkeypatch):
 def test_a_new_stage_is_published_at_once_within_the_throttle(st, monkeypatch):
     published = []
     monkeypatch.setattr(tasks.q, "connection", lambda: "broker")
-    monkeypatch.setattr(tasks.notify, "finish", lambda conn, doc: None)
-    monkeypatch.setattr(tasks.notify, "publish", lambda conn, event: None)
     monkeypatch.setattr(
         tasks.notify, "report_progress", lambda conn, job_id, attempt, f, stage, **kw: published.append(stage)
     )
-
-    def compute(ctx):
-        ctx.progress(0.05, "quick")  # the first 0.2 s: nothing goes out (short jobs publish nothing)
-        time.sleep(0.25)
-        ctx.progress(0.1, "first")
-        ctx.progress(0.2, "long step")  # within 0.2 s of the last one, but a new stage
-        ctx.progress(0.25, "long step")  # the same stage within 0.2 s: not published
-        return 1.0
-
-    _kind(monkeypatch, compute)
     _job(st)
-    assert tasks.run_job("job_1", 1)["outcome"] == "succeeded"
-    assert published[:2] == ["first", "long step"] and "long step" not in published[2:]
+    report = tasks._ProgressReport(st, st.load_job("job_1"), 1)
+    report(0.05, "quick")  # the first 0.2 s: nothing goes out (short jobs publish nothing)
+    time.sleep(0.25)
+    report(0.1, "first")
+    report(0.2, "long step")  # within 0.2 s of the last one, but a new stage
+    report(0.25, "long step")  # the same stage within 0.2 s: not published
+    assert published == ["first", "long step"]
