@@ -1180,6 +1180,177 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+  /v1/jobs/{job_id}/events:
+    get:
+      tags:
+      - events
+      summary: A job's status and progress as server-sent events
+      description: 'Event ``job`` (data: the job as ``GET /v1/jobs/{id}`` shows it) at once and on every change of its
+
+        status or progress; the stream ends after the terminal state (``succeeded``, ``failed``,
+
+        ``canceled``), and with an event ``deleted`` if the job is deleted meanwhile.'
+      operationId: job_events_v1_jobs__job_id__events_get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Job Id
+      - name: last-event-id
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 200
+          - type: 'null'
+          description: 'Resume: the id of the last event received (its state).'
+          title: Last-Event-Id
+        description: 'Resume: the id of the last event received (its state).'
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            text/event-stream:
+              itemSchema:
+                type: object
+                properties:
+                  data:
+                    type: string
+                  event:
+                    type: string
+                  id:
+                    type: string
+                  retry:
+                    type: integer
+                    minimum: 0
+              schema:
+                type: string
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Not Found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: Validation Error
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '500':
+          description: Internal server error
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/events:
+    get:
+      tags:
+      - events
+      summary: Every job's status and progress changes as server-sent events
+      description: 'Event ``job`` (data: ``{job_id, status, attempt, progress, at}``) for every change of every job
+
+        (of ``kind``, on ``record_id``); the id is the change''s time. With ``Last-Event-ID``, every job
+
+        updated after that time is sent first (its current state).'
+      operationId: all_events_v1_events_get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
+      parameters:
+      - name: kind
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 200
+          - type: 'null'
+          description: Only jobs of this kind.
+          title: Kind
+        description: Only jobs of this kind.
+      - name: record_id
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 200
+          - type: 'null'
+          description: Only jobs on this record.
+          title: Record Id
+        description: Only jobs on this record.
+      - name: duration
+        in: query
+        required: false
+        schema:
+          type: number
+          maximum: 86400
+          exclusiveMinimum: 0
+          description: End the stream after this many seconds (reconnect to go on).
+          default: 3600
+          title: Duration
+        description: End the stream after this many seconds (reconnect to go on).
+      - name: last-event-id
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 200
+          - type: 'null'
+          description: 'Resume: jobs updated after this event''s time are sent first.'
+          title: Last-Event-Id
+        description: 'Resume: jobs updated after this event''s time are sent first.'
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            text/event-stream:
+              itemSchema:
+                type: object
+                properties:
+                  data:
+                    type: string
+                  event:
+                    type: string
+                  id:
+                    type: string
+                  retry:
+                    type: integer
+                    minimum: 0
+              schema:
+                type: string
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: Validation Error
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '500':
+          description: Internal server error
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /v1/jobs/{job_id}/model:
     get:
       tags:

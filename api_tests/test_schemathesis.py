@@ -55,6 +55,8 @@ def test_schemathesis_finds_nothing(fuzz_stack: Stack, tmp_path: Path) -> None:
         "1",
         "--exclude-checks",
         "positive_data_acceptance",
+        "--exclude-path",
+        "/v1/events",  # an endless stream (up to its duration) by design
         "--request-timeout",
         "30",
         "--suppress-health-check",

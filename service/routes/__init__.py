@@ -8,6 +8,7 @@ ROUTERS: list[str] = [
     "service.routes.health",
     "service.routes.records",
     "service.routes.jobs",
+    "service.routes.events",
     "service.routes.models",
     "service.routes.kinds",
     "service.routes.signals",
