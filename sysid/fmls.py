@@ -159,23 +159,30 @@ class FmlsModel(ArxModel):
 
     @property
     def std_errors(self) -> dict | None:
-        """Standard errors ``{"a": [a1..an], "b": [b0..], "c": [c1..cm]}`` from ``covariance`` (or None)."""
+        """Standard errors ``{"a", "b", "c"}`` (shaped as ``a[1:]``, ``b``, ``c[1:]``) from ``covariance``."""
         if self.covariance is None:
             return None
         se = np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
-        n = self.order
-        return {"a": se[:n], "b": se[n : 2 * n], "c": se[2 * n :]}
+        n, k = self.order, self.n_inputs
+        return {"a": se[:n], "b": se[n : n + k * n].reshape(self.b.shape), "c": se[n + k * n :]}
 
     @property
-    def dc_gain_std_error(self) -> float:
-        """Standard error of ``B(1) / A(1)`` from ``covariance`` (delta method; ``nan`` without one)."""
+    def dc_gain_std_error(self) -> float | np.ndarray:
+        """Standard error of ``B_i(1) / A(1)`` from ``covariance`` (delta method; ``nan`` without one);
+        one per input when there are several."""
+        k = self.n_inputs
         if self.covariance is None:
-            return float("nan")
+            return float("nan") if k == 1 else np.full(k, np.nan)
         n = self.order
-        a1, b1 = float(np.sum(self.a)), float(np.sum(self.b))
-        grad = np.r_[np.full(n, -b1 / a1**2), np.full(n, 1.0 / a1)]
-        cov = self.covariance[: 2 * n, : 2 * n]
-        return float(np.sqrt(max(grad @ cov @ grad, 0.0)))
+        a1 = float(np.sum(self.a))
+        out = np.empty(k)
+        for i, bi in enumerate(np.atleast_2d(self.b)):
+            grad = np.zeros(n * (k + 1))
+            grad[:n] = -float(np.sum(bi)) / a1**2
+            grad[n + i * n : n + (i + 1) * n] = 1.0 / a1
+            cov = self.covariance[: n * (k + 1), : n * (k + 1)]
+            out[i] = np.sqrt(max(grad @ cov @ grad, 0.0))
+        return float(out[0]) if k == 1 else out
 
     def one_step_residuals(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
         """One-step prediction errors of ``A y = B u + e / C``: ``eps(t) = C(q^-1) [A y - B u](t)``.
@@ -183,7 +190,7 @@ class FmlsModel(ArxModel):
         Parameters
         ----------
         u, y : array_like
-            Input and output records of equal length ``N``.
+            Input and output records of equal length ``N`` (``u`` as ``(N, k)`` for ``k`` inputs).
 
         Returns
         -------
@@ -199,7 +206,7 @@ class FmlsModel(ArxModel):
         Parameters
         ----------
         s_u, s_y : float
-            The scales the record was divided by.
+            The scales the record was divided by (``s_u`` one per input for several).
 
         Returns
         -------
@@ -207,18 +214,19 @@ class FmlsModel(ArxModel):
             ``b``, ``F`` times ``s_y / s_u``, losses and residuals in ``y``'s units, the covariance's ``b``
             rows and columns scaled alike; the one-pass and least-squares references likewise.
         """
-        g = s_y / s_u
+        g = s_y / np.asarray(s_u, dtype=float)  # one per input
+        gb = g if self.b.ndim == 1 else np.reshape(g, (-1, 1))
         aux = self.auxiliary
-        aux = None if aux is None else dataclasses.replace(aux, b=aux.b * g, loss=aux.loss * s_y**2)
+        aux = None if aux is None else dataclasses.replace(aux, b=aux.b * gb, loss=aux.loss * s_y**2)
         cov = self.covariance
         if cov is not None:
             n = self.order
             w = np.ones(cov.shape[0])
-            w[n : 2 * n] = g
+            w[n : n + self.b.size] = np.broadcast_to(gb, self.b.shape).ravel()
             cov = cov * w[:, None] * w[None, :]
         return dataclasses.replace(
             self,
-            b=self.b * g,
+            b=self.b * gb,
             loss=self.loss * s_y**2,
             auxiliary=aux,
             residuals=self.residuals * s_y,
@@ -552,62 +560,80 @@ def _record_sqrt(u: np.ndarray, y: np.ndarray, p: int, d: int, t0: int, exact: b
     well = w[0] > w[-1] / _GRAM_CONDITION
     if not exact or (well and rows * k * k > _QR_WORK):
         return (np.sqrt(np.clip(w, 0.0, None))[:, None] * V.T) * s[None, :]
+    return _rows_sqrt(y, u[None, :], p, (d,), t0)
+
+
+def _rows_sqrt(y: np.ndarray, U: np.ndarray, p: int, delays: tuple, t0: int) -> np.ndarray:
+    """``R`` of a QR of the rows ``z(t) = [y(t..t-p), u_1(t-d_1..t-d_1-p+1), ..]``, ``t = t0 .. N-1``.
+
+    Block by block (``R`` of ``[R; next block]``), so memory stays one block of ``_QR_CHUNK`` rows.
+    """
+    k = 1 + p * (1 + U.shape[0])
     R = np.zeros((0, k))
     for start in range(t0, y.size, _QR_CHUNK):
         stop = min(start + _QR_CHUNK, y.size)
-        block = np.column_stack([y[start - i : stop - i] for i in range(p + 1)]
-                                + [u[start - d - j : stop - d - j] for j in range(p)])
-        R = scipy.linalg.qr(np.vstack([R, block]), mode="r", check_finite=False)[0][:k]
+        cols = [y[start - i : stop - i] for i in range(p + 1)]
+        for u, d in zip(U, delays, strict=True):
+            cols += [u[start - d - j : stop - d - j] for j in range(p)]
+        R = scipy.linalg.qr(np.vstack([R, np.column_stack(cols)]), mode="r", check_finite=False)[0][:k]
     return R
 
 
-def _split(x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``a = [1, a1..an]``, ``b``, ``c = [1, c1..cm]`` from ``x = [a1..an, b0..b_{n-1}, c1..cm]``."""
-    return np.r_[1.0, x[:n]], x[n : 2 * n], np.r_[1.0, x[2 * n :]]
+def _split(x: np.ndarray, n: int, k: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``a = [1, a1..an]``, ``b``, ``c = [1, c1..cm]`` from ``x = [a1..an, b_1, .., b_k, c1..cm]``.
+
+    ``b`` is ``[b0..b_{n-1}]`` for one input, ``(k, n)`` for ``k`` inputs (``x`` holds the rows in turn).
+    """
+    b = x[n : n + k * n]
+    return np.r_[1.0, x[:n]], (b if k == 1 else b.reshape(k, n)), np.r_[1.0, x[n + k * n :]]
 
 
-def _ararx_h(x: np.ndarray, n: int, m: int) -> np.ndarray:
-    """``h`` with ``eps(t) = h^T z(t)``: ``C A`` on ``y(t..t-p)``, ``-C B`` on ``u(t-d..t-d-p+1)``."""
-    a, b, c = _split(x, n)
-    p = n + m
-    return np.concatenate([np.convolve(c, a), -np.convolve(c, b)]) if p else np.ones(1)
+def _ararx_h(x: np.ndarray, n: int, m: int, k: int = 1) -> np.ndarray:
+    """``h`` with ``eps(t) = h^T z(t)``: ``C A`` on ``y(t..t-p)``, ``-C B_i`` on ``u_i(t-d_i..t-d_i-p+1)``."""
+    a, b, c = _split(x, n, k)
+    return np.concatenate([np.convolve(c, a)] + [-np.convolve(c, bi) for bi in np.atleast_2d(b)])
 
 
-def _ararx_dh(x: np.ndarray, n: int, m: int) -> np.ndarray:
-    """``dh / dx``: ``(2p + 1) x (2n + m)``, columns in the order of ``x``."""
-    a, b, c = _split(x, n)
-    p = n + m
-    D = np.zeros((2 * p + 1, 2 * n + m))
-    for i in range(1, n + 1):
-        D[i : i + m + 1, i - 1] = c  # d(C A)/d a_i: C shifted by i
-    for j in range(n):
-        D[p + 1 + j : p + 2 + j + m, n + j] = -c  # d(-C B)/d b_j
-    for k in range(1, m + 1):
-        D[k : k + n + 1, 2 * n + k - 1] = a  # d(C A)/d c_k: A shifted by k
-        D[p + 1 + k : p + 1 + k + n, 2 * n + k - 1] = -b
+def _ararx_dh(x: np.ndarray, n: int, m: int, k: int = 1) -> np.ndarray:
+    """``dh / dx``: ``(1 + p (k + 1)) x (n (k + 1) + m)``, columns in the order of ``x``."""
+    a, b, c = _split(x, n, k)
+    B = np.atleast_2d(b)
+    p, nab = n + m, n * (k + 1)
+    D = np.zeros((1 + p * (k + 1), nab + m))
+    for j in range(1, n + 1):
+        D[j : j + m + 1, j - 1] = c  # d(C A)/d a_j: C shifted by j
+    for i in range(k):
+        off = p + 1 + i * p  # input i's block of z
+        for j in range(n):
+            D[off + j : off + j + m + 1, n + i * n + j] = -c  # d(-C B_i)/d b_ij
+        for l in range(1, m + 1):
+            D[off + l : off + l + n, nab + l - 1] = -B[i]  # d(-C B_i)/d c_l: B_i shifted by l
+    for l in range(1, m + 1):
+        D[l : l + n + 1, nab + l - 1] = a  # d(C A)/d c_l
     return D
 
 
 _C_GRID = (-0.9, -0.6, -0.3, 0.3, 0.6, 0.9)  # roots r of the extra start points C = (1 - r q^-1)^m
 
 
-def _theta_given_c(S: np.ndarray, c_tail: np.ndarray, n: int) -> np.ndarray:
+def _theta_given_c(S: np.ndarray, c_tail: np.ndarray, n: int, k: int = 1) -> np.ndarray:
     """``x = [a, b, c]`` whose ``a, b`` minimise ``|S h|`` for the fixed noise model ``C`` (minimum norm).
 
     ``h`` is linear in ``a, b`` once ``C`` is fixed: ``h = h(0, 0, c) + dh/d(a, b) [a; b]`` (the prewhitened
     least squares of Clarke's GLS, solved exactly on the sums).
     """
-    m = c_tail.size
-    x = np.concatenate([np.zeros(2 * n), c_tail])
-    D = S @ _ararx_dh(x, n, m)[:, : 2 * n]
-    theta = np.linalg.lstsq(D, -(S @ _ararx_h(x, n, m)), rcond=None)[0]
+    m, nab = c_tail.size, n * (k + 1)
+    x = np.concatenate([np.zeros(nab), c_tail])
+    D = S @ _ararx_dh(x, n, m, k)[:, :nab]
+    theta = np.linalg.lstsq(D, -(S @ _ararx_h(x, n, m, k)), rcond=None)[0]
     return np.concatenate([theta, c_tail])
 
 
-def _projected_jacobian(S: np.ndarray, x: np.ndarray, n: int) -> np.ndarray:
+def _projected_jacobian(S: np.ndarray, x: np.ndarray, n: int, k: int = 1) -> np.ndarray:
     """Kaufman's variable-projection Jacobian of ``S h(theta(c), c)`` in ``c``: ``(I - D D^+) S dh/dc``."""
-    J = S @ _ararx_dh(x, n, x.size - 2 * n)
-    D, Jc = J[:, : 2 * n], J[:, 2 * n :]
+    nab = n * (k + 1)
+    J = S @ _ararx_dh(x, n, x.size - nab, k)
+    D, Jc = J[:, :nab], J[:, nab:]
     return Jc - D @ np.linalg.lstsq(D, Jc, rcond=None)[0]
 
 
@@ -625,56 +651,96 @@ class _PemFit:
     ls_covariance: np.ndarray
 
 
-def _pem_from_sqrt(S: np.ndarray, n: int, m: int, L: int, one_pass: np.ndarray | None) -> _PemFit:
-    """Minimise ``mean eps^2`` (``eps = C (A y - B u)``) from the FMLS and least-squares starts.
+def _pem_from_sqrt(
+    S: np.ndarray, n: int, m: int, L: int, one_pass: np.ndarray | None, k: int = 1
+) -> _PemFit:
+    """Minimise ``mean eps^2`` (``eps = C (A y - sum_i B_i u_i)``) from the FMLS and least-squares starts.
 
     Variable projection: ``a, b`` are the exact least squares for a given ``C`` (:func:`_theta_given_c`),
     so the search runs over the ``m`` coefficients of ``C`` alone (``scipy.optimize.least_squares``,
-    Levenberg-Marquardt on the projected residual ``S h(theta(c), c)``): the full problem is ill-conditioned
-    near pole-zero cancellations (hundreds of joint LM steps), the projected one is not. It runs from the
-    one-pass FMLS ``C`` and from ``C = 1`` (least squares). Every accepted step lowers the loss, and the
-    lowest end point wins, so the result's loss is at most that of both starts, in particular of the
-    least-squares model with ``C = 1`` on the same rows. ``covariance`` is ``sigma^2 (J^T J)^+`` of the
-    full Jacobian at the minimum, ``sigma^2`` the loss times ``L / (L - 2n - m)``.
+    Levenberg-Marquardt on the projected residual ``S h(theta(c), c)`` with Kaufman's Jacobian): the full
+    problem is ill-conditioned near pole-zero cancellations (hundreds of joint LM steps), the projected
+    one is not. It runs from the one-pass FMLS ``C``, from ``C = 1`` (least squares) and from the best
+    two of a grid of ``C``. Every accepted step lowers the loss, and the lowest end point wins, so the
+    result's loss is at most that of every start, in particular of the least-squares model with
+    ``C = 1`` on the same rows. ``covariance`` is ``sigma^2 (J^T J)^+`` of the full Jacobian at the
+    minimum, ``sigma^2`` the loss times ``L / (L - n (k + 1) - m)``.
     """
-    k = 2 * n + m
+    nab = n * (k + 1)
 
     def loss_of(x):
-        r = S @ _ararx_h(x, n, m)
+        r = S @ _ararx_h(x, n, m, k)
         return float(r @ r) / L
 
-    ls = _theta_given_c(S, np.zeros(m), n)
+    def theta(c):
+        return _theta_given_c(S, c, n, k)
+
+    ls = theta(np.zeros(m))
     best_x, best_loss, best_start = ls, loss_of(ls), "ls"
     ls_loss = best_loss
-    starts = [("ls", np.zeros(m))] + ([] if one_pass is None else [("fmls", one_pass[2 * n :])])
+    starts = [("ls", np.zeros(m))] + ([] if one_pass is None else [("fmls", one_pass[nab:])])
     if m:
         # the white loss is not convex in C: also start from the best two of C = (1 - r q^-1)^m on a grid
         grid = [np.poly(np.full(m, r))[1:] for r in _C_GRID]
-        grid_loss = [loss_of(_theta_given_c(S, c, n)) for c in grid]
+        grid_loss = [loss_of(theta(c)) for c in grid]
         starts += [("grid", grid[i]) for i in np.argsort(grid_loss)[:2]]
     for name, c0 in starts if m else ():
-        sol = scipy.optimize.least_squares(lambda c: S @ _ararx_h(_theta_given_c(S, c, n), n, m), c0,
-                                           jac=lambda c: _projected_jacobian(S, _theta_given_c(S, c, n), n),
+        sol = scipy.optimize.least_squares(lambda c: S @ _ararx_h(theta(c), n, m, k), c0,
+                                           jac=lambda c: _projected_jacobian(S, theta(c), n, k),
                                            method="lm", xtol=1e-13, ftol=1e-13, gtol=1e-13)
-        candidates = [_theta_given_c(S, sol.x, n)] + ([one_pass] if name == "fmls" else [])
+        candidates = [theta(sol.x)] + ([one_pass] if name == "fmls" else [])
         for x in candidates:
             v = loss_of(x)
             if np.isfinite(v) and v < best_loss:
                 best_x, best_loss, best_start = x, v, name
 
     def cov(x, v, cols):
-        J = (S @ _ararx_dh(x, n, m))[:, cols]
+        J = (S @ _ararx_dh(x, n, m, k))[:, cols]
         return v * L / max(L - cols.size, 1) * scipy.linalg.pinvh(J.T @ J)
 
     return _PemFit(
         x=best_x,
         loss=best_loss,
         start=best_start,
-        covariance=cov(best_x, best_loss, np.arange(k)),
+        covariance=cov(best_x, best_loss, np.arange(nab + m)),
         ls=ls,
         ls_loss=ls_loss,
-        ls_covariance=cov(ls, ls_loss, np.arange(2 * n)),
+        ls_covariance=cov(ls, ls_loss, np.arange(nab)),
     )
+
+
+def _one_pass_from_sqrt(
+    S: np.ndarray, n: int, m: int, L: int, delays: tuple
+) -> tuple[np.ndarray, ArxModel]:
+    """The two FMLS stages for ``k`` inputs on the sums ``S^T S`` (the multi-input form of eqs 8 and 19).
+
+    Stage 1: least squares of the auxiliary model ``E y = sum_i F_i u_i + e`` of order ``p = n + m``.
+    Stage 2: ``A F_i = B_i E`` for every input, linear in ``a`` (shared) and the ``b_i``, stacked and solved
+    by least squares (for one input this is eq 19, the system :func:`reduce_auxiliary` solves). ``C`` is
+    then the LS AR(m) fit of the equation error. Returns ``x = [a, b, c]`` and the auxiliary model.
+    """
+    p, k = n + m, len(delays)
+    sign = np.r_[np.ones(p), -np.ones(k * p)]  # regressors: +y lags (E), -u lags (F)
+    alpha = np.linalg.lstsq(S[:, 1:] * sign, -S[:, 0], rcond=None)[0]
+    e, F = np.r_[1.0, alpha[:p]], alpha[p:].reshape(k, p)
+    rows, rhs = [], []
+    for i in range(k):
+        for q in range(p + n):  # coefficient of lag q: sum_j a_j F_i[q-j] - sum_j b_ij e[q-j] = -F_i[q]
+            row = np.zeros(n * (k + 1))
+            for j in range(1, n + 1):
+                row[j - 1] = F[i, q - j] if 0 <= q - j < p else 0.0
+            for j in range(n):
+                row[n + i * n + j] = -e[q - j] if 0 <= q - j <= p else 0.0
+            rows.append(row)
+            rhs.append(-F[i, q] if q < p else 0.0)
+    theta = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)[0]
+    # C: h is linear in c with a, b fixed
+    x0 = np.concatenate([theta, np.zeros(m)])
+    Dc = S @ _ararx_dh(x0, n, m, k)[:, n * (k + 1) :]
+    c_tail = np.linalg.lstsq(Dc, -(S @ _ararx_h(x0, n, m, k)), rcond=None)[0] if m else np.zeros(0)
+    r = S[:, 1:] @ (alpha * sign) + S[:, 0]
+    aux = ArxModel(order=p, a=e, b=F, delay=delays, loss=float(r @ r) / L)
+    return np.concatenate([theta, c_tail]), aux
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1089,13 +1155,22 @@ def fmls_orders(
     sample_range : (int, int)
         ``(t0, N - 1)``.
     """
-    u, y = siso_record(u, y)
     n_min = integer("min_order", min_order, minimum=1)
     n_max = integer("max_order", max_order, minimum=1)
     m = integer("noise_order", noise_order, minimum=0)
-    d = integer("delay", delay, minimum=0)
     if n_min > n_max:
         raise ValueError(f"min_order ({n_min}) must not exceed max_order ({n_max})")
+    if np.ndim(u) == 2 and np.shape(u)[1] > 1:  # several inputs: columns of u
+        U = np.asarray(u, dtype=float).T
+        y = np.asarray(y, dtype=float)
+        if y.ndim != 1 or y.size != U.shape[1] or not (np.all(np.isfinite(U)) and np.all(np.isfinite(y))):
+            raise ValueError("fmls_orders needs y (N,) and u (N, k) of finite values")
+        delays = tuple(integer("delay", dd, minimum=0) for dd in np.broadcast_to(delay, (U.shape[0],)))
+        if refine != "pem":
+            raise ValueError("several inputs: fmls_orders takes refine='pem' only")
+        return _miso_orders(np.ascontiguousarray(U), y, n_min, n_max, m, delays, dt)
+    u, y = siso_record(np.ravel(u) if np.ndim(u) == 2 else u, y)
+    d = integer("delay", delay if np.ndim(delay) == 0 else np.ravel(delay)[0], minimum=0)
     t0c = n_max + m + max(d - 1, 0)
     models = []
     for n in range(n_min, n_max + 1):
@@ -1143,15 +1218,18 @@ def sweep_notes(models: list[FmlsModel], selected: FmlsModel) -> list[str]:
                      "singular (input not persistently exciting of order n + noise_order); their white-loss "
                      "minimum was searched from least squares alone")
     ls = selected.least_squares
-    if ls is not None:
-        g, g_ls = selected.dc_gain, ls.dc_gain
-        se = float(np.hypot(selected.dc_gain_std_error, ls.dc_gain_std_error))
-        if np.isfinite(g) and np.isfinite(g_ls) and not abs(g - g_ls) <= DC_GAIN_Z * se:
-            notes.append(f"fmls and least squares disagree in DC gain at order {selected.order}: "
-                         f"{g:.4g} +- {selected.dc_gain_std_error:.2g} against {g_ls:.4g} +- "
-                         f"{ls.dc_gain_std_error:.2g} (more than {DC_GAIN_Z:g} standard errors apart): "
-                         "either the noise is coloured and least squares is biased, or the noise model C "
-                         "takes low-frequency behaviour of the plant; compare both on validation data")
+    if ls is None:
+        return notes
+    gains = zip(*(np.atleast_1d(v) for v in (selected.dc_gain, selected.dc_gain_std_error, ls.dc_gain,
+                                              ls.dc_gain_std_error)), strict=True)
+    for i, (g, se, g_ls, se_ls) in enumerate(gains):
+        which = "" if selected.n_inputs == 1 else f" of input {i}"
+        if np.isfinite(g) and np.isfinite(g_ls) and not abs(g - g_ls) <= DC_GAIN_Z * np.hypot(se, se_ls):
+            notes.append(f"fmls and least squares disagree in DC gain{which} at order {selected.order}: "
+                         f"{g:.4g} +- {se:.2g} against {g_ls:.4g} +- {se_ls:.2g} (more than "
+                         f"{DC_GAIN_Z:g} standard errors apart): either the noise is coloured and least "
+                         "squares is biased, or the noise model C takes low-frequency behaviour of the "
+                         "plant; compare both on validation data")
     return notes
 
 
@@ -1321,17 +1399,48 @@ def fmls(
 
 
 def _pem_model_fields(
-    S: np.ndarray, n: int, m: int, d: int, L: int, dt: float, one_pass: FmlsModel | None
+    S: np.ndarray, n: int, m: int, d, L: int, dt: float, one_pass: FmlsModel | None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, dict]:
-    """``a, b, c, loss`` of the white-loss minimiser and the ``FmlsModel`` fields that describe it."""
-    x0 = None if one_pass is None else np.concatenate([one_pass.a[1:], one_pass.b, one_pass.c[1:]])
-    fit = _pem_from_sqrt(S, n, m, L, x0)
-    a, b, c = _split(fit.x, n)
-    a_ls, b_ls, _ = _split(fit.ls, n)
+    """``a, b, c, loss`` of the white-loss minimiser and the ``FmlsModel`` fields that describe it.
+
+    ``d``: the delay (one input) or the tuple of delays (``k`` inputs, ``b`` then ``(k, n)``).
+    """
+    k = 1 if np.ndim(d) == 0 else len(d)
+    x0 = None if one_pass is None else np.concatenate([one_pass.a[1:], np.ravel(one_pass.b), one_pass.c[1:]])
+    fit = _pem_from_sqrt(S, n, m, L, x0, k)
+    a, b, c = _split(fit.x, n, k)
+    a_ls, b_ls, _ = _split(fit.ls, n, k)
     ls = FmlsModel(order=n, a=a_ls, b=b_ls, delay=d, loss=fit.ls_loss, dt=dt, noise_order=0, n_used=L,
                    estimator="ls", covariance=fit.ls_covariance)
     return a, b, c, fit.loss, {"start": fit.start, "one_pass": one_pass, "least_squares": ls,
                                "covariance": fit.covariance}
+
+
+def _miso_orders(
+    U: np.ndarray, y: np.ndarray, n_min: int, n_max: int, m: int, delays: tuple, dt: float
+) -> tuple[list[FmlsModel], int, tuple[int, int]]:
+    """:func:`fmls_orders` for ``k >= 2`` inputs ``U`` (``(k, N)``): one QR of the largest order's rows,
+    every order's square root a column subset of it (the same rows ``t0 .. N-1`` for all)."""
+    k, N = U.shape
+    p_max = n_max + m
+    t0 = max(p_max, max(d + p_max - 1 for d in delays))
+    L = N - t0
+    R = _rows_sqrt(y, U, p_max, delays, t0)
+    models = []
+    for n in range(n_min, n_max + 1):
+        p = n + m
+        cols = np.concatenate([np.arange(p + 1)] + [p_max + 1 + i * p_max + np.arange(p) for i in range(k)])
+        S = R[:, cols]
+        x1, aux = _one_pass_from_sqrt(S, n, m, L, delays)
+        r = S @ _ararx_h(x1, n, m, k)
+        a1, b1, c1 = _split(x1, n, k)
+        aux = dataclasses.replace(aux, dt=dt)
+        one_pass = FmlsModel(order=n, a=a1, b=b1, delay=delays, loss=float(r @ r) / L, dt=dt, noise_order=m,
+                             c=c1, auxiliary=aux, n_used=L) if np.all(np.isfinite(x1)) else None
+        a, b, c, loss, extra = _pem_model_fields(S, n, m, delays, L, dt, one_pass)
+        models.append(FmlsModel(order=n, a=a, b=b, delay=delays, loss=loss, dt=dt, noise_order=m, c=c,
+                                auxiliary=aux, ruu_path=RUU_DIRECT, n_used=L, refinement="pem", **extra))
+    return models, int(L), (int(t0), int(N - 1))
 
 
 def _prewhitened_refinement(

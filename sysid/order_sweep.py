@@ -690,14 +690,15 @@ def required_samples(max_order: int, delay=1, noise_order: int = 0, n_inputs: in
     int
         One input: ``p + max(delay - 1, 0)`` samples of start-up plus ``4 p + 1`` equations,
         ``p = max_order + m`` (:func:`sysid.fmls.required_samples` for the largest order); ``k`` inputs:
-        ``max_order + max(d_i - 1, 0)`` plus ``2 (1 + k) max_order + 1``.
+        ``p + max(d_i - 1, 0)`` plus ``2 (1 + k) p + 1``.
     """
     if isinstance(delay, str):
         delay = AUTO_MAX_DELAY
     d = int(np.max(delay))
     if n_inputs == 1:
         return fmls_required_samples(max_order, noise_order, d)
-    return max_order + max(d - 1, 0) + 2 * (1 + n_inputs) * max_order + 1
+    p = max_order + noise_order  # the auxiliary order under fmls (noise_order 0 for least squares)
+    return p + max(d - 1, 0) + 2 * (1 + n_inputs) * p + 1
 
 
 def _check_signals(u, y, max_order: int, delays: tuple, noise_order: int = 0) -> tuple[np.ndarray, ...]:
@@ -861,9 +862,6 @@ def order_sweep(
     estimator = choice("estimator", estimator, ESTIMATORS)
     n_inputs = int(np.shape(u)[1]) if np.ndim(u) == 2 else 1
     delays = _check_delay(delay, n_inputs)
-    if estimator == "fmls" and n_inputs > 1:
-        raise ValueError(f"estimator='fmls' takes one input; this record has {n_inputs} (use estimator='ls' "
-                         "for several inputs)")
     if criterion == "validation" and validation is None:
         raise ValueError("criterion='validation' needs a validation record (validation=(u_val, y_val))")
     m = integer("noise_order", noise_order, minimum=0) if estimator == "fmls" else 0
@@ -898,7 +896,7 @@ def order_sweep(
     report(0.1, f"fitting orders 1..{max_order} ({estimator})")
     fmls_models = None
     if estimator == "fmls":
-        fmls_models, fits = _fmls_fits(Us[0], ys, max_order, m, delays[0], dt)
+        fmls_models, fits = _fmls_fits(Us, ys, max_order, m, delays, dt)
     else:
         fits = _fit_all_orders(ys, Us, max_order, delays, method)
     mc = 1 + n_inputs
@@ -912,7 +910,8 @@ def order_sweep(
     report(0.6, f"selecting the order ({criterion})")
     criteria = _criteria(np.maximum(loss, floor), orders, fits.n_equations, extra=m, per_order=mc)
     if fmls_models is not None:  # keep the noise model C (and the white residual definition)
-        models = [_rescale_fmls(fmls_models[n - 1], float(s_u[0]), s_y, offsets) for n in orders]
+        models = [_rescale_fmls(fmls_models[n - 1], s_u[0] if n_inputs == 1 else s_u, s_y, offsets)
+                  for n in orders]
     else:
         models = [_theta_to_model(fits.theta[n - 1] * gain[: mc * n], int(n), delay_arg, all_loss[n - 1], dt,
                                   n_inputs, offsets) for n in orders]
@@ -1011,23 +1010,20 @@ def order_sweep(
 
 
 def _fmls_fits(
-    us: np.ndarray, ys: np.ndarray, n_max: int, m: int, delay: int, dt: float
+    Us: np.ndarray, ys: np.ndarray, n_max: int, m: int, delays: tuple, dt: float
 ) -> tuple[list[FmlsModel], _Fits]:
     """FMLS of orders 1..n_max on one common range (``sysid.fmls.fmls_orders``) in the ``_Fits`` shape."""
-    models, M, srange = fmls_orders(us, ys, max_order=n_max, noise_order=m, delay=delay, dt=dt)
-    theta = []
-    for mod in models:
-        th = np.empty(2 * mod.order)
-        th[0::2] = -mod.a[1:]
-        th[1::2] = mod.b
-        theta.append(th)
+    k = Us.shape[0]
+    u, d = (Us[0], delays[0]) if k == 1 else (Us.T, delays)
+    models, M, srange = fmls_orders(u, ys, max_order=n_max, noise_order=m, delay=d, dt=dt)
+    theta = [np.column_stack([-mod.a[1:], mod.b_rows.T]).ravel() for mod in models]  # interleaved by lag
     loss = np.array([mod.loss for mod in models])
 
     def covariance(n: int) -> np.ndarray:
         # the Gauss-Newton covariance of the white-loss minimiser (a, b and C jointly), of its a, b in the
-        # order and signs of theta = [-a1, b0, -a2, b1, ...]
-        x_index = np.ravel(np.column_stack([np.arange(n), n + np.arange(n)]))
-        sign = np.tile([-1.0, 1.0], n)
+        # order and signs of theta = [-a1, b_1(0), .., b_k(0), -a2, ...]
+        x_index = np.column_stack([np.arange(n)] + [n + i * n + np.arange(n) for i in range(k)]).ravel()
+        sign = np.tile(np.r_[-1.0, np.ones(k)], n)
         return models[n - 1].covariance[np.ix_(x_index, x_index)] * sign[:, None] * sign[None, :]
 
     return models, _Fits(theta=theta, loss=loss, n_equations=M, sample_range=srange, solver="fmls",

@@ -104,11 +104,6 @@ def check(
             "record) or validation_record_id",
             [{"loc": ["params", "criterion"], "msg": "no validation data", "type": "validation_missing"}],
         )
-    if params.estimator == "fmls" and k > 1:
-        raise SubmissionError(
-            f"estimator=fmls takes one input; this job has {k} (use estimator=ls for several inputs)",
-            [{"loc": ["params", "estimator"], "msg": "fmls takes one input", "type": "fmls_single_input"}],
-        )
     m = params.noise_order if params.estimator == "fmls" else 0
     need = required_samples(params.max_order, params.delay, m, k)
     if record.n_samples < need:

@@ -590,3 +590,63 @@ def test_sweep_with_a_five_sample_dead_time_picks_order_2():
         err_ls.append(np.abs(np.sort_complex(ls.models[0].poles) - true).max())
     assert picks.count(2) >= 19, picks
     assert np.median(err) < 0.5 * np.median(err_ls), (np.median(err), np.median(err_ls))
+
+
+def _ls_loss_miso(U, y, n, delays, t0):
+    cols = [-y[t0 - i : y.size - i] for i in range(1, n + 1)]
+    for u, d in zip(U.T, delays, strict=True):
+        cols += [u[t0 - d - j : y.size - d - j] for j in range(n)]
+    Phi = np.column_stack(cols)
+    return float(np.mean((y[t0:] - Phi @ np.linalg.lstsq(Phi, y[t0:], rcond=None)[0]) ** 2))
+
+
+def test_two_input_fmls_identifies_the_system_under_coloured_noise():
+    B1, B2 = np.array([1.0, 0.5]), np.array([-0.6, 0.3])
+    picks, picks_ls = [], []
+    for seed in range(5):
+        rng = np.random.default_rng(60 + seed)
+        N = 4000
+        U = rng.standard_normal((N, 2))
+        x = scipy.signal.lfilter(np.r_[0.0, B1], A, U[:, 0])
+        x += scipy.signal.lfilter(np.r_[0.0, 0.0, B2], A, U[:, 1])
+        v = scipy.signal.lfilter([1.0], np.convolve(A, C), rng.standard_normal(N))
+        y = x + 0.5 * x.std() / v.std() * v
+        r = order_sweep(U, y, max_order=5, delay=[1, 2], estimator="fmls", noise_order=1)
+        picks.append(r.selected_order)
+        picks_ls.append(order_sweep(U, y, max_order=5, delay=[1, 2]).selected_order)
+        m = r.models[1]
+        se = m.std_errors
+        assert m.b.shape == (2, 2) and se["b"].shape == (2, 2)
+        assert np.all(np.abs(m.a[1:] - A[1:]) < 4 * se["a"]), (m.a, se["a"])
+        assert np.all(np.abs(m.b - np.vstack([B1, B2])) < 4 * se["b"]), (m.b, se["b"])
+        assert abs(m.c[1] - C[1]) < 4 * se["c"][0]
+        # the one-pass estimate (both stages for two inputs) is close; the LS bound holds on the rows
+        assert np.allclose(m.one_pass.a, A, atol=0.05)
+        Ud, yd = U - U.mean(axis=0), y - y.mean()
+        for n, loss in zip(r.orders, r.loss, strict=True):
+            assert loss <= _ls_loss_miso(Ud, yd, int(n), (1, 2), r.sample_range[0]) * (1 + 1e-9)
+    assert picks == [2] * 5 and min(picks_ls) >= 3, (picks, picks_ls)
+
+
+def test_multi_input_one_pass_equals_the_single_input_fmls_for_one_input():
+    from sysid.fmls import _one_pass_from_sqrt, _rows_sqrt
+
+    u, y = paper_record(1500, 3)
+    f = fmls(u, y, order=2, noise_order=1)
+    S = _rows_sqrt(y, u[None, :], 3, (1,), 3)
+    x, aux = _one_pass_from_sqrt(S, 2, 1, y.size - 3, (1,))
+    np.testing.assert_allclose(x, np.r_[f.a[1:], f.b, f.c[1:]], rtol=1e-8)
+    np.testing.assert_allclose(aux.a, f.auxiliary.a, rtol=1e-8)
+
+
+def test_cd_player_arm_two_inputs_are_accepted_under_fmls():
+    path = DATA / "daisy" / "CD_player_arm.dat"
+    if not path.exists():
+        pytest.skip(f"{path} not available")
+    X = np.loadtxt(path)
+    U, y = X[:, :2], X[:, 2]
+    r = order_sweep(U, y, max_order=6, estimator="fmls", noise_order=1)
+    assert r.model.b.shape == (2, r.selected_order)
+    Ud, yd = U - U.mean(axis=0), y - y.mean()
+    for n, loss in zip(r.orders, r.loss, strict=True):
+        assert loss <= _ls_loss_miso(Ud, yd, int(n), (1, 1), r.sample_range[0]) * (1 + 1e-9)

@@ -75,10 +75,13 @@ def test_two_input_record_is_identified_to_one_percent_per_coefficient():
         assert rr.loss[n - 1] == pytest.approx(np.mean(res**2), rel=1e-9)
 
 
-def test_fmls_with_several_inputs_refuses_clearly():
-    u = np.random.default_rng(3).standard_normal((500, 2))
-    with pytest.raises(ValueError, match="estimator='fmls' takes one input"):
-        sysid.order_sweep(u, u[:, 0] + u[:, 1], estimator="fmls")
+def test_fmls_with_several_inputs_is_accepted():
+    # (accuracy and the LS bound of multi-input FMLS: sysid/tests/test_fmls.py)
+    rng = np.random.default_rng(3)
+    u = rng.standard_normal((500, 2))
+    y = u[:, 0] + u[:, 1] + 0.1 * rng.standard_normal(500)
+    r = sysid.order_sweep(u, y, estimator="fmls", max_order=3)
+    assert r.estimator == "fmls" and r.model.b.shape == (2, r.selected_order)
 
 
 def test_dead_time_of_five_samples_gives_delay_five_and_order_two():
