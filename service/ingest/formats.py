@@ -75,6 +75,34 @@ def _mcap(data: bytes, o: IngestOptions, limits: Limits) -> RawRecord:
     )
 
 
+def _mat(data: bytes, o: IngestOptions, limits: Limits) -> RawRecord:
+    from service.ingest.mat_format import parse_mat
+
+    return parse_mat(
+        data, dt=o.dt, t0=o.t0, time_column=o.time_column, columns=o.columns, name=o.name, limits=limits
+    )
+
+
+def _tdms(data: bytes, o: IngestOptions, limits: Limits) -> RawRecord:
+    from service.ingest.tdms_format import parse_tdms
+
+    return parse_tdms(data, dt=o.dt, t0=o.t0, columns=o.columns, name=o.name, limits=limits)
+
+
+def _mdf(data: bytes, o: IngestOptions, limits: Limits) -> RawRecord:
+    from service.ingest.mdf_format import parse_mdf
+
+    return parse_mdf(data, resample=o.resample, dt=o.dt, columns=o.columns, name=o.name, limits=limits)
+
+
+def _arrow(data: bytes, o: IngestOptions, limits: Limits) -> RawRecord:
+    from service.ingest.arrow_format import parse_arrow
+
+    return parse_arrow(
+        data, dt=o.dt, t0=o.t0, time_column=o.time_column, columns=o.columns, name=o.name, limits=limits
+    )
+
+
 FORMATS: tuple[RecordFormat, ...] = (
     RecordFormat("json", ("application/json",), (".json",), (), _json),
     RecordFormat(
@@ -85,6 +113,29 @@ FORMATS: tuple[RecordFormat, ...] = (
         _table,
     ),
     RecordFormat("mcap", ("application/x-mcap", "application/mcap"), (".mcap",), (b"\x89MCAP",), _mcap),
+    RecordFormat(
+        "mat",
+        ("application/x-matlab-data", "application/x-hdf5"),
+        (".mat", ".h5", ".hdf5"),
+        (b"MATLAB 5.0 MAT-file", b"MATLAB 7.3 MAT-file", b"\x89HDF\r\n\x1a\n"),
+        _mat,
+    ),
+    RecordFormat("tdms", ("application/x-tdms",), (".tdms",), (b"TDSm",), _tdms),
+    RecordFormat("mdf", ("application/x-mdf", "application/x-mf4"), (".mf4", ".mdf"), (b"MDF     ",), _mdf),
+    RecordFormat(
+        "parquet",
+        ("application/vnd.apache.parquet", "application/x-parquet"),
+        (".parquet",),
+        (b"PAR1",),
+        _arrow,
+    ),
+    RecordFormat(
+        "arrow",
+        ("application/vnd.apache.arrow.file", "application/vnd.apache.arrow.stream"),
+        (".arrow", ".feather", ".arrows"),
+        (b"ARROW1", b"\xff\xff\xff\xff"),
+        _arrow,
+    ),
 )
 BY_NAME = {f.name: f for f in FORMATS}
 GENERIC_TYPES = ("application/octet-stream", "text/plain")

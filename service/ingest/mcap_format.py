@@ -25,6 +25,7 @@ import numpy as np
 import orjson
 
 from service.ingest import IngestError, Limits, RawRecord
+from service.ingest.grid import on_common_grid
 
 Path = tuple[str | int, ...]
 _NUMBER = (int, float)
@@ -458,27 +459,13 @@ def _on_grid(
 ) -> RawRecord:
     """Every channel interpolated onto one uniform grid over the span that all topics cover."""
     t_min = min(int(times[0]) for times, _ in per_topic.values())
-    rel = {k: (times - np.uint64(t_min)).astype(np.float64) * 1e-9 for k, (times, _) in per_topic.items()}
-    start = max(float(x[0]) for x in rel.values())
-    end = min(float(x[-1]) for x in rel.values())
-    if not end > start:
-        raise IngestError(
-            "the topics do not overlap in time, so no grid covers them all; choose topics with ?topics="
-        )
-    steps = [float(np.median(np.diff(x))) for x in rel.values() if len(x) > 1]
-    step = float(dt) if dt is not None else min(steps)
-    m = int(np.floor((end - start) / step + 1e-9)) + 1
-    if m > limits.max_samples:
-        raise _too_large(
-            f"resampling would give {m} samples (span {end - start!r} s at a step of {step!r} s); the limit "
-            f"is {limits.max_samples} (SYSID_MAX_SAMPLES)"
-        )
-    grid = start + step * np.arange(m)
-    out = {c: np.interp(grid, rel[k], v) for k, (_, cols) in per_topic.items() for c, v in cols.items()}
+    origin = np.uint64(t_min)  # uint64 differences from the earliest time cannot wrap
+    rel = {k: ((times - origin).astype(np.float64) * 1e-9, cols) for k, (times, cols) in per_topic.items()}
+    start, step, out = on_common_grid(rel, dt, limits)
     return RawRecord(
         channels=out,
-        time=grid - start,
-        t_offset=t_min * 1e-9 + start,
+        dt=step,
+        t0=t_min * 1e-9 + start,
         time_source=f"the resampling grid ({source})",
         name=name,
         source_format="mcap",
