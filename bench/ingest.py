@@ -6,7 +6,8 @@ raw (one POST per format, twice; the faster is shown). For each it prints:
 
 - the upload's wall time (request to 201: parse, checks, store);
 - the baseline measured in this process on the same bytes: ``pandas.read_csv`` and ``numpy.loadtxt`` for
-  CSV, ``json.loads`` and ``orjson.loads`` for JSON, the format's own library for the others;
+  CSV, ``json.loads`` and ``orjson.loads`` for JSON, the format's own reader for the others (the ``mcap``
+  reader iterating the messages, ``scipy.io.loadmat``, ``TdmsFile.read``, asammdf, ``pyarrow``);
 - ratio = upload / baseline (target: <= 1.5 against pandas.read_csv and json.loads; CSV upload < 3 s);
 - the API's peak RSS during the upload minus its RSS before (VmHWM of the uvicorn process, reset through
   /proc/<pid>/clear_refs before each upload), and that peak as a multiple of D, the decoded samples'
@@ -67,6 +68,69 @@ def mcap_body(cols: dict[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
+def mat_body(cols: dict[str, np.ndarray]) -> bytes:
+    import scipy.io
+
+    buf = io.BytesIO()
+    scipy.io.savemat(buf, {k: v[:, None] for k, v in cols.items()})
+    return buf.getvalue()
+
+
+def tdms_body(cols: dict[str, np.ndarray]) -> bytes:
+    from nptdms import ChannelObject, TdmsWriter
+
+    buf = io.BytesIO()
+    props = {"wf_increment": 1e-3, "wf_start_offset": 0.0}
+    channels = [ChannelObject("rig", k, v, properties=props) for k, v in cols.items() if k != "time"]
+    with TdmsWriter(buf) as w:
+        w.write_segment(channels)
+    return buf.getvalue()
+
+
+def mdf_body(cols: dict[str, np.ndarray]) -> bytes:
+    from asammdf import MDF, Signal
+
+    mdf = MDF(version="4.10")
+    mdf.append([Signal(v, cols["time"], name=k) for k, v in cols.items() if k != "time"])
+    buf = io.BytesIO()
+    mdf.save(buf)
+    return buf.getvalue()
+
+
+def parquet_body(cols: dict[str, np.ndarray]) -> bytes:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    sink = pa.BufferOutputStream()
+    pq.write_table(pa.table(cols), sink)
+    return sink.getvalue().to_pybytes()
+
+
+def _loadmat(body: bytes) -> object:
+    import scipy.io
+
+    return scipy.io.loadmat(io.BytesIO(body))
+
+
+def _tdms_read(body: bytes) -> object:
+    from nptdms import TdmsFile
+
+    return [c[:] for g in TdmsFile.read(io.BytesIO(body)).groups() for c in g.channels()]
+
+
+def _mdf_read(body: bytes) -> object:
+    from asammdf import MDF
+
+    return [s.samples for s in MDF(io.BytesIO(body)).iter_channels()]
+
+
+def _parquet_read(body: bytes) -> object:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    return pq.read_table(pa.BufferReader(body))
+
+
 def _pandas_csv(body: bytes) -> object:
     import pandas as pd
 
@@ -94,6 +158,10 @@ FORMATS: dict[str, tuple[str, Callable[[dict[str, np.ndarray]], bytes], Baseline
     "csv": ("text/csv", csv_body, {"pandas.read_csv": _pandas_csv, "numpy.loadtxt": _loadtxt}),
     "json": ("application/json", json_body, {"json.loads": json.loads, "orjson.loads": _orjson}),
     "mcap": ("application/x-mcap", mcap_body, {"mcap iter_messages": _mcap_read}),
+    "mat": ("application/x-matlab-data", mat_body, {"scipy.io.loadmat": _loadmat}),
+    "tdms": ("application/x-tdms", tdms_body, {"TdmsFile.read": _tdms_read}),
+    "mdf": ("application/x-mdf", mdf_body, {"asammdf MDF": _mdf_read}),
+    "parquet": ("application/vnd.apache.parquet", parquet_body, {"pyarrow read_table": _parquet_read}),
 }
 
 

@@ -8,10 +8,44 @@ channel / row / column at fault.
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+
+class _View(io.RawIOBase):
+    """A seekable, read-only file over a bytes-like object, without copying it."""
+
+    def __init__(self, data: bytes | bytearray | memoryview) -> None:
+        self._data = memoryview(data).cast("B")
+        self._pos = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def readinto(self, buffer: Any) -> int:
+        n = max(0, min(len(buffer), len(self._data) - self._pos))
+        buffer[:n] = self._data[self._pos : self._pos + n]
+        self._pos += n
+        return n
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._pos, io.SEEK_END: len(self._data)}[whence]
+        self._pos = max(0, base + offset)
+        return self._pos
+
+    def tell(self) -> int:
+        return self._pos
+
+
+def open_bytes(data: bytes | bytearray, offset: int = 0) -> io.BufferedReader:
+    """A binary file over ``data[offset:]`` that shares its memory (``io.BytesIO`` copies a bytearray)."""
+    return io.BufferedReader(_View(memoryview(data)[offset:]), buffer_size=1024 * 1024)
 
 
 class IngestError(ValueError):
@@ -151,7 +185,7 @@ def finalize(raw: RawRecord, *, resample: str | None = None, limits: Limits | No
     if raw.time is None:
         if raw.dt is None:
             raise IngestError(
-                "no sample time: give dt (JSON field, or ?dt= for CSV) or a time column",
+                "no sample time: give dt (the JSON field, or ?dt=) or a time column",
                 errors=[_err(["dt"], "missing")],
             )
         try:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.ingest import IngestError, RawRecord
+from service.ingest import IngestError, RawRecord, open_bytes
 
 TIME_NAMES = ("time", "t")
 RATE_NAMES = ("fs", "f_s", "samplerate", "sample_rate", "sampling_rate")  # dt = 1 / value
@@ -187,7 +187,7 @@ def _read_numbers(body: bytes, codec: str, text: str | None, layout: Layout) -> 
     import pandas as pd
 
     if text is None:
-        source: io.IOBase = io.BytesIO(body[3:] if body.startswith(codecs.BOM_UTF8) else body)
+        source: io.IOBase = open_bytes(body, 3 if body.startswith(codecs.BOM_UTF8) else 0)
     else:
         source = io.StringIO(text)
     frame = pd.read_csv(

@@ -166,7 +166,7 @@ def detect_format(ctype: str, data: bytes, filename: str | None) -> RecordFormat
         for f in FORMATS:
             if f.magic and data.startswith(f.magic):
                 return f
-        if data.lstrip()[:1] == b"{":
+        if data[:4096].lstrip()[:1] == b"{":
             return BY_NAME["json"]
         if _looks_like_text(data):
             return BY_NAME["csv"]

@@ -9,12 +9,11 @@ record's metadata, like other scalars. ``columns`` keeps only the named channels
 
 from __future__ import annotations
 
-import io
 from typing import Any
 
 import numpy as np
 
-from service.ingest import IngestError, Limits, RawRecord
+from service.ingest import IngestError, Limits, RawRecord, open_bytes
 from service.ingest.csv_format import RATE_NAMES, STEP_NAMES, TIME_NAMES
 
 HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
@@ -25,7 +24,7 @@ def _variables_v5(body: bytes, limits: Limits) -> dict[str, Any]:
     import scipy.io
 
     try:
-        sizes = scipy.io.whosmat(io.BytesIO(body))
+        sizes = scipy.io.whosmat(open_bytes(body))
     except Exception as exc:  # noqa: BLE001 - any reader failure is an unreadable file
         raise IngestError(f"the MAT file could not be read: {type(exc).__name__}: {exc}") from None
     total = sum(int(np.prod(shape)) * 8 for _, shape, _ in sizes)
@@ -37,7 +36,7 @@ def _variables_v5(body: bytes, limits: Limits) -> dict[str, Any]:
             title="Record too large",
         )
     try:
-        out = scipy.io.loadmat(io.BytesIO(body), simplify_cells=True)
+        out = scipy.io.loadmat(open_bytes(body), simplify_cells=True)
     except Exception as exc:  # noqa: BLE001
         raise IngestError(f"the MAT file could not be read: {type(exc).__name__}: {exc}") from None
     return {k: v for k, v in out.items() if not k.startswith("__")}
@@ -48,7 +47,7 @@ def _variables_h5(body: bytes, limits: Limits) -> dict[str, Any]:
 
     out: dict[str, Any] = {}
     try:
-        with h5py.File(io.BytesIO(body), "r") as f:
+        with h5py.File(open_bytes(body), "r") as f:
             datasets: list[tuple[str, Any]] = []
             f.visititems(
                 lambda name, obj: datasets.append((name, obj)) if isinstance(obj, h5py.Dataset) else None

@@ -17,14 +17,13 @@ a small file that expands without bound is refused (413) before its memory is sp
 
 from __future__ import annotations
 
-import io
 from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
 import orjson
 
-from service.ingest import IngestError, Limits, RawRecord
+from service.ingest import IngestError, Limits, RawRecord, open_bytes
 from service.ingest.grid import on_common_grid
 
 Path = tuple[str | int, ...]
@@ -68,7 +67,7 @@ def _records(body: bytes, budget: int) -> Iterator[Any]:
     from mcap.records import Chunk
     from mcap.stream_reader import StreamReader, breakup_chunk
 
-    for rec in StreamReader(io.BytesIO(body), skip_magic=False, emit_chunks=True).records:
+    for rec in StreamReader(open_bytes(body), skip_magic=False, emit_chunks=True).records:
         if isinstance(rec, Chunk):
             rec.data = _decompress(rec, budget)
             rec.compression = ""

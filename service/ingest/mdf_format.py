@@ -7,11 +7,9 @@ MCAP topics (the fastest group's median step, or ``dt``). ``columns`` keeps only
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 
-from service.ingest import IngestError, Limits, RawRecord
+from service.ingest import IngestError, Limits, RawRecord, open_bytes
 from service.ingest.grid import on_common_grid
 
 
@@ -50,7 +48,7 @@ def parse_mdf(
     limits = limits or Limits()
     wanted = None if columns is None else [c.strip() for c in columns.split(",") if c.strip()]
     try:
-        mdf = MDF(io.BytesIO(body))
+        mdf = MDF(open_bytes(body))
     except Exception as exc:  # noqa: BLE001 - any reader failure is an unreadable file
         raise IngestError(f"the MDF file could not be read: {type(exc).__name__}: {exc}") from None
     groups: dict[bytes, tuple[np.ndarray, dict[str, np.ndarray]]] = {}

@@ -6,11 +6,9 @@ The waveform properties give the time base: ``wf_increment`` sets ``dt`` and ``w
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 
-from service.ingest import IngestError, Limits, RawRecord
+from service.ingest import IngestError, Limits, RawRecord, open_bytes
 
 
 def parse_tdms(
@@ -45,7 +43,7 @@ def parse_tdms(
 
     limits = limits or Limits()
     try:
-        f = TdmsFile.read(io.BytesIO(body))
+        f = TdmsFile.read(open_bytes(body))
         found = [(f"{g.name}/{c.name}", c) for g in f.groups() for c in g.channels()]
     except Exception as exc:  # noqa: BLE001 - any reader failure is an unreadable file
         raise IngestError(f"the TDMS file could not be read: {type(exc).__name__}: {exc}") from None

@@ -66,6 +66,27 @@ async def upload_slot(app: Any, limit: int, retry_after_s: int = 2) -> AsyncIter
         app.state.active_uploads -= 1
 
 
+async def read_body_into(request: Request, limit: int, setting: str) -> bytearray:
+    """The request body as a bytearray, read as ``read_body`` does (413 beyond ``limit``).
+
+    Sized from a declared ``Content-Length`` and filled in place, so a large upload is held once, not
+    twice as a list of chunks plus their join.
+    """
+    declared = request.headers.get("content-length")
+    if declared and declared.isdigit() and int(declared) > limit:
+        raise _too_large(f"the body is {declared} bytes; the limit is {limit} ({setting})", limit)
+    buf = bytearray(int(declared)) if declared and declared.isdigit() else bytearray()
+    size = 0
+    async for chunk in request.stream():
+        end = size + len(chunk)
+        if end > limit:
+            raise _too_large(f"the body exceeds the limit of {limit} bytes ({setting})", limit)
+        buf[size:end] = chunk  # within the declared size: in place; past it: the array grows
+        size = end
+    del buf[size:]
+    return buf
+
+
 def replayed(request: Request, body: bytes) -> Request:
     """A request on the same scope whose body is ``body`` (already read); later receives go to the client."""
     sent = False

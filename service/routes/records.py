@@ -17,7 +17,7 @@ from service.ingest import IngestError, Limits
 from service.ingest.formats import IngestOptions, RecordFormat, detect_format, known_types, parse_record
 from service.problems import TYPE_BASE, ProblemError
 from service.records import public_summary, record_time, save_new_record
-from service.routes.body import JSONBodyRoute, read_body, replayed, upload_slot
+from service.routes.body import JSONBodyRoute, read_body_into, replayed, upload_slot
 from service.schemas import RecordPage, RecordSummary
 from service.storage import NotFound
 
@@ -55,10 +55,12 @@ def _charset(content_type: str) -> str | None:
     return None
 
 
-async def _multipart_file(request: Request, body: bytes) -> tuple[str, bytes, str | None, str | None]:
+async def _multipart_file(
+    request: Request, body: bytes | bytearray
+) -> tuple[str, bytes, str | None, str | None]:
     """The ``file`` part of a multipart body: (content type, bytes, filename, charset)."""
     try:
-        form = await replayed(request, body).form(max_files=1, max_fields=20)
+        form = await replayed(request, bytes(body)).form(max_files=1, max_fields=20)
     except Exception as exc:  # malformed multipart
         raise ProblemError(400, "Bad request", f"the multipart body could not be parsed: {exc}") from None
     part = form.get("file")
@@ -90,7 +92,7 @@ async def _read_upload(request: Request, limit: int) -> _Upload:
     full_ctype = request.headers.get("content-type", "")
     ctype = full_ctype.split(";")[0].strip().lower()
     charset = _charset(full_ctype)
-    body = await read_body(request, limit, "SYSID_MAX_UPLOAD_BYTES")
+    body: bytes | bytearray = await read_body_into(request, limit, "SYSID_MAX_UPLOAD_BYTES")
     filename = None
     multipart = ctype == "multipart/form-data"
     if multipart:
@@ -155,23 +157,23 @@ async def upload_record(
     names: Annotated[
         str | None,
         Query(
-            max_length=20_000,
+            max_length=2000,
             description="Tables: comma-separated channel names for the columns (replacing a header row "
             "or the default c0, c1, ...).",
         ),
     ] = None,
     columns: Annotated[
         str | None,
-        Query(max_length=20_000, description="Tables: comma-separated names of the channels to keep."),
+        Query(max_length=2000, description="Tables: comma-separated names of the channels to keep."),
     ] = None,
     topics: Annotated[
         str | None,
-        Query(max_length=20_000, description="MCAP: comma-separated topics to read (default all)."),
+        Query(max_length=2000, description="MCAP: comma-separated topics to read (default all)."),
     ] = None,
     fields: Annotated[
         str | None,
         Query(
-            max_length=20_000,
+            max_length=2000,
             description="MCAP: comma-separated fields (or channel names topic/field) to keep (default all "
             "numeric fields).",
         ),
