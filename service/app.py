@@ -8,8 +8,10 @@ from fastapi import Depends, FastAPI
 
 from service import __version__
 from service.auth import is_open, require_api_key
+from service.metrics import install_metrics
 from service.problems import install_problem_handlers, patch_openapi
 from service.routes import routers
+from service.routes.ui import install_pages
 from service.schemas import RecordData
 from service.settings import Settings, get_settings
 from service.storage import Storage
@@ -34,6 +36,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="sysid service",
         version=__version__,
         description=DESCRIPTION,
+        docs_url=None,  # /docs and /redoc with local assets: service/routes/ui.py
+        redoc_url=None,
         openapi_tags=[
             {"name": "records", "description": "Input/output records."},
             {"name": "jobs", "description": "Identification jobs, results and curves."},
@@ -54,5 +58,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.include_router(r, dependencies=[Depends(require_api_key)], responses={401: {}})
     if settings.api_keys:
         logging.getLogger("sysid.service").info("API keys required on /v1 (%d keys)", len(settings.api_keys))
+    install_pages(app)
+    install_metrics(app)
     patch_openapi(app, extra_models=(RecordData,))
     return app
