@@ -133,8 +133,9 @@ def ours(d: dict) -> dict[str, dict]:
     sl = slice(d["est"].start, d["val"].stop)
     r, y = d["r"][sl], d["y"][sl]
     settings = {
-        "batch": {"mode": "batch"},
-        "batch_checked": {"mode": "batch", "mode_check": True},
+        "batch": {"mode": "batch"},  # cva, mode check
+        "batch_unchecked": {"mode": "batch", "mode_check": False},
+        "batch_refined": {"mode": "batch", "refine": True},
         "recursive_f1": {"forgetting": 1.0},
     }
     for name, kw in settings.items():

@@ -63,6 +63,10 @@ class ClosedLoopSubspaceParams(KindParams):
     mode_check: bool = Field(
         True, description="batch only: drop the modes the data do not support (not found again with 1.5x "
                           "the Hankel rows, or under 2 % of the simulated output) and refit.")
+    refine: bool = Field(
+        False, description="batch only: finish with an output-error refinement of the poles and C, kept "
+                           "only if it lowers every output's simulation error on the last 20 % of the "
+                           "estimation samples (held out).")
     validation_start: float | None = Field(
         None, ge=0, description="s from the first sample where the validation simulation starts; batch: "
                                 "the samples before it estimate the model (default: the whole record, "
@@ -175,7 +179,7 @@ def compute(ctx: JobContext) -> Any:
             ctx.progress(0.05 + (COMPUTE_END - 0.1) * done, stage)
             stage = "mode check" if p.mode_check else "modes and validation"
     else:
-        for name in ("weighting", "mode_check"):
+        for name in ("weighting", "mode_check", "refine"):
             kwargs.pop(name)
 
         def step(done: float) -> None:  # between chunks of the per-sample loop; also notices a cancel

@@ -291,7 +291,7 @@ def _feedback_gain(R: np.ndarray, Y: np.ndarray, u: ArrayLike | None,
 
 
 def _batch(R: np.ndarray, Y: np.ndarray, *, dt: float, order: int, M: int, weighting: str, mode_check: bool,
-           validation_start: float | None, u: ArrayLike | None, feedback: ArrayLike | None,
+           refine: bool, validation_start: float | None, u: ArrayLike | None, feedback: ArrayLike | None,
            progress: Callable[[float], None] | None) -> BatchSubspaceResult:
     """``closed_loop_subspace(mode="batch")`` (see :mod:`~sysid.subspace.batch`)."""
     N, nr = R.shape
@@ -315,7 +315,7 @@ def _batch(R: np.ndarray, Y: np.ndarray, *, dt: float, order: int, M: int, weigh
     r_std, y_std = R[:stop].std(axis=0), Y[:stop].std(axis=0)
     Rs, Ys = R / r_std, Y / y_std
     est = batch_subspace(Rs, Ys, dt=dt, order=order, hankel_rows=M, weighting=weighting,
-                         mode_check=mode_check, v0=v0, progress=progress)
+                         mode_check=mode_check, v0=v0, refine=refine, progress=progress)
     if not np.all(np.isfinite(est["A"])) or not np.all(np.isfinite(est["ysim"])):
         raise ValueError("the batch estimate produced non-finite values: the data are singular for this "
                          "order and hankel_rows (check the excitation of r)")
@@ -350,13 +350,16 @@ def _batch(R: np.ndarray, Y: np.ndarray, *, dt: float, order: int, M: int, weigh
     if v0 is None:
         notes.append("no validation_start: the fit is measured on the estimation samples themselves")
     params = {"mode": "batch", "order": order, "hankel_rows": M, "weighting": weighting,
-              "mode_check": mode_check, "validation_start": v * dt if v0 is not None else None}
+              "mode_check": mode_check, "refine": refine,
+              "validation_start": v * dt if v0 is not None else None}
     return BatchSubspaceResult(
         dt=dt, params=params, A=A, B=B, C=C, modes=est["modes"], dropped_modes=est["dropped"],
         singular_values=est["singular_values"], estimation_stop=est["stop"], validation_start=v,
         fit_percent=fit, time=np.arange(N) * dt, simulated_output=ysim, measured_output=Y, residuals=resid,
         feedback=F, open_loop=open_loop, feedback_estimated=F_est,
-        info={"n_references": nr, "n_outputs": m, "n_samples": N, "order_after_check": int(A.shape[0])},
+        info={"n_references": nr, "n_outputs": m, "n_samples": N, "order_after_check": int(A.shape[0]),
+              "output_error_loss": None if est["losses"] is None else
+              {"subspace": est["losses"][0], "refined": est["losses"][1]}},
         warnings=tuple(notes))
 
 
@@ -366,7 +369,7 @@ def closed_loop_subspace(
     projection_forgetting: float | None = None, b_route: str = "auto",
     validation_start: float | None = None, shift: int = 1, jump_detection: float | None = None,
     fast_forgetting: float | None = None, horizon: float = 0.0, forget_at: ArrayLike | None = None,
-    mode: str = "recursive", weighting: str = "cva", mode_check: bool = True,
+    mode: str = "recursive", weighting: str = "cva", mode_check: bool = True, refine: bool = False,
     progress: Callable[[float], None] | None = None,
 ) -> SubspaceResult | BatchSubspaceResult:
     """Track the state-space model and pseudo-modes of a time-varying closed loop, sample by sample.
@@ -447,6 +450,13 @@ def closed_loop_subspace(
         ``mode="batch"`` only (default True): drop the modes the data do not support (found again with
         1.5x the Hankel rows, not negligible in the simulated output; :func:`~sysid.subspace.batch.
         mode_support`) and refit; the dropped modes are listed with the reason.
+    refine : bool
+        ``mode="batch"`` only (default False): finish with an output-error refinement of the poles and
+        ``C`` (:func:`~sysid.subspace.batch.refine_output_error`; ``B``, initial state and offsets solved
+        linearly at each step), started from the subspace estimate and kept only if it lowers the
+        simulation error of every output on the last 20 % of the estimation samples, held out.
+        Measured: robot_arm validation fit 92.6 -> 96.5 %, cart-pole 77.6 / 95.4 % (from -107 / 96),
+        but the CD player arm's first output 64.3 -> -10.6 % (docs/subspace.md): hence opt-in.
     progress : callable, optional
         Called with the fraction of samples tracked so far (0-1], after each chunk of the per-sample
         loop (at most 20 calls; the modes and the validation simulation that follow take a few % more).
@@ -485,6 +495,7 @@ def closed_loop_subspace(
     choice("weighting", weighting, WEIGHTINGS)
     if mode == "batch":
         return _batch(R, Y, dt=dt, order=order, M=M, weighting=weighting, mode_check=bool(mode_check),
+                      refine=bool(refine),
                       validation_start=validation_start, u=u, feedback=feedback, progress=progress)
     choice("tracker", tracker, tuple(TRACKERS))
     horizon = number("horizon", horizon, minimum=0, maximum=N)

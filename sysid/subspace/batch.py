@@ -17,7 +17,9 @@ estimate is consistent in closed loop), is estimated once from the whole record:
 4. ``A = pinv(Gamma_1) Gamma_2`` (shift invariance, eq 10), ``C`` = the first block row;
 5. ``B``, the initial state and the output offsets by linear least squares on the simulation error of
    ``y = C x``, ``x(k+1) = A x(k) + B r(k)`` over the estimation samples (the output-error fit the
-   validation then measures).
+   validation then measures);
+6. optionally (``refine``) the poles and ``C`` refined on the same simulation error
+   (:func:`refine_output_error`), started from the subspace estimate.
 
 :func:`mode_support` is the order/mode check: a mode is kept when it is found again, within tolerance,
 with a different number of Hankel rows, and when its share of the simulated output is not negligible.
@@ -37,7 +39,8 @@ from sysid.modes import continuous_poles
 from sysid.subspace.preprocess import hankel_columns
 
 __all__ = ["WEIGHTINGS", "BatchFit", "BatchSubspaceResult", "batch_fit", "batch_subspace",
-           "fit_input_response", "keep_modes", "mode_shares", "mode_support", "simulate_lti"]
+           "fit_input_response", "keep_modes", "mode_shares", "mode_support", "refine_output_error",
+           "simulate_lti"]
 
 WEIGHTINGS = ("cva", "n4sid")
 
@@ -262,6 +265,8 @@ MODE_CHECK_ROWS = 1.5
 MODE_MOVE = 0.03
 MODE_DAMPING_MOVE = 0.5
 MODE_MIN_SHARE = 0.02
+# refine: the share of the estimation samples held out to accept the output-error refinement
+REFINE_HOLDOUT = 0.2
 
 
 def _s_plane(lam: complex, dt: float) -> complex:
@@ -435,7 +440,7 @@ def _public(md: dict) -> dict:
 
 
 def batch_subspace(Rs: np.ndarray, Ys: np.ndarray, *, dt: float, order: int, hankel_rows: int,
-                   weighting: str, mode_check: bool, v0: int | None,
+                   weighting: str, mode_check: bool, v0: int | None, refine: bool = False,
                    progress: Callable[[float], None] | None = None) -> dict:
     """The batch estimate on scaled channels (module doc): ``A, B, C`` (scaled units), the modes, the
     dropped modes, the singular values and the scaled simulated output from the validation start.
@@ -452,6 +457,8 @@ def batch_subspace(Rs: np.ndarray, Ys: np.ndarray, *, dt: float, order: int, han
         SVD weighting.
     mode_check : bool
         Drop the modes :func:`mode_support` does not support (and refit ``B``).
+    refine : bool
+        Finish with :func:`refine_output_error` (the poles and ``C`` by output-error least squares).
     v0 : int or None
         First validation sample: samples before it estimate the model; None: the whole record estimates
         and is simulated.
@@ -461,7 +468,8 @@ def batch_subspace(Rs: np.ndarray, Ys: np.ndarray, *, dt: float, order: int, han
     Returns
     -------
     dict
-        ``A, B, C, modes, dropped, singular_values, stop, v0, ysim`` (scaled).
+        ``A, B, C, modes, dropped, singular_values, stop, v0, ysim`` (scaled), ``losses`` (the
+        simulation-error loss before and after the refinement, or None).
     """
     N = Rs.shape[0]
     stop = N if v0 is None else v0
@@ -488,6 +496,17 @@ def batch_subspace(Rs: np.ndarray, Ys: np.ndarray, *, dt: float, order: int, han
             A, C = keep_modes(A, C, [md["states"] for md in dropped])
             B, _, _ = fit_input_response(A, C, Rc, Yc, 0, stop)
             modes = mode_support(_summaries(A, B, C, Rc, stop, dt), other, dt)
+    losses = None
+    if refine:
+        A, C, *losses = refine_output_error(A, C, Rc, Yc, stop)
+        B, _, _ = fit_input_response(A, C, Rc, Yc, 0, stop)
+        checked = {round(md["mean_frequency_hz"], 6): md for md in modes}
+        modes = _summaries(A, B, C, Rc, stop, dt)
+        if mode_check:  # the supported/moved verdicts of the subspace estimate, by the nearest mode
+            for md in modes:
+                f = md["mean_frequency_hz"]
+                near = min(checked.values(), key=lambda c, f=f: abs(c["mean_frequency_hz"] - f))
+                md |= {k: near[k] for k in ("supported", "moved", "reason")}
     if progress is not None:
         progress(0.8)
     n = A.shape[0]
@@ -497,4 +516,99 @@ def batch_subspace(Rs: np.ndarray, Ys: np.ndarray, *, dt: float, order: int, han
     ysim[v0:] += (Ys[v0:] - ysim[v0:]).mean(axis=0)
     return {"A": A, "B": B, "C": C, "modes": [_public(md) for md in modes],
             "dropped": [_public(md) for md in dropped], "singular_values": fit.singular_values,
-            "stop": stop, "v0": v0, "ysim": ysim}
+            "stop": stop, "v0": v0, "ysim": ysim, "losses": losses}
+
+
+def _modal_form(A: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Real modal form of ``(A, C)``: pole parameters ``theta`` (``rho, angle`` per complex pair, the pole
+    per real eigenvalue), ``C`` in that basis, and the block sizes (2 or 1)."""
+    lam, V = np.linalg.eig(A)
+    basis, theta, sizes = [], [], []
+    for i, li in enumerate(lam):
+        if li.imag > 1e-12:
+            basis += [V[:, i].real, V[:, i].imag]
+            theta += [abs(li), abs(np.angle(li))]
+            sizes.append(2)
+        elif abs(li.imag) <= 1e-12:
+            basis.append(V[:, i].real)
+            theta.append(li.real)
+            sizes.append(1)
+    T = np.column_stack(basis)
+    return np.array(theta), C @ T, sizes
+
+
+def _modal_a(theta: np.ndarray, sizes: list[int]) -> np.ndarray:
+    n = sum(sizes)
+    A = np.zeros((n, n))
+    i = k = 0
+    for size in sizes:
+        if size == 2:
+            rho, ang = theta[k], theta[k + 1]
+            c, s = rho * np.cos(ang), rho * np.sin(ang)
+            A[i:i + 2, i:i + 2] = [[c, s], [-s, c]]
+        else:
+            A[i, i] = theta[k]
+        i += size
+        k += size
+    return A
+
+
+def refine_output_error(A: np.ndarray, C: np.ndarray, Rs: np.ndarray, Ys: np.ndarray, stop: int,
+                        holdout: float = REFINE_HOLDOUT, max_evaluations: int = 200
+                        ) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Output-error refinement of a subspace estimate: the poles (real modal form) and ``C`` by
+    trust-region least squares (``scipy.optimize.least_squares``, poles kept inside the unit circle) on the
+    simulation error over the first ``1 - holdout`` of ``[0, stop)``, with ``B``, the initial state and the
+    output offsets solved linearly at every step (variable projection, :func:`fit_input_response`). The
+    result is kept only when its simulation error on the held-out last ``holdout`` of the samples (the
+    model simulated on from the fitted part) is no larger than the start's on every output.
+
+    Parameters
+    ----------
+    A, C : ndarray
+        The subspace estimate (start).
+    Rs, Ys : ndarray, shapes (N, r), (N, m)
+        Reference and output (scaled).
+    stop : int
+        Samples of the estimation part.
+    holdout : float
+        Fraction of ``[0, stop)`` held out to accept or refuse the refinement.
+    max_evaluations : int
+        Bound on the residual evaluations.
+
+    Returns
+    -------
+    A, C : ndarray
+        Refined (real modal basis), or the start when the refinement does not lower the held-out loss.
+    loss_start, loss : float
+        Held-out sum of squared simulation errors of the start and of the result (equal when refused).
+    """
+    from scipy.optimize import least_squares
+
+    theta0, C0, sizes = _modal_form(A, C)
+    nt = len(theta0)
+    fit_stop = int(round((1.0 - holdout) * stop))
+    rs = np.ascontiguousarray(Rs)
+
+    def unpack(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return _modal_a(p[:nt], sizes), p[nt:].reshape(C0.shape)
+
+    def errors(p: np.ndarray, upto: int) -> np.ndarray:
+        Ap, Cp = unpack(p)
+        B, x0, off = fit_input_response(Ap, Cp, Rs, Ys, 0, fit_stop)
+        return simulate_lti(Ap, B, Cp, rs, x0, 0, upto)[:upto] + off - Ys[:upto]
+
+    lo, hi = [], []
+    for size in sizes:  # rho in (0, 1), angle in (0, pi); a real pole in (-1, 1)
+        lo += [0.0, 0.0] if size == 2 else [-1.0 + 1e-9]
+        hi += [1.0 - 1e-9, np.pi] if size == 2 else [1.0 - 1e-9]
+    p0 = np.r_[np.clip(theta0, np.array(lo) + 1e-12, np.array(hi) - 1e-12), C0.ravel()]
+    lo += [-np.inf] * C0.size
+    hi += [np.inf] * C0.size
+    sol = least_squares(lambda p: errors(p, fit_stop).ravel(), p0, bounds=(lo, hi), method="trf",
+                        max_nfev=max_evaluations, x_scale="jac")
+    start = np.sum(errors(p0, stop)[fit_stop:] ** 2, axis=0)
+    loss = np.sum(errors(sol.x, stop)[fit_stop:] ** 2, axis=0)
+    better = bool(np.all(np.isfinite(loss)) and np.all(loss <= start))
+    Ap, Cp = unpack(sol.x if better else p0)
+    return Ap, Cp, float(start.sum()), float(loss.sum()) if better else float(start.sum())

@@ -599,3 +599,19 @@ def test_batch_mode_on_robot_arm_meets_the_batch_peers():
     assert res.fit_percent[0] >= 90.0, res.fit_percent
     f = sorted(m["mean_frequency_hz"] for m in res.modes)
     assert f[0] == pytest.approx(0.0581, abs=5e-4) and f[1] == pytest.approx(0.1268, abs=5e-4)
+
+
+def test_batch_refinement_lowers_the_output_error_on_robot_arm():
+    # output-error refinement of the poles and C (held-out acceptance): robot_arm validation fit 92.6 ->
+    # 96.5 % (SIPPY N4SID 94.7, nfoursid 94.8), mode-1 damping 0.0028 -> 0.0057 (peers 0.0064-0.018)
+    ra = _robot_arm()
+    plain = closed_loop_subspace(ra[:, 0], ra[:, 1], dt=1.0, order=6, hankel_rows=20, mode="batch",
+                                 validation_start=600.0)
+    res = closed_loop_subspace(ra[:, 0], ra[:, 1], dt=1.0, order=6, hankel_rows=20, mode="batch",
+                               validation_start=600.0, refine=True)
+    loss = res.info["output_error_loss"]
+    assert plain.info["output_error_loss"] is None and loss["refined"] < loss["subspace"]
+    assert res.fit_percent[0] >= 95.0 and res.fit_percent[0] > plain.fit_percent[0] + 2, res.fit_percent
+    assert np.all(np.abs(np.linalg.eigvals(res.A)) < 1)
+    z = sorted((m["mean_frequency_hz"], m["mean_damping_ratio"]) for m in res.modes)
+    assert z[0][0] == pytest.approx(0.0582, abs=5e-4) and 0.004 < z[0][1] < 0.008
