@@ -18,7 +18,8 @@ of the output and the mode check, ``dropped_modes``, ``singular_values``). Curve
 ``residuals``, ``singular_values``. Artifact ``state_space.npz``: ``A``, ``B``, ``C`` (float64).
 
 Progress stages: ``tracking`` (recursive) or ``batch projection`` / ``mode check``, then ``modes and
-validation``; all below the worker's own ``building curves`` (0.8), so progress never goes back.
+validation``; fractions of the computation, increasing (``JobContext.progress`` places them before the
+worker's own ``building curves``), so progress never goes back.
 """
 
 from __future__ import annotations
@@ -155,8 +156,9 @@ def check(record: RecordInfo, inputs: list[str], outputs: list[str], references:
 
 # the stored per-sample realisation holds at most this many samples unless store_every says otherwise
 STORE_MAX_SAMPLES = 50_000
-# progress: the library's part runs from 0.05 to COMPUTE_END, below the worker's "building curves" (0.8)
-COMPUTE_END = 0.75
+# progress (JobContext.progress maps 0..1 of the computation into the job's share): the library's part
+# runs up to COMPUTE_END, then the modes, the validation simulation and the outputs
+COMPUTE_END = 0.9
 _STORAGE_PARAMS = ("store_every", "store_precision")
 _RECURSIVE_ONLY = ("forgetting", "tracker", "projection_forgetting", "b_route", "horizon", "forget_at")
 
@@ -176,18 +178,18 @@ def compute(ctx: JobContext) -> Any:
 
         def step(done: float) -> None:
             nonlocal stage
-            ctx.progress(0.05 + (COMPUTE_END - 0.1) * done, stage)
+            ctx.progress(COMPUTE_END * done, stage)
             stage = "mode check" if p.mode_check else "modes and validation"
     else:
         for name in ("weighting", "mode_check", "refine"):
             kwargs.pop(name)
 
         def step(done: float) -> None:  # between chunks of the per-sample loop; also notices a cancel
-            ctx.progress(0.05 + (COMPUTE_END - 0.1) * done, "tracking")
+            ctx.progress(COMPUTE_END * done, "tracking")
 
-    ctx.progress(0.05, "batch projection" if p.mode == "batch" else "tracking")
+    ctx.progress(0.0, "batch projection" if p.mode == "batch" else "tracking")
     result = closed_loop_subspace(ctx.r, ctx.y, dt=ctx.dt, u=u, progress=step, **kwargs)
-    ctx.progress(COMPUTE_END, "modes and validation")
+    ctx.progress(1.0, "modes and validation")
     return result
 
 

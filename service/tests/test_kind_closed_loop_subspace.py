@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from service.kinds.base import JobContext, RecordInfo, SubmissionError
+from service.kinds.base import COMPUTE_SHARE, COMPUTE_START, JobContext, RecordInfo, SubmissionError
 from service.kinds.closed_loop_subspace import KIND, ClosedLoopSubspaceParams, store_step
 from sysid._jsonable import jsonable
 from sysid.subspace.examples import two_link_arm
@@ -109,9 +109,12 @@ def test_compute_reports_progress_while_tracking(monkeypatch):
     seen: list[tuple[float, str]] = []
     KIND.compute(dataclasses.replace(ctx, report=lambda fraction, stage: seen.append((fraction, stage))))
     tracking = [f for f, stage in seen if stage == "tracking"]
-    assert len(tracking) == 4 and tracking[0] == 0.05 and tracking[-1] == pytest.approx(0.7)  # 3 chunks
+    job = [COMPUTE_START + COMPUTE_SHARE * f for f in (0.0, 0.9, 1.0)]  # the job's fractions
+    assert len(tracking) == 4 and tracking[0] == pytest.approx(job[0])
+    assert tracking[-1] == pytest.approx(job[1])
     # never backwards, and below the worker's own "building curves" (0.8) that follows
-    assert np.all(np.diff([f for f, _ in seen]) > 0) and seen[-1] == (0.75, "modes and validation")
+    assert np.all(np.diff([f for f, _ in seen]) > 0) and seen[-1][1] == "modes and validation"
+    assert seen[-1][0] == pytest.approx(job[2]) and seen[-1][0] <= 0.8
 
 
 def _silverbox_ctx(params, n=12_000):
@@ -132,7 +135,7 @@ def test_batch_mode_on_silverbox_drops_the_unsupported_mode_and_reports_stages()
         pytest.skip("Silverbox data not available")
     seen: list[tuple[float, str]] = []
     result = KIND.compute(dataclasses.replace(ctx, report=lambda f, stage: seen.append((f, stage))))
-    assert np.all(np.diff([f for f, _ in seen]) > 0) and max(f for f, _ in seen) < 0.8
+    assert np.all(np.diff([f for f, _ in seen]) > 0) and max(f for f, _ in seen) <= 0.8
     assert [s for _, s in seen][:3] == ["batch projection", "batch projection", "mode check"]
     doc = KIND.document(result)
     json.dumps(jsonable(doc), allow_nan=False)
