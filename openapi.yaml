@@ -1351,6 +1351,77 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+  /v1/jobs/{job_id}/export:
+    get:
+      tags:
+      - jobs
+      summary: 'The job as one file: MCAP with the record, every track and curve, and the result'
+      description: 'The record''s channels (``/record``), every per-sample curve (``/tracks/<name>``), every other
+
+        curve as arrays (``/curves/<name>``) and the result document (``/result``), as JSON messages with
+
+        JSON schemas, timed on the record''s time axis.'
+      operationId: export_job_v1_jobs__job_id__export_get
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Job Id
+      - name: format
+        in: query
+        required: false
+        schema:
+          const: mcap
+          type: string
+          description: mcap (JSON-schema messages; Foxglove)
+          default: mcap
+          title: Format
+        description: mcap (JSON-schema messages; Foxglove)
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema: {}
+            application/x-mcap:
+              schema:
+                type: string
+                format: binary
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Not Found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Conflict
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: Validation Error
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '500':
+          description: Internal server error
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /v1/jobs/{job_id}/model:
     get:
       tags:

@@ -9,6 +9,7 @@ ROUTERS: list[str] = [
     "service.routes.records",
     "service.routes.jobs",
     "service.routes.events",
+    "service.routes.export",
     "service.routes.models",
     "service.routes.kinds",
     "service.routes.signals",
