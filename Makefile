@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS := 1
 export OMP_NUM_THREADS := 1
 
-.PHONY: install lint test test-unit test-api run bench openapi
+.PHONY: install lint test test-unit test-api run bench openapi demo
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -34,6 +34,10 @@ test: lint
 # The whole stack on one machine; honours SYSID_PORT, SYSID_WORKERS, SYSID_DATA_DIR, REDIS_URL. Ctrl-C stops it.
 run: install
 	$(PY) -m service.run
+
+# A tour: the stack (started if none answers), a DaISy record and an MCAP file, every kind through the CLI.
+demo: install
+	$(PY) scripts/demo.py
 
 # Regenerate the committed API contract.
 openapi: install

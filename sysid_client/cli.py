@@ -104,6 +104,7 @@ def _wait(client: Client, job: dict[str, Any], args: argparse.Namespace) -> tupl
 
 
 def cmd_upload(client: Client, args: argparse.Namespace, out: Output) -> int:
+    options = {k: getattr(args, k) for k in ("names", "columns", "topics", "fields", "time_source")}
     rec = client.upload(
         args.file,
         name=args.name,
@@ -111,6 +112,7 @@ def cmd_upload(client: Client, args: argparse.Namespace, out: Output) -> int:
         t0=args.t0,
         time_column=args.time_column,
         resample=args.resample,
+        **{k: v for k, v in options.items() if v},
     )
     chans = ", ".join(c["name"] for c in rec["channels"])
     out.emit(
@@ -272,13 +274,18 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--timeout", type=float, help="give up waiting after this many seconds (exit 5)")
         sp.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
 
-    sp = command("upload", cmd_upload, "upload a record (.csv, .json or .mcap)")
+    sp = command("upload", cmd_upload, "upload a record (.csv, .json, .mcap, or a .txt/.dat table)")
     sp.add_argument("file")
     sp.add_argument("--name", help="record name (default: the file name without suffix)")
     sp.add_argument("--dt", type=float, help="sample time (s) of a CSV without a time column")
     sp.add_argument("--t0", type=float, help="start time (s) of a CSV without a time column")
     sp.add_argument("--time-column", help="CSV: the time column (default time or t)")
     sp.add_argument("--resample", choices=["linear"], help="interpolate non-uniform time stamps")
+    sp.add_argument("--names", help="tables: comma-separated channel names for the columns")
+    sp.add_argument("--columns", help="tables: comma-separated channels to keep")
+    sp.add_argument("--topics", help="MCAP: comma-separated topics to read")
+    sp.add_argument("--fields", help="MCAP: comma-separated fields (or topic/field channels) to keep")
+    sp.add_argument("--time-source", help="MCAP: log_time, publish_time or a message field")
 
     sp = command("run", cmd_run, "submit a job (and --wait for it with a progress bar)")
     sp.add_argument("kind", help="job kind (sysid kinds lists them)")

@@ -26,7 +26,13 @@ from sysid_client.events import StreamUnavailable, iter_events
 DEFAULT_URL = "http://127.0.0.1:8000"
 TERMINAL = frozenset({"succeeded", "failed", "canceled"})
 RETRY_STATUSES = frozenset({429, 502, 503, 504})
-CONTENT_TYPES = {".csv": "text/csv", ".json": "application/json", ".mcap": "application/x-mcap"}
+CONTENT_TYPES = {
+    ".csv": "text/csv",
+    ".json": "application/json",
+    ".mcap": "application/x-mcap",
+    ".txt": "text/plain",  # whitespace-separated tables (DaISy .dat files), optionally headerless
+    ".dat": "text/plain",
+}
 
 ProgressCallback = Callable[[dict[str, Any]], None]
 
@@ -159,6 +165,7 @@ class Client:
         time_column: str | None = None,
         resample: str | None = None,
         units: Mapping[str, str] | None = None,
+        **options: str | Sequence[str],
     ) -> dict[str, Any]:
         """Upload a record and return its summary.
 
@@ -172,6 +179,9 @@ class Client:
             As the service's ``POST /v1/records`` (``resample="linear"`` for non-uniform time stamps).
         units : mapping, optional
             Unit of each channel (mapping and DataFrame sources).
+        **options
+            Further query parameters of a file upload (``names``, ``columns``, ``topics``, ``fields``,
+            ``time_source``); a sequence is sent comma-separated.
 
         Returns
         -------
@@ -183,8 +193,11 @@ class Client:
             path = Path(source)
             ctype = CONTENT_TYPES.get(path.suffix.lower())
             if ctype is None:
-                raise ApiError(None, "Unsupported file", f"{path.name}: expected a .csv, .json or .mcap file")
+                raise ApiError(
+                    None, "Unsupported file", f"{path.name}: expected one of {sorted(CONTENT_TYPES)}"
+                )
             params.update({k: v for k, v in {"dt": dt, "t0": t0, "time_column": time_column}.items() if v})
+            params.update({k: v if isinstance(v, str) else ",".join(v) for k, v in options.items() if v})
             params["name"] = name or path.stem
             return self._json(
                 "POST",
