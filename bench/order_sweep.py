@@ -1,4 +1,4 @@
-"""Order-sweep speed: levinson vs exact vs the naive sweep (regressor + numpy.linalg.lstsq per order).
+"""Order-sweep speed: exact (the default) vs levinson vs the naive sweep (regressor + lstsq per order).
 
 Run (one BLAS thread, as the workers do)::
 
@@ -88,7 +88,10 @@ def main() -> None:
         t_lev = best_of(rep, _fit_all_orders, y, u, nmax, 1, "levinson")
         t_ex = best_of(rep, _fit_all_orders, y, u, nmax, 1, "exact")
         t_full_lev = best_of(rep, order_sweep, u, y, max_order=nmax, method="levinson")
-        t_full_ex = best_of(rep, order_sweep, u, y, max_order=nmax, method="exact")
+        t_full_ex = best_of(rep, order_sweep, u, y, max_order=nmax)  # the default method, exact
+        # what the caller did not ask for is lazy: the Welch estimate runs on first use of frequency_data
+        t_welch = best_of(rep, lambda u=u, y=y, n=nmax: order_sweep(u, y, max_order=n).model.frequency_data)
+        t_welch -= t_full_ex
 
         ex = _fit_all_orders(y, u, nmax, 1, "exact")
         lev = _fit_all_orders(y, u, nmax, 1, "levinson")
@@ -102,14 +105,15 @@ def main() -> None:
         print(f"  exact sweep                            {t_ex * 1e3:10.1f} ms   {t_naive / t_ex:8.1f}x")
         print(f"  order_sweep(method='levinson') whole   {t_full_lev * 1e3:10.1f} ms   "
               f"{t_naive / t_full_lev:8.1f}x")
-        print(f"  order_sweep(method='exact') whole      {t_full_ex * 1e3:10.1f} ms   "
+        print(f"  order_sweep() whole (default: exact)   {t_full_ex * 1e3:10.1f} ms   "
               f"{t_naive / t_full_ex:8.1f}x")
+        print(f"  + frequency_data on first use (Welch)  {max(t_welch, 0.0) * 1e3:10.1f} ms")
         print(f"  max rel. difference exact vs naive (all orders): {d_ex:.2e}; "
               f"levinson vs exact at the true order 4: {d_lev:.2e}")
         if N >= 1_000_000:
-            ok = [t_naive / t_lev >= 100, t_naive / t_ex >= 50, max(t_full_lev, t_full_ex) < 0.3]
-            print(f"  targets: levinson >= 100x: {ok[0]}, exact >= 50x: {ok[1]}, "
-                  f"whole sweep < 0.3 s: {ok[2]}")
+            ok = [t_naive / t_full_ex >= 100, t_full_ex < 0.3, t_full_ex <= 0.1]
+            print(f"  targets: default whole call >= 100x naive: {ok[0]}, < 0.3 s: {ok[1]}, "
+                  f"<= 0.1 s: {ok[2]}")
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ k-step prediction, free-run simulation, step/impulse and frequency response, exp
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,6 +37,7 @@ __all__ = [
     "FrequencyResponse",
     "fit_diagnostics",
     "regressor_matrix",
+    "scaled_fit",
     "simulation_fit_percent",
 ]
 
@@ -206,12 +208,12 @@ class ArxModel:
         else:
             raise ValueError(f"u must have shape (N,) or (N, {self.n_inputs}) for a model of "
                              f"{self.n_inputs} input(s); got {u.shape}")
-        return u - np.reshape(self.u_offset, (-1, 1))
+        return u - np.reshape(self.u_offset, (-1, 1)) if np.any(self.u_offset) else u
 
     def _forced(self, du: np.ndarray) -> np.ndarray:
         """``sum_i q^-nk_i B_i(q^-1) du_i(t)`` (past inputs taken as zero deviation)."""
         bd = np.atleast_2d(self.b_delayed)
-        return sum(scipy.signal.lfilter(bd[i], [1.0], du[i]) for i in range(du.shape[0]))
+        return sum(_fir(bd[i], du[i]) for i in range(du.shape[0]))
 
     def _equation_error(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
         """``A(q^-1) dy(t) - sum_i B_i(q^-1) du_i(t - nk_i)`` over the whole record (earlier samples 0)."""
@@ -219,7 +221,7 @@ class ArxModel:
         y = np.asarray(y, dtype=float)
         if y.ndim != 1 or y.size != du.shape[1]:
             raise ValueError(f"y must be a 1-D array as long as u ({du.shape[1]}); got shape {y.shape}")
-        return scipy.signal.lfilter(self.a, [1.0], y - self.y_offset) - self._forced(du)
+        return _fir(self.a, y - self.y_offset if self.y_offset else y) - self._forced(du)
 
     def one_step_residuals(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
         """One-step prediction errors ``e(t) = A(q^-1) y(t) - sum_i B_i(q^-1) u_i(t - nk_i)``.
@@ -471,6 +473,11 @@ class ArxModel:
         )
 
 
+def _fir(taps: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``sum_k taps[k] x(t - k)`` with ``x(t < 0) = 0`` (``lfilter(taps, [1], x)``, by ``np.convolve``)."""
+    return np.convolve(x, taps)[: x.size] if taps.size else np.zeros_like(x)
+
+
 # ==================================================================================================
 # A fitted model with its validation: the selected model of the order sweep (and of FMLS)
 @dataclass(frozen=True, eq=False)
@@ -518,12 +525,33 @@ class FrequencyResponse:
         )
 
 
+@dataclass(frozen=True, eq=False)
+class _Record:
+    """The record an :class:`ArxFit` is judged on, in RMS units (no overflow at any record scale).
+
+    ``us = (u - u_offset) / s_u`` per input (``(n_inputs, N)``), ``ys = (y - y_offset) / s_y``; ``model`` is
+    the fit's model in those units (its own residual definition kept, e.g. FMLS's ``C (A y - B u)``).
+    """
+
+    model: ArxModel
+    us: np.ndarray
+    ys: np.ndarray
+    s_u: np.ndarray
+    s_y: float
+    lags: int
+    alpha: float
+    t0: float
+    nperseg: int
+
+
 @dataclass(frozen=True, eq=False, kw_only=True)
 class ArxFit(ArxModel):
     """An ``ArxModel`` with its standard errors, validation tests and the arrays behind its curves.
 
     Built by :func:`fit_diagnostics`. Beyond the ``ArxModel`` fields and properties (``poles``, ``zeros``,
-    ``dc_gain``, ``modes``, and the methods ``simulate``, ``predict``, ``frequency_response``, ...):
+    ``dc_gain``, ``modes``, and the methods ``simulate``, ``predict``, ``frequency_response``, ...) it has the
+    fields ``std_errors`` and ``covariance`` and the diagnostics below, each computed on first use (and
+    kept): a caller that does not look at the Welch estimate or the residual tests does not pay for them.
 
     Parameters
     ----------
@@ -532,6 +560,11 @@ class ArxFit(ArxModel):
         ``b`` has the shape of the model's ``b``.
     covariance : ndarray or None
         Covariance of ``[a1..an, b (row by row)]`` (the band of :meth:`frequency_band`).
+    record : _Record
+        The record behind the diagnostics (see :func:`fit_diagnostics`).
+
+    Attributes
+    ----------
     fit_percent : float
         ``100 (1 - ||y - y_sim|| / ||y - mean(y)||)`` of the free-run simulation; ``nan`` when the
         simulation diverges (an unstable model), not a meaningless ``-1e115``.
@@ -561,23 +594,118 @@ class ArxFit(ArxModel):
 
     std_errors: dict
     covariance: np.ndarray | None = None
-    fit_percent: float
-    time: np.ndarray
-    measured_output: np.ndarray
-    simulated_output: np.ndarray
-    residual_time: np.ndarray
-    residuals: np.ndarray
-    residual_acf: np.ndarray
-    acf_lags: np.ndarray
-    acf_confidence: float
-    whiteness: dict
-    cross_correlation: dict
-    residual_input_ccf: np.ndarray
-    ccf_lags: np.ndarray
-    frequency_data: FrequencyResponse
+    record: _Record = field(repr=False)
+
+    def _cached(self, key: str, compute):  # noqa: ANN001, ANN202 - a small memo helper
+        if key not in self._cache:
+            self._cache[key] = compute()
+        return self._cache[key]
+
+    # -- the record ---------------------------------------------------------------------------------
+    @property
+    def time(self) -> np.ndarray:
+        r = self.record
+        return self._cached("time", lambda: r.t0 + self.dt * np.arange(r.ys.size))
+
+    @property
+    def measured_output(self) -> np.ndarray:
+        r = self.record
+        return self._cached("measured", lambda: r.ys * r.s_y + self.y_offset)
+
+    # -- residuals and their tests -------------------------------------------------------------------
+    @property
+    def residuals(self) -> np.ndarray:
+        r = self.record
+        return self._cached("residuals", lambda: r.model.one_step_residuals(self._us_arg, r.ys) * r.s_y)
+
+    @property
+    def _us_arg(self) -> np.ndarray:
+        us = self.record.us
+        return us[0] if us.shape[0] == 1 else us.T
+
+    @property
+    def residual_time(self) -> np.ndarray:
+        return self.time[self.time.size - self.residuals.size :]
+
+    def _tests(self) -> dict:
+        def compute() -> dict:
+            r = self.record
+            e = self.residuals / r.s_y
+            k0 = r.ys.size - e.size
+            L = int(max(1, min(r.lags, e.size - 2)))
+            tests = [residual_tests(e, r.us[i, k0:], L, alpha=r.alpha) for i in range(r.us.shape[0])]
+            worst = int(np.argmin([t["cross_correlation"]["p_value"] for t in tests]))
+            cc = dict(tests[worst]["cross_correlation"])
+            if r.us.shape[0] > 1:
+                cc["input"] = worst
+                cc["passed"] = all(t["cross_correlation"]["passed"] for t in tests)
+            z = float(scipy.stats.norm.ppf(1.0 - r.alpha / 2.0))
+            return {"acf": tests[0]["acf"], "whiteness": tests[0]["whiteness"], "cc": cc,
+                    "ccf": tests[worst]["ccf"], "lags": np.arange(L + 1),
+                    "confidence": z / np.sqrt(max(e.size, 1))}
+
+        return self._cached("tests", compute)
+
+    @property
+    def residual_acf(self) -> np.ndarray:
+        return self._tests()["acf"]
+
+    @property
+    def acf_lags(self) -> np.ndarray:
+        return self._tests()["lags"]
+
+    @property
+    def acf_confidence(self) -> float:
+        return self._tests()["confidence"]
+
+    @property
+    def whiteness(self) -> dict:
+        return self._tests()["whiteness"]
+
+    @property
+    def cross_correlation(self) -> dict:
+        return self._tests()["cc"]
+
+    @property
+    def residual_input_ccf(self) -> np.ndarray:
+        return self._tests()["ccf"]
+
+    @property
+    def ccf_lags(self) -> np.ndarray:
+        return self._tests()["lags"]
+
+    # -- simulation ----------------------------------------------------------------------------------
+    @property
+    def simulated_output(self) -> np.ndarray:
+        r = self.record
+
+        def compute() -> np.ndarray:
+            with np.errstate(over="ignore", invalid="ignore"):
+                return r.model.simulate(self._us_arg, r.ys[: r.model.na]) * r.s_y + self.y_offset
+
+        return self._cached("simulated", compute)
+
+    @property
+    def fit_percent(self) -> float:
+        r = self.record
+        return self._cached("fit", lambda: simulation_fit_percent(
+            r.ys, (self.simulated_output - self.y_offset) / r.s_y, diverged_as_nan=True))
+
+    @property
+    def frequency_data(self) -> FrequencyResponse:
+        r = self.record
+
+        def compute() -> FrequencyResponse:
+            fr = _frequency_data(r.model, r.us, r.ys, r.nperseg)
+            g = r.s_y / r.s_u
+            g = g[0] if r.us.shape[0] == 1 else g
+            return dataclasses.replace(fr, model=fr.model * g, empirical=fr.empirical * g)
+
+        return self._cached("frequency_data", compute)
 
     @property
     def arx_model(self) -> ArxModel:
+
         """The plain model (coefficients and operating point only)."""
         return ArxModel(self.order, self.a, self.b, self.delay, self.loss, self.dt, self.u_offset,
                         self.y_offset)
@@ -809,6 +937,10 @@ def fit_diagnostics(
 ) -> ArxFit:
     """Validate an ARX model on a record: residual tests, simulation fit, model vs empirical response.
 
+    The diagnostics are computed on first use (see :class:`ArxFit`), in units of each channel's RMS about the
+    model's operating point, so no record scale overflows; the model's own residual definition is used
+    (``FmlsModel``: the white ``C (A y - B u)``).
+
     Parameters
     ----------
     model : ArxModel
@@ -836,56 +968,84 @@ def fit_diagnostics(
     """
     y = np.asarray(y, dtype=float)
     du = model._inputs(u)  # (n_inputs, N) deviations
-    dy = y - model.y_offset
-    n_samples = y.size
-    dt = model.dt
-    k0 = model.initial_samples
-    e = model.one_step_residuals(u, y)
-    n_e = e.size
-    L = int(max(1, min(lags, n_e - 2)))
-    # whiteness, and residual e(t) against input u(t - tau), tau = 0..L (u aligned with e)
-    tests = [residual_tests(e, du[i, k0:], L, alpha=alpha) for i in range(du.shape[0])]
-    worst = int(np.argmin([t["cross_correlation"]["p_value"] for t in tests]))
-    acf, white = tests[0]["acf"], tests[0]["whiteness"]
-    cc, ccf = dict(tests[worst]["cross_correlation"]), tests[worst]["ccf"]
-    if du.shape[0] > 1:
-        cc["input"] = worst
-        cc["passed"] = all(t["cross_correlation"]["passed"] for t in tests)
-    with np.errstate(over="ignore", invalid="ignore"):
-        y_sim = model.simulate(u, y[: model.na])
-        fit = simulation_fit_percent(y, y_sim, diverged_as_nan=True)
-    seg = nperseg or _welch_segment(n_samples)
+    dy = y - model.y_offset if model.y_offset else y
+    s_u = np.array([_scale(d) for d in du])
+    s_y = _scale(dy)
+    return scaled_fit(model, du / s_u[:, None], dy / s_y, s_u, s_y, std_errors=std_errors,
+                      covariance=covariance, lags=lags, alpha=alpha, t0=t0, nperseg=nperseg)
+
+
+def scaled_fit(
+    model: ArxModel,
+    us: np.ndarray,
+    ys: np.ndarray,
+    s_u: np.ndarray,
+    s_y: float,
+    *,
+    std_errors: dict | None = None,
+    covariance: np.ndarray | None = None,
+    lags: int = 25,
+    alpha: float = 0.01,
+    t0: float = 0.0,
+    nperseg: int | None = None,
+) -> ArxFit:
+    """:func:`fit_diagnostics` of a record already in RMS units about the model's operating point.
+
+    Parameters
+    ----------
+    model : ArxModel
+        The model in record units.
+    us : ndarray, shape (n_inputs, N)
+        ``(u - u_offset) / s_u`` per input.
+    ys : ndarray, shape (N,)
+        ``(y - y_offset) / s_y``.
+    s_u : ndarray, shape (n_inputs,)
+        Input scales.
+    s_y : float
+        Output scale.
+    std_errors, covariance, lags, alpha, t0, nperseg
+        As :func:`fit_diagnostics`.
+
+    Returns
+    -------
+    ArxFit
+    """
+    s_u = np.atleast_1d(np.asarray(s_u, dtype=float))
+    # the model of the scaled record: b_i -> b_i s_u_i / s_y, no offsets (a subclass keeps its extra fields)
+    b = (model.b_rows * (s_u / s_y)[:, None]).reshape(model.b.shape)
+    scaled = dataclasses.replace(model, b=b, u_offset=0.0 if model.b.ndim == 1 else np.zeros(s_u.size),
+                                 y_offset=0.0, loss=model.loss / s_y**2)
+    rec = _Record(model=scaled, us=us, ys=ys, s_u=s_u, s_y=float(s_y), lags=int(lags), alpha=float(alpha),
+                  t0=float(t0), nperseg=nperseg or _welch_segment(ys.size))
+    if std_errors is None:
+        std_errors = {"a": np.full(model.na, np.nan), "b": np.full(model.b.shape, np.nan)}
+    fields = {f.name: getattr(model, f.name) for f in dataclasses.fields(ArxModel) if f.init}
+    return ArxFit(
+        **fields,
+        std_errors={k: np.asarray(v, dtype=float) for k, v in std_errors.items()},
+        covariance=None if covariance is None else np.asarray(covariance, dtype=float),
+        record=rec,
+    )
+
+
+def _scale(x: np.ndarray) -> float:
+    """RMS of ``x`` without overflow (1 for an all-zero ``x``)."""
+    m = float(np.max(np.abs(x))) if x.size else 0.0
+    if not m > 0 or not np.isfinite(m):
+        return 1.0
+    z = x / m
+    return m * float(np.sqrt((z @ z) / x.size))
+
+
+def _frequency_data(model: ArxModel, du: np.ndarray, dy: np.ndarray, nperseg: int) -> FrequencyResponse:
+    """The model's response and the Welch H1 estimate ``P_uy / P_uu`` of each input on one grid."""
     h1s, cohs = [], []
     for i in range(du.shape[0]):
-        f, Puu, Pyy, Puy = welch_spectra(du[i], dy, seg, dt)
+        f, Puu, Pyy, Puy = welch_spectra(du[i], dy, nperseg, model.dt)
         with np.errstate(divide="ignore", invalid="ignore"):
             h1s.append(np.where(Puu > 0, Puy / Puu, np.nan + 0j))
             cohs.append(np.where((Puu > 0) & (Pyy > 0), np.abs(Puy) ** 2 / (Puu * Pyy), np.nan))
     one = du.shape[0] == 1
-    fr = FrequencyResponse(frequency_hz=f, model=model.frequency_response(f),
-                           empirical=h1s[0] if one else np.column_stack(h1s),
-                           coherence=cohs[0] if one else np.column_stack(cohs), nperseg=seg)
-    if std_errors is None:
-        std_errors = {"a": np.full(model.na, np.nan), "b": np.full(model.b.shape, np.nan)}
-    time = t0 + dt * np.arange(n_samples)
-    z = float(scipy.stats.norm.ppf(1.0 - alpha / 2.0))
-    return ArxFit(
-        order=model.order, a=model.a, b=model.b, delay=model.delay, loss=model.loss, dt=dt,
-        u_offset=model.u_offset, y_offset=model.y_offset,
-        std_errors={k: np.asarray(v, dtype=float) for k, v in std_errors.items()},
-        covariance=None if covariance is None else np.asarray(covariance, dtype=float),
-        fit_percent=float(fit),
-        time=time,
-        measured_output=y,
-        simulated_output=y_sim,
-        residual_time=time[k0:],
-        residuals=e,
-        residual_acf=acf,
-        acf_lags=np.arange(L + 1),
-        acf_confidence=z / np.sqrt(max(n_e, 1)),
-        whiteness=white,
-        cross_correlation=cc,
-        residual_input_ccf=ccf,
-        ccf_lags=np.arange(L + 1),
-        frequency_data=fr,
-    )
+    return FrequencyResponse(frequency_hz=f, model=model.frequency_response(f),
+                             empirical=h1s[0] if one else np.column_stack(h1s),
+                             coherence=cohs[0] if one else np.column_stack(cohs), nperseg=nperseg)

@@ -98,7 +98,7 @@ from numpy.typing import ArrayLike
 
 from sysid._jsonable import jsonable
 from sysid._validation import choice, integer, number, signal, signal_2d, siso_record, varying
-from sysid.arx import ArxFit, ArxModel, fit_diagnostics
+from sysid.arx import ArxFit, ArxModel, scaled_fit
 from sysid.correlation import lagged_products
 from sysid.delay import DelayEstimate, estimate_delay
 from sysid.fmls import FmlsModel, fmls_orders
@@ -178,9 +178,11 @@ class OrderSweepResult:
         Orders that could not be solved reliably: exact, a numerically singular regressor (solved as
         minimum-norm least squares); levinson, orders beyond the point where rounding overtook the recursion
         (they repeat the last reliable order, so no criterion selects them).
-    warnings : tuple of str
-        Plain-language cautions about the result (selected order at the limit, singular orders, unstable
-        model, non-white residuals, residuals correlated with the input).
+    notes : tuple of str
+        The cautions known when the sweep returns (selected order at the limit, singular orders, unstable
+        model, a likely delay); :attr:`warnings` adds those of the residual tests and the simulation.
+    noise_free : bool
+        The selected order fits the record to rounding (the residual tests are then not reported).
     estimator : str
         ``"ls"`` (least squares, ``method`` says how) or ``"fmls"`` (paper 001: ``sysid.fmls`` of every
         order plus one prewhitened LS step; ``loss`` is then the white one-step error ``C (A y - B u)``).
@@ -205,10 +207,26 @@ class OrderSweepResult:
     models: list
     model: ArxFit
     rank_deficient_orders: tuple = field(default=())
-    warnings: tuple = field(default=())
+    notes: tuple = field(default=())
+    noise_free: bool = False
     estimator: str = "ls"
     noise_order: int | None = None
     delay_estimate: DelayEstimate | None = None
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        """Plain-language cautions: :attr:`notes` plus a diverging simulation and failed residual tests
+        (computed on first use, with the diagnostics they read)."""
+        m = self.model
+        out = list(self.notes)
+        if not np.isfinite(m.fit_percent):
+            out.append("the selected model's free-run simulation diverges: fit_percent is not reported")
+        # residual tests on rounding noise say nothing about the model
+        if not self.noise_free and not m.whiteness["passed"]:
+            out.append("the residuals are not white (Ljung-Box): the ARX noise model does not fit the data")
+        if not self.noise_free and not m.cross_correlation["passed"]:
+            out.append("the residuals are correlated with past inputs: unmodelled input dynamics")
+        return tuple(out)
 
     def to_dict(self) -> dict:
         """The JSON result document (no per-sample or frequency-response arrays: those are curves)."""
@@ -615,17 +633,13 @@ def _criteria(loss: np.ndarray, orders: np.ndarray, M: int, extra: int = 0, per_
         aic = M * logv + 2 * p
         bic = M * logv + p * np.log(M)
         ftest = np.full(orders.size, np.nan)
-        for i in range(orders.size - 1):
-            v0, v1 = loss[i], loss[i + 1]
-            df1 = float(per_order) * (orders[i + 1] - orders[i])
-            df2 = M - float(per_order) * orders[i + 1] - extra
-            if df2 <= 0:
-                continue
-            if v1 <= 0:
-                ftest[i] = 0.0 if v0 > 0 else 1.0
-                continue
-            F = max(v0 - v1, 0.0) / df1 / (v1 / df2)
-            ftest[i] = float(scipy.stats.f.sf(F, df1, df2))
+        v0, v1 = loss[:-1], loss[1:]
+        df1 = float(per_order) * np.diff(orders).astype(float)
+        df2 = M - float(per_order) * orders[1:].astype(float) - extra
+        F = np.maximum(v0 - v1, 0.0) / df1 / (np.where(v1 > 0, v1, 1.0) / np.where(df2 > 0, df2, 1.0))
+        p_values = scipy.stats.f.sf(F, df1, np.where(df2 > 0, df2, 1.0))  # one vectorised call
+        p_values = np.where(v1 <= 0, np.where(v0 > 0, 0.0, 1.0), p_values)
+        ftest[:-1] = np.where(df2 > 0, p_values, np.nan)
     return {"aic": aic, "fpe": fpe, "bic": bic, "ftest_p": ftest}
 
 
@@ -732,7 +746,10 @@ def _check_signals(u, y, max_order: int, delays: tuple, noise_order: int = 0) ->
 def _rms(x: np.ndarray) -> float:
     """Root mean square without overflow or underflow (scaled by max |x| first)."""
     m = float(np.max(np.abs(x)))
-    return m * float(np.sqrt(np.mean((x / m) ** 2))) if m > 0 else 1.0
+    if m == 0:
+        return 1.0
+    z = x / m  # the same digits for any scale of the record (the fit is scale-invariant to rounding)
+    return m * float(np.sqrt((z @ z) / x.size))
 
 
 def _detrend(x: np.ndarray, how: str) -> np.ndarray:
@@ -923,30 +940,12 @@ def order_sweep(
     g_sel = gain[: mc * selected]
     cov = fits.covariance(selected) * g_sel[:, None] * g_sel[None, :]
     se = np.sqrt(np.clip(np.diag(cov), 0.0, None)).reshape(selected, mc)
-    # diagnostics in the scaled units too (no overflow on extreme scales), then mapped back exactly
-    if fmls_models is not None:  # diagnostics on the white residuals C (A y - B u)
-        scaled = fmls_models[selected - 1]
-    else:
-        scaled = _theta_to_model(fits.theta[selected - 1], selected, delay_arg, fits.loss[selected - 1], dt,
-                                 n_inputs)
     report(0.7, f"diagnostics of order {selected}")
-    fit_s = fit_diagnostics(scaled, Us[0] if n_inputs == 1 else Us.T, ys, lags=lags, alpha=alpha)
-    g = s_y / s_u
-    fr = fit_s.frequency_data
-    fit = dataclasses.replace(
-        fit_s,
-        b=chosen.b,
-        loss=chosen.loss,
-        u_offset=chosen.u_offset,
-        y_offset=chosen.y_offset,
-        std_errors={"a": se[:, 0], "b": se[:, 1] if n_inputs == 1 else se[:, 1:].T},
-        covariance=_ab_covariance(cov, selected, n_inputs),
-        measured_output=yd + y_off,
-        simulated_output=fit_s.simulated_output * s_y + y_off,
-        residuals=fit_s.residuals * s_y,
-        frequency_data=dataclasses.replace(fr, model=fr.model * (g[0] if n_inputs == 1 else g),
-                                           empirical=fr.empirical * (g[0] if n_inputs == 1 else g)),
-    )
+    # diagnostics (computed on first use, in RMS units inside ArxFit) on the detrended record about the
+    # operating point, with the model's own residual definition (FMLS: the white C (A y - B u))
+    fit = scaled_fit(chosen, Us, ys, s_u, s_y, lags=lags, alpha=alpha,
+                     std_errors={"a": se[:, 0], "b": se[:, 1] if n_inputs == 1 else se[:, 1:].T},
+                     covariance=_ab_covariance(cov, selected, n_inputs))
     deficient = tuple(n for n in fits.rank_deficient if min_order <= n <= max_order)
     notes = []
     noise_free = bool(loss[selected - min_order] <= floor)
@@ -975,15 +974,8 @@ def order_sweep(
     if not fit.is_stable:
         notes.append("the selected model is unstable (a pole on or outside the unit circle): its free-run "
                      "simulation and fit are not meaningful")
-    if not np.isfinite(fit.fit_percent):
-        notes.append("the selected model's free-run simulation diverges: fit_percent is not reported")
     if not noise_free and estimator == "ls":
         notes.extend(_delay_hints(fit, names))
-    # residual tests on rounding noise say nothing about the model
-    if not fit.whiteness["passed"] and not noise_free:
-        notes.append("the residuals are not white (Ljung-Box): the ARX noise model does not fit the data")
-    if not fit.cross_correlation["passed"] and not noise_free:
-        notes.append("the residuals are correlated with past inputs: unmodelled input dynamics")
     return OrderSweepResult(
         orders=orders,
         loss=loss,
@@ -1002,7 +994,8 @@ def order_sweep(
         models=models,
         model=fit,
         rank_deficient_orders=deficient,
-        warnings=tuple(notes),
+        notes=tuple(notes),
+        noise_free=noise_free,
         estimator=estimator,
         noise_order=m if estimator == "fmls" else None,
         delay_estimate=delay_estimate,

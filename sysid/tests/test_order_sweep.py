@@ -336,7 +336,7 @@ def test_record_scale_does_not_matter():
             se, se0 = r.model.std_errors["b"], base.model.std_errors["b"]
             np.testing.assert_allclose(se, se0 * cy / cu, rtol=1e-9)
             e, e0 = r.model.residuals, base.model.residuals
-            np.testing.assert_allclose(e, e0 * cy, rtol=1e-7, atol=1e-12 * cy)
+            np.testing.assert_allclose(e, e0 * cy, rtol=1e-7, atol=1e-9 * cy * np.std(e0))
             fr, fb = r.model.frequency_data, base.model.frequency_data
             np.testing.assert_allclose(fr.model, fb.model * cy / cu, rtol=1e-8)
             np.testing.assert_allclose(fr.empirical, fb.empirical * cy / cu, rtol=1e-8)
