@@ -1,17 +1,19 @@
 """Ingest benchmark: upload time and the API's peak memory per record format, next to the parsers' own time.
 
-Starts its own broker (free port) and uvicorn on a temporary data directory, then uploads a record of
-``--samples`` samples x 4 columns (10^6 by default; a time column and three channels) in each format,
-raw (one POST per format, twice; the faster is shown). For each it prints:
+Starts its own broker (free port) and, per format, a fresh uvicorn on a temporary data directory, then
+uploads a record of ``--samples`` samples x 4 columns (10^6 by default; a time column and three channels)
+in each format, raw (twice; the faster is shown). For each it prints:
 
 - the upload's wall time (request to 201: parse, checks, store);
 - the baseline measured in this process on the same bytes: ``pandas.read_csv`` and ``numpy.loadtxt`` for
   CSV, ``json.loads`` and ``orjson.loads`` for JSON, the format's own reader for the others (the ``mcap``
   reader iterating the messages, ``scipy.io.loadmat``, ``TdmsFile.read``, asammdf, ``pyarrow``);
-- ratio = upload / baseline (target: <= 1.5 against pandas.read_csv and json.loads; CSV upload < 3 s);
-- the API's peak RSS during the upload minus its RSS before (VmHWM of the uvicorn process, reset through
-  /proc/<pid>/clear_refs before each upload), and that peak as a multiple of D, the decoded samples'
-  bytes (samples x 4 x 8).
+- the service's own parse and checks on the same bytes in this process (``parse_record``: no HTTP, no
+  storage), so the parser's cost can be told from the transfer's and the store's;
+- upload/base and parse/base (target: <= 1.5 against pandas.read_csv and json.loads; CSV upload < 3 s);
+- the API's peak RSS during the first upload minus its idle RSS (VmHWM of a fresh uvicorn process per
+  format, warmed up by a small upload of that format, reset through /proc/<pid>/clear_refs), and that
+  peak as a multiple of D, the decoded samples' bytes (samples x 4 x 8).
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/ingest.py [--samples 1000000] [--formats csv,json]
 """
@@ -185,50 +187,75 @@ def reset_peak(pid: int) -> None:
     Path(f"/proc/{pid}/clear_refs").write_text("5")  # resets VmHWM to the current RSS (Linux >= 4.0)
 
 
+def service_parse(name: str, body: bytes) -> float:
+    """Seconds the service's own parser and checks take on ``body`` in this process (no HTTP, no storage)."""
+    from service.ingest.formats import BY_NAME, IngestOptions, parse_record
+
+    data = bytearray(body)  # what the upload route hands the parser
+    return best_of(lambda: parse_record(BY_NAME[name], data, IngestOptions()))
+
+
+def measure_upload(env: dict[str, str], ctype: str, small: bytes, body: bytes) -> tuple[float, int]:
+    """(best upload seconds of 2, peak RSS above the idle RSS in KiB) on a fresh API process.
+
+    A small upload of the same format first imports the format's libraries, so the peak is the upload's.
+    """
+    port = free_port()
+    api = start_api(env, "127.0.0.1", port)
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=600) as c:
+            r = c.post("/v1/records", content=small, headers={"content-type": ctype})
+            if r.status_code != 201:
+                raise RuntimeError(f"warm-up upload: {r.status_code} {r.text[:300]}")
+            before = rss_kib(api.pid, "VmRSS")
+            reset_peak(api.pid)
+            times, peak = [], 0
+            for _ in range(2):
+                t = time.perf_counter()
+                r = c.post("/v1/records", content=body, headers={"content-type": ctype})
+                times.append(time.perf_counter() - t)
+                if r.status_code != 201:
+                    raise RuntimeError(f"upload: {r.status_code} {r.text[:300]}")
+                if not peak:
+                    peak = rss_kib(api.pid, "VmHWM") - before
+        return min(times), peak
+    finally:
+        stop(api)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--samples", type=int, default=1_000_000)
     ap.add_argument("--formats", default=",".join(FORMATS))
     args = ap.parse_args()
     cols = columns(args.samples)
+    small_cols = columns(100)
     decoded = args.samples * 4 * 8
     with tempfile.TemporaryDirectory() as tmp:
         data_dir = Path(tmp)
         broker, url = start_broker(data_dir, free_port())
-        port = free_port()
         env = child_env({"REDIS_URL": url, "SYSID_DATA_DIR": str(data_dir), "SYSID_WORKERS": "0"})
-        api = start_api(env, "127.0.0.1", port)
         try:
-            c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=300)
             print(f"{args.samples} samples x 4 columns; D = decoded samples = {decoded / 2**20:.0f} MiB")
             print(
-                f"{'format':7} {'bytes':>8} {'upload s':>9} {'baseline':>22} {'base s':>7} {'ratio':>6} "
-                f"{'peak MiB':>9} {'peak/D':>7}"
+                f"{'format':7} {'bytes':>6} {'upload s':>8} {'parse s':>7} {'baseline':>20} {'base s':>6} "
+                f"{'upload/base':>11} {'parse/base':>10} {'peak MiB':>8} {'peak/D':>6}"
             )
             for name in args.formats.split(","):
                 ctype, build, baselines = FORMATS[name]
                 body = build(cols)
                 base = {k: best_of(lambda f=f, b=body: f(b)) for k, f in baselines.items()}
-                upload, peak = float("inf"), 0
-                for _ in range(2):
-                    before = rss_kib(api.pid, "VmRSS")
-                    reset_peak(api.pid)
-                    t = time.perf_counter()
-                    r = c.post("/v1/records", content=body, headers={"content-type": ctype})
-                    upload = min(upload, time.perf_counter() - t)
-                    if r.status_code != 201:
-                        raise RuntimeError(f"{name} upload: {r.status_code} {r.text[:300]}")
-                    peak = max(peak, rss_kib(api.pid, "VmHWM") - before)
+                parse = service_parse(name, body)
+                upload, peak = measure_upload(env, ctype, build(small_cols), body)
+                mib, per_d = peak / 1024, peak * 1024 / decoded
                 for k, v in base.items():
-                    ratio = f"{upload / v:6.2f}"
                     print(
-                        f"{name:7} {len(body) / 1e6:7.0f}M {upload:9.2f} {k:>22} {v:7.2f} {ratio:>6} "
-                        f"{peak / 1024:9.0f} {peak * 1024 / decoded:7.2f}",
+                        f"{name:7} {len(body) / 1e6:5.0f}M {upload:8.2f} {parse:7.2f} {k:>20} {v:6.2f} "
+                        f"{upload / v:11.2f} {parse / v:10.2f} {mib:8.0f} {per_d:6.2f}",
                         flush=True,
                     )
                     name = ""
         finally:
-            stop(api)
             stop(broker)
     return 0
 

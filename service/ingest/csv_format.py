@@ -27,6 +27,7 @@ STEP_NAMES = ("ts", "t_s", "dt", "sampletime", "sample_time")  # dt = value
 _COMMENTS = ("#", "%")
 _SNIFF_BYTES = 64 * 1024
 _SNIFF_LINES = 50
+_BLOCK_ROWS = 1 << 17
 _LINE_END = re.compile(r"\r\n|\r|\n")
 _DECIMAL_COMMA = re.compile(r"^\s*[-+]?(\d+,\d*|,\d+)([eE][-+]?\d+)?\s*$")
 
@@ -183,14 +184,20 @@ def _locate_bad_cell(text_lines: list[str], layout: Layout, names: list[str]) ->
 
 
 def _read_numbers(body: bytes, codec: str, text: str | None, layout: Layout) -> np.ndarray:
-    """All data cells as a float64 array of shape (n_columns, n_rows); empty cells are NaN."""
+    """All data cells as a float64 array of shape (n_columns, n_rows); empty cells are NaN.
+
+    Parsed in blocks of rows into one array sized from the line count, so the parse holds the numbers
+    once (plus a block) instead of per-block arrays and their concatenation.
+    """
     import pandas as pd
 
     if text is None:
         source: io.IOBase = open_bytes(body, 3 if body.startswith(codecs.BOM_UTF8) else 0)
+        n_max = max(body.count(b"\n"), body.count(b"\r")) + 1
     else:
         source = io.StringIO(text)
-    frame = pd.read_csv(
+        n_max = max(text.count("\n"), text.count("\r")) + 1
+    reader = pd.read_csv(
         source,
         sep=layout.delimiter if layout.delimiter is not None else r"\s+",
         header=None,
@@ -205,8 +212,16 @@ def _read_numbers(body: bytes, codec: str, text: str | None, layout: Layout) -> 
         quotechar='"',
         engine="c",
         encoding="utf-8" if text is None else None,
+        chunksize=_BLOCK_ROWS,
     )
-    return frame.to_numpy(dtype=np.float64).T
+    out = np.empty((layout.n_columns, n_max))
+    rows = 0
+    with reader:
+        for block in reader:
+            k = len(block)
+            out[:, rows : rows + k] = block.to_numpy(dtype=np.float64).T
+            rows += k
+    return out[:, :rows]
 
 
 def _split_names(value: str | None) -> list[str] | None:

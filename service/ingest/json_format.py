@@ -116,9 +116,9 @@ def parse_json(body: bytes) -> RawRecord:
             errors=[{"loc": ["channels"], "msg": "expected an object", "type": "dict_type"}],
         )
     bools = b"true" in body or b"false" in body  # else no value can be a boolean: skip that check
-    channels = {
-        str(k): _array(f"channel {k!r}", v, ["channels", k], bools) for k, v in channels_doc.items()
-    }
+    channels = {}
+    for k in list(channels_doc):  # each list of Python floats is dropped once it is an array
+        channels[str(k)] = _array(f"channel {k!r}", channels_doc.pop(k), ["channels", k], bools)
     time = None
     if doc.get("time") is not None:
         if doc.get("dt") is not None:
