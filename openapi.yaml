@@ -1910,6 +1910,16 @@ components:
           description: 'The kind''s parameters (GET /v1/kinds; defaults filled in). Types are strict: an integer parameter
             takes a JSON integer (not true, "3", 3.5 or 3.0), a number a JSON number (2 is one; true and "2" are not), a boolean
             true or false; unknown names are refused (422).'
+        callback_url:
+          anyOf:
+          - type: string
+            maxLength: 2000
+            pattern: ^https?://[^\s]+$
+          - type: 'null'
+          title: Callback Url
+          description: 'When the job has succeeded or failed, the service POSTs the job document here, signed (X-Sysid-Signature:
+            t=<unix time>,v1=<hex HMAC-SHA256 of ''<t>.<body>''>), retried with backoff; every delivery attempt is recorded
+            in the job''s deliveries.'
       additionalProperties: false
       type: object
       required:
@@ -2009,6 +2019,21 @@ components:
             type: string
           type: object
           title: Links
+        callback_url:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Callback Url
+          description: Where the finished job is posted (webhook).
+        deliveries:
+          anyOf:
+          - items:
+              additionalProperties: true
+              type: object
+            type: array
+          - type: 'null'
+          title: Deliveries
+          description: 'The webhook''s delivery attempts: attempt, at, status_code, ok, error.'
       type: object
       required:
       - id

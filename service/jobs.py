@@ -85,6 +85,9 @@ def public_view(doc: dict[str, Any]) -> dict[str, Any]:
             "artifacts",
         )
     }
+    if doc.get("callback_url"):
+        out["callback_url"] = doc["callback_url"]
+        out["deliveries"] = doc.get("deliveries") or []
     links = {"self": f"/v1/jobs/{jid}", "record": f"/v1/records/{doc['record_id']}"}
     if doc["status"] == "succeeded":
         links["result"] = f"/v1/jobs/{jid}/result"

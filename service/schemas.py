@@ -94,6 +94,14 @@ class JobSpec(BaseModel):
         "integer parameter takes a JSON integer (not true, \"3\", 3.5 or 3.0), a number a JSON number "
         "(2 is one; true and \"2\" are not), a boolean true or false; unknown names are refused (422).",
     )
+    callback_url: str | None = Field(
+        None,
+        max_length=2000,
+        pattern=r"^https?://[^\s]+$",
+        description="When the job has succeeded or failed, the service POSTs the job document here, signed "
+        "(X-Sysid-Signature: t=<unix time>,v1=<hex HMAC-SHA256 of '<t>.<body>'>), retried with backoff; "
+        "every delivery attempt is recorded in the job's deliveries.",
+    )
 
 
 class BatchSpec(BaseModel):
@@ -129,6 +137,10 @@ class JobView(BaseModel):
     curves: list[str] = Field(default_factory=list)
     artifacts: list[str] = Field(default_factory=list)
     links: dict[str, str] = Field(default_factory=dict)
+    callback_url: str | None = Field(None, description="Where the finished job is posted (webhook).")
+    deliveries: list[dict[str, Any]] | None = Field(
+        None, description="The webhook's delivery attempts: attempt, at, status_code, ok, error."
+    )
 
 
 class JobPage(BaseModel):

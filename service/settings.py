@@ -49,6 +49,9 @@ class Settings(BaseSettings):
     worker_ttl_s: int = Field(60, ge=15, validation_alias="SYSID_WORKER_TTL_S")
     worker_warmup: bool = Field(True, validation_alias="SYSID_WORKER_WARMUP")
 
+    # webhooks (worker/webhooks.py): HMAC-SHA256 key of the signature header; empty = deliveries unsigned
+    webhook_secret: str = Field("", validation_alias="SYSID_WEBHOOK_SECRET", repr=False)
+
     # retention (0 = keep until the client deletes it)
     job_retention_days: float = Field(30.0, ge=0, validation_alias="SYSID_JOB_RETENTION_DAYS")
 

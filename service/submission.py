@@ -237,7 +237,8 @@ def _unjsonable(value: Any, loc: list[Any], depth: int = 0) -> list[dict[str, An
 
 def _fingerprint(spec: JobSpec) -> str:
     body = spec.model_dump(mode="json")
-    for key in ("validation_record_id", "validation"):  # unset: the same fingerprint as before they existed
+    # unset: the same fingerprint as before they existed
+    for key in ("validation_record_id", "validation", "callback_url"):
         if body.get(key) is None:
             body.pop(key, None)
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
@@ -279,6 +280,8 @@ def _job_doc(
     )
     if plan is not None:
         doc["validation"] = plan
+    if spec.callback_url is not None:  # worker/webhooks.py posts the finished job there
+        doc["callback_url"] = spec.callback_url
     return doc
 
 
