@@ -91,6 +91,10 @@ NOISE_SHARE = 1.0
 # says nothing (S2z noise-free: the true order's rise is ~1e-5 of the largest term but 1-2x the objective;
 # a real term's is > 0.1). The paper's a_3, the smallest real term tested, rises by 6e-3.
 INTEGRATION_FLOOR = 1e-4
+# ... and never when the rise exceeds this share of the largest term (a model that fits poorly at every
+# order -- e.g. the wrong sign constraints -- would otherwise step down to a static one). True orders rise
+# by < 1 % at 10 % output noise and 4 % on the raw CascadedTanks record; one term less by > 14 %.
+TERM_SHARE = 0.05
 DETRENDS = ("auto", "mean", "initial", "none")
 # detrend="initial" subtracts the mean of this many first samples (the level the record starts from).
 INITIAL_SAMPLES = 5
@@ -269,7 +273,7 @@ def _detect_order(
         rise = max(float(fits[(nc, rc)].objective) - s_over, 0.0)
         vs_term = rise / scale if scale > 0 else float("inf")
         vs_obj = rise / s_over if s_over > 0 else (0.0 if rise == 0 else float("inf"))
-        ok = vs_term <= zero_tol and (vs_obj <= NOISE_SHARE or vs_term <= INTEGRATION_FLOOR)
+        ok = vs_term <= INTEGRATION_FLOOR or (vs_obj <= NOISE_SHARE and vs_term <= TERM_SHARE)
         tests.append(
             {
                 "n": nc,
@@ -575,8 +579,8 @@ def required_samples(p: int, q: int, initial_conditions: str = "zero") -> int:
     ----------
     p, q : int
         Assumed orders.
-    initial_conditions : {"zero", "estimate"}
-        ``"estimate"`` adds p unknowns.
+    initial_conditions : {"zero", "estimate", "auto"}
+        ``"estimate"`` adds p unknowns (``"auto"`` estimates them only where the record allows).
 
     Returns
     -------
@@ -632,6 +636,30 @@ def _near_cancelling(poles: np.ndarray, zeros: np.ndarray) -> list[tuple[complex
             if abs(pole - z) <= CANCEL_SHARE * max(abs(pole), abs(z)):
                 pairs.append((complex(pole), complex(z)))
     return pairs
+
+
+def _sound(refit: LpRefit) -> bool:
+    """A refit that can be the answer: stable, simulable, no near-cancelling pole-zero pair."""
+    return refit.stable and np.isfinite(refit.fit_percent) and not _near_cancelling(refit.poles, refit.zeros)
+
+
+def _sound_lower_order(
+    data: _CtData, fits: dict[tuple[int, int], Any], n: int, r: int, u: np.ndarray, y: np.ndarray,
+    t: np.ndarray, lam: float,
+) -> tuple[tuple[int, int], Any, LpRefit, np.ndarray] | None:
+    """Rule 3: when the refit at the detected (n, r) is not sound (:func:`_sound`), the lower proper
+    order (n' <= n, r' <= min(r, n'), n' >= 1) with the least objective on the order tests' rows whose
+    refit is sound; ``None`` if there is none."""
+    cands = [(nc, rc) for nc in range(1, n + 1) for rc in range(min(r, nc) + 1) if (nc, rc) != (n, r)]
+    for nc, rc in cands:
+        if (nc, rc) not in fits:
+            fits[(nc, rc)] = _fit_ct(data, nc, rc, same_rows=True)
+    for nc, rc in sorted(cands, key=lambda c: float(fits[c].objective)):
+        fit = fits[(nc, rc)] if lam > 0 else _fit_ct(data, nc, rc)
+        ref, y_sim = _refit_ct(fit, u, y, t, lam)
+        if _sound(ref):
+            return (nc, rc), fit, ref, y_sim
+    return None
 
 
 def _warnings(
@@ -708,7 +736,7 @@ def lp_check(
     b0: float = 1.0,
     nonnegative: bool = False,
     integration: str = "spline",
-    initial_conditions: str = "zero",
+    initial_conditions: str = "auto",
     zero_tol: float = 0.01,
     refit: bool = True,
     domain: str = "continuous",
@@ -792,7 +820,7 @@ def lp_check(
             "the integrated equation would need derivatives of u"
         )
     integration = choice("integration", integration, INTEGRATION_RULES)
-    initial_conditions = choice("initial_conditions", initial_conditions, ("zero", "estimate"))
+    initial_conditions = choice("initial_conditions", initial_conditions, ("auto", "zero", "estimate"))
     filter = choice("filter", filter, FILTERS)
     detrend = choice("detrend", detrend, DETRENDS)
     nonnegative = boolean("nonnegative", nonnegative)
@@ -810,8 +838,16 @@ def lp_check(
         raise ValueError("u is zero everywhere: the input does not excite the system")
     t = dt * np.arange(N)
     y_raw = y
+    fallback_from = None
     detrend, u_off, y_off = _offsets(u, y, detrend, initial_conditions == "estimate")
     u, y = u - u_off, y - y_off
+    path = None
+    if domain == "continuous":
+        path = filter if filter != "auto" else ("integral" if N <= AUTO_INTEGRAL_MAX_SAMPLES else "svf")
+    if initial_conditions == "auto":
+        # plain integration from t = 0 needs the initial state; the SVF forgets it within its memory
+        free = path == "integral" and not _at_rest(y) and required_samples(p, q, "estimate") <= N
+        initial_conditions = "estimate" if free else "zero"
     if not np.any(u):
         raise ValueError(f"u is zero after detrend={detrend!r}: the input does not excite the system")
 
@@ -830,13 +866,11 @@ def lp_check(
         # the refit on every row its lags allow (the order tests used the over-parameterised rows)
         fit_final = _fit_dt(u, y, n, r, nonnegative) if refit else over
         ref_obj, y_sim = _refit_dt(fit_final, u, y, dt)
-        path = None
         labels = [f"a{i}" for i in range(0, p + 1)] + [f"b{j}" for j in range(q + 1)]
         a_slot = slice(0, fit_final.a.size)  # labels a0 .. ap: the refit's a fills the first slots
         integration_used, bw, ic_terms = None, None, None
         relative_a = np.concatenate([[1.0], over.rel_a[::-1]])
     else:
-        path = filter if filter != "auto" else ("integral" if N <= AUTO_INTEGRAL_MAX_SAMPLES else "svf")
         bw, lam = _filter_bandwidth(path, bandwidth_hz, y, dt)
         report(0.1, f"filtering the record ({path})")
         data = _ct_data(u, y, dt, p, lam, integration, b0, initial_conditions == "estimate", nonnegative)
@@ -851,6 +885,11 @@ def lp_check(
         reuse = fits.get((n, r)) if lam > 0 else (over if (n, r) == (p, q) else None)
         fit_final = (reuse or _fit_ct(data, n, r)) if refit else over
         ref_obj, y_sim = _refit_ct(fit_final, u, y, t, lam)
+        if refit and (n, r) != (0, 0) and not _sound(ref_obj):
+            fallback = _sound_lower_order(data, fits, n, r, u, y, t, lam)
+            if fallback is not None:
+                fallback_from = (n, r)
+                (n, r), fit_final, ref_obj, y_sim = fallback
         labels = [f"a{i}" for i in range(p, -1, -1)] + [f"b{j}" for j in range(q + 1)]
         a_slot = slice(p + 1 - fit_final.a.size, p + 1)  # labels ap .. a0: the refit's a fills the last
         integration_used, ic_terms = integration, over.gamma
@@ -859,6 +898,13 @@ def lp_check(
     notes = _warnings(
         ref_obj, n, r, too_low, domain, detrend, path, initial_conditions, y, y_raw, y_off, refit
     )
+    if fallback_from is not None:
+        notes.insert(
+            0,
+            f"the refit at the order the objective test found, (n, r) = {fallback_from}, is unstable or "
+            f"has a near-cancelling pole-zero pair; the best-fitting sound lower order ({n}, {r}) is "
+            "reported (the data do not support the higher one)",
+        )
     over_vec = np.concatenate([over.a, over.b])
     ref_vec = np.zeros_like(over_vec)
     ref_vec[a_slot] = fit_final.a

@@ -29,8 +29,12 @@ class LpCheckParams(KindParams):
         "spline",
         description="Exact integration of the cubic spline through the samples, or the trapezoid rule.",
     )
-    initial_conditions: Literal["zero", "estimate"] = Field(
-        "zero", description="estimate: free terms for unknown initial states (records not at rest)."
+    initial_conditions: Literal["auto", "zero", "estimate"] = Field(
+        "auto",
+        description=(
+            "estimate: free terms for unknown initial states (records not at rest); auto: estimate them"
+            " on the plain-integration path when the (detrended) record does not start at rest."
+        ),
     )
     zero_tol: float = Field(
         0.01,

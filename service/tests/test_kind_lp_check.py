@@ -45,7 +45,7 @@ def test_params_defaults_are_the_library_defaults():
         "b0": 1.0,
         "nonnegative": False,
         "integration": "spline",
-        "initial_conditions": "zero",
+        "initial_conditions": "auto",
         "zero_tol": 0.01,
         "refit": True,
         "domain": "continuous",

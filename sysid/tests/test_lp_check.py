@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import sys
 from math import factorial
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -212,7 +213,9 @@ def test_order_tests_objective_rise_is_bounded_by_the_dropped_terms():
     for t in res.order_tests:
         bound = rel_a[: 4 - t["n"]].sum() + rel_b[t["r"] + 1 :].sum()
         assert 0 <= t["rise_vs_largest_term"] <= bound + 1e-9
-        ok = t["rise_vs_largest_term"] <= res.zero_tol and t["rise_vs_objective"] <= _lp.NOISE_SHARE
+        rise_obj, rise_term = t["rise_vs_objective"], t["rise_vs_largest_term"]
+        small = rise_obj <= _lp.NOISE_SHARE and rise_term <= _lp.TERM_SHARE
+        ok = rise_term <= _lp.INTEGRATION_FLOOR or small
         assert t["zero"] is ok
     # the refit is the accepted candidate (2, 1), and its objective is an independent LAD solve's
     (t21,) = [t for t in res.order_tests if (t["n"], t["r"]) == (2, 1)]
@@ -237,9 +240,9 @@ def test_paper_a3_is_small_but_not_noise():
 def test_not_at_rest_estimate_within_3_percent_zero_is_not():
     u, y = _record(N=500, seed=0, x0=[0.3, -0.2])
     yn = _noisy(y, 0.01, seed=7)
-    zero = lp_check(u, yn, dt=0.02, p=2, q=1, b0=B0, filter="svf", detrend="none")
+    zero = lp_check(u, yn, dt=0.02, p=2, q=1, b0=B0, filter="svf", detrend="none", initial_conditions="zero")
     est = lp_check(u, yn, dt=0.02, p=2, q=1, b0=B0, filter="svf", initial_conditions="estimate")
-    assert _max_rel_err(zero.refit.a, zero.refit.b, A_TRUE, _b_true()) > 0.03
+    assert _max_rel_err(zero.a, zero.b, A_TRUE, _b_true()) > 0.03  # the (2, 1) fit itself
     assert _max_rel_err(est.refit.a, est.refit.b, A_TRUE, _b_true()) < 0.03
     assert est.initial_condition_terms is not None and est.initial_condition_terms.size == 2
     assert est.refit.fit_percent > zero.refit.fit_percent
@@ -248,7 +251,7 @@ def test_not_at_rest_estimate_within_3_percent_zero_is_not():
 def test_not_at_rest_plain_integration_noise_free():
     u, y = _record(N=300, seed=0, x0=[0.3, -0.2])
     est = lp_check(u, y, dt=0.02, p=2, q=1, b0=B0, initial_conditions="estimate")
-    zero = lp_check(u, y, dt=0.02, p=2, q=1, b0=B0, detrend="none")
+    zero = lp_check(u, y, dt=0.02, p=2, q=1, b0=B0, detrend="none", initial_conditions="zero")
     assert est.filter == "integral" and est.detrend == "none"
     assert _max_rel_err(est.refit.a, est.refit.b, A_TRUE, _b_true()) < 1e-3
     assert np.max(np.abs(zero.a / A_TRUE - 1)) > 0.5
@@ -531,7 +534,6 @@ if __name__ == "__main__":
 
 def _orders_bench():
     import importlib.util
-    from pathlib import Path
 
     path = Path(__file__).resolve().parents[2] / "bench" / "lp_check_orders.py"
     spec = importlib.util.spec_from_file_location("lp_check_orders", path)
@@ -565,8 +567,6 @@ def test_order_too_low_means_raising_p_and_q_finds_the_order():
 
 
 def _daisy(name):
-    from pathlib import Path
-
     root = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
     return np.loadtxt(root / "daisy" / f"{name}.dat")
 
@@ -602,3 +602,26 @@ def test_progress_reports_every_order_test(domain):
     tests = [s for _, s in seen if s.startswith("testing order")]
     assert len(tests) == len(res.order_tests) >= 1  # one report per LP solved for the zero test
     assert seen[-1][1].startswith("refitting at the detected order")
+
+
+def test_heating_system_short_record_is_first_order():
+    # 400 samples: plain integration; the record starts in a transient (not at rest), so auto detrends by
+    # the mean and estimates the initial state. Reference: OE(1) converted to continuous time, -0.0159.
+    h = _daisy("heating_system")
+    res = lp_check(h[:400, 1], h[:400, 2], dt=2.0, p=3, q=1)
+    assert res.filter == "integral" and res.initial_conditions == "estimate"
+    assert res.detected_order["n"] == 1 and res.refit.stable
+    assert res.refit.poles[0].real == pytest.approx(-0.0159, rel=0.1)
+    assert res.refit.fit_percent > 80
+
+
+def test_cascaded_tanks_raw_offsets_do_not_become_dynamics():
+    root = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "benchmarks"
+    d = np.genfromtxt(root / "dataBenchmark.csv", delimiter=",", skip_header=1, usecols=(0, 2))
+    res = lp_check(d[:, 0], d[:, 1], dt=4.0, p=4, q=2)
+    assert res.detrend == "mean" and res.detected_order in ({"n": 2, "r": 0}, {"n": 2, "r": 1})
+    assert np.all(np.abs(res.refit.poles.imag) == 0) and res.refit.stable
+    assert res.refit.dc_gain == pytest.approx(4.8, rel=0.1)
+    assert res.refit.fit_percent > 65 and res.warnings == ()
+    raw = lp_check(d[:, 0], d[:, 1], dt=4.0, p=4, q=2, detrend="none")
+    assert any("does not start at rest" in w for w in raw.warnings)
