@@ -113,7 +113,13 @@ SVF_EXTRA_ORDER = 1
 
 @dataclass(frozen=True)
 class LpRefit:
-    """The re-fit at the detected order (``LpCheckResult.refit``)."""
+    """The re-fit at the detected order (``LpCheckResult.refit``).
+
+    Continuous domain: ``a`` = a_n .. a_0 (descending powers of s), ``b`` = b_0 .. b_r (ascending), the
+    model ``B(s) / A(s)``; discrete domain (``dt`` set): ``a`` = 1, a_1 .. a_n and ``b`` = b_0 .. b_r in
+    powers of ``z^-1``. :meth:`to_scipy` exports it, :meth:`step_response` / :meth:`impulse_response`
+    simulate it (of the detrended signals: add ``LpCheckResult.offsets`` back for the record's levels).
+    """
 
     a: np.ndarray
     b: np.ndarray
@@ -124,6 +130,72 @@ class LpRefit:
     modes: list[Mode]
     fit_percent: float
     stable: bool
+    dt: float | None = None
+
+    def to_scipy(self) -> signal.lti | signal.dlti:
+        """The model as a ``scipy.signal.lti`` (continuous) or ``scipy.signal.dlti`` (discrete, ``dt``)
+        transfer function.
+
+        Returns
+        -------
+        scipy.signal.lti or scipy.signal.dlti
+            ``B(s) / A(s)`` (numerator in descending powers of s), or ``B(z^-1) / A(z^-1)`` written in
+            positive powers of ``z``.
+
+        Raises
+        ------
+        ValueError
+            For an improper continuous model (numerator degree above the denominator's) or ``a_n = 0``.
+        """
+        if self.dt is None:
+            num = np.trim_zeros(self.b[::-1], "f")
+            if self.a[0] == 0 or num.size > self.a.size:
+                raise ValueError(
+                    f"the model is improper (numerator degree {num.size - 1} > denominator degree "
+                    f"{self.a.size - 1}, or a_n = 0): scipy.signal.lti cannot represent it"
+                )
+            return signal.lti(num if num.size else [0.0], self.a)
+        L = max(self.a.size, self.b.size)
+        num = np.concatenate([self.b, np.zeros(L - self.b.size)])
+        den = np.concatenate([self.a, np.zeros(L - self.a.size)])
+        return signal.dlti(num, den, dt=self.dt)
+
+    def step_response(self, t: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """Unit-step response from rest.
+
+        Parameters
+        ----------
+        t : array_like or int, optional
+            Continuous: the times (s; default: scipy's choice). Discrete: the number of samples (default
+            100).
+
+        Returns
+        -------
+        t, y : ndarray
+        """
+        sys = self.to_scipy()
+        if self.dt is None:
+            return signal.step(sys, T=t)
+        tk, (yk,) = signal.dstep(sys, n=100 if t is None else integer("t", t, minimum=1))
+        return tk, yk[:, 0]
+
+    def impulse_response(self, t: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """Unit-impulse response from rest (discrete: the response to a unit pulse at k = 0).
+
+        Parameters
+        ----------
+        t : array_like or int, optional
+            As for :meth:`step_response`.
+
+        Returns
+        -------
+        t, y : ndarray
+        """
+        sys = self.to_scipy()
+        if self.dt is None:
+            return signal.impulse(sys, T=t)
+        tk, (yk,) = signal.dimpulse(sys, n=100 if t is None else integer("t", t, minimum=1))
+        return tk, yk[:, 0]
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready refit: coefficients, poles, zeros, modes, fit (NaN -> None)."""
@@ -495,6 +567,7 @@ def _refit_summary(
         modes=modes_from_poles(poles, dt),
         fit_percent=_fit_percent(y, y_sim),
         stable=stable,
+        dt=dt,
     )
 
 def _refit_ct(

@@ -625,3 +625,26 @@ def test_cascaded_tanks_raw_offsets_do_not_become_dynamics():
     assert res.refit.fit_percent > 65 and res.warnings == ()
     raw = lp_check(d[:, 0], d[:, 1], dt=4.0, p=4, q=2, detrend="none")
     assert any("does not start at rest" in w for w in raw.warnings)
+
+
+def test_refit_exports_to_scipy_and_reproduces_the_simulated_curve():
+    u, y = _record(N=1000, seed=3)
+    res = lp_check(u + 1.0, _noisy(y, 0.01, 4) + 2.0, dt=0.02, p=4, q=2, b0=B0)
+    sys_ = res.refit.to_scipy()
+    assert isinstance(sys_, signal.lti)
+    _, y_sim, _ = signal.lsim(sys_, u + 1.0 - res.offsets["u"], res.time)
+    np.testing.assert_allclose(y_sim + res.offsets["y"], res.simulated_output, rtol=1e-6, atol=1e-9)
+    t, ystep = res.refit.step_response(np.linspace(0, 30, 3001))
+    assert ystep[-1] == pytest.approx(res.refit.dc_gain, rel=1e-3)  # settled: the DC gain
+    _, h = res.refit.impulse_response(t)
+    from scipy.integrate import cumulative_trapezoid
+
+    np.testing.assert_allclose(cumulative_trapezoid(h, t, initial=0), ystep, atol=1e-3)  # step = int impulse
+    # discrete domain: a dlti whose dlsim is the refit's lfilter simulation
+    dres = lp_check(u, y, dt=0.02, p=2, q=1, domain="discrete")
+    dsys = dres.refit.to_scipy()
+    assert isinstance(dsys, signal.dlti) and dsys.dt == 0.02
+    _, yd = signal.dlsim(dsys, u)
+    np.testing.assert_allclose(yd[:, 0], dres.simulated_output, rtol=1e-8, atol=1e-10)
+    _, ydstep = dres.refit.step_response(50)
+    assert ydstep.shape == (50,)
