@@ -148,3 +148,31 @@ def test_lp_check_is_listed_with_its_params(api: httpx.Client) -> None:
         schema["properties"]
     )
     assert "dt" not in schema["properties"]
+
+
+def test_lp_check_two_inputs_through_http(api: httpx.Client) -> None:
+    # y = G1 u + G2 u2 (common denominator A_TRUE): G1 = B_TRUE / A, G2 = (20 - 5 s) / A
+    rec = _ct_record(seed=3)
+    rng = np.random.default_rng(33)
+    n, dt, fine = len(rec["channels"]["u"]), rec["dt"], 10
+    tf = np.arange(n * fine) * dt / fine
+    bb, aa = signal.butter(4, 3.0, fs=fine / dt)
+    u2f = signal.lfilter(bb, aa, rng.standard_normal(tf.size))
+    y2 = signal.lsim(([-5.0, 20.0], A_TRUE), u2f, tf)[1][::fine]
+    rec["name"] = "ct2-two-inputs"
+    rec["channels"]["u2"] = u2f[::fine].tolist()
+    rec["channels"]["y"] = (np.array(rec["channels"]["y"]) + y2).tolist()
+    up = upload_json(api, rec)
+    params = {"p": 4, "q": [2, 2], "b0": float(WN**2)}
+    job = submit(api, up["id"], kind="lp_check", params=params, inputs=["u", "u2"])
+    done = wait_for(api, job["id"], timeout=180)
+    assert done["status"] == "succeeded", done
+    doc = api.get(f"/v1/jobs/{job['id']}/result").json()
+    assert doc["detected_order"] == {"n": 2, "r": [1, 1]} and doc["b0"] == [WN**2, None]
+    np.testing.assert_allclose(doc["refit"]["a"], A_TRUE, rtol=0.02)
+    np.testing.assert_allclose(doc["refit"]["b"][0], B_TRUE, rtol=0.02)
+    np.testing.assert_allclose(doc["refit"]["b"][1], [20.0, -5.0], rtol=0.03)
+    assert doc["warnings"] == [] and doc["detrend"] == "none"
+    bad = {"kind": "lp_check", "record_id": up["id"], "inputs": ["u", "u2"], "outputs": ["y"],
+           "params": {"p": 4, "q": [2, 2, 2]}}
+    assert_problem(api.post("/v1/jobs", json=bad), 422, "q holds 3 values for 2 inputs")

@@ -46,6 +46,8 @@ and ``b = [b_0..b_q]`` (DESIGN.md's discrete convention; ``b0`` is estimated, th
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -54,7 +56,8 @@ import numpy as np
 from scipy import signal
 
 from sysid._jsonable import jsonable
-from sysid._validation import boolean, choice, integer, number, siso_record, varying
+from sysid._validation import boolean, choice, integer, number, signal_2d, varying
+from sysid._validation import signal as signal_
 from sysid.arx import regressor_matrix, simulation_fit_percent
 from sysid.integral_filters import (
     INTEGRATION_RULES,
@@ -132,15 +135,15 @@ class LpRefit:
     stable: bool
     dt: float | None = None
 
-    def to_scipy(self) -> signal.lti | signal.dlti:
+    def to_scipy(self) -> signal.lti | signal.dlti | list[signal.lti]:
         """The model as a ``scipy.signal.lti`` (continuous) or ``scipy.signal.dlti`` (discrete, ``dt``)
         transfer function.
 
         Returns
         -------
-        scipy.signal.lti or scipy.signal.dlti
-            ``B(s) / A(s)`` (numerator in descending powers of s), or ``B(z^-1) / A(z^-1)`` written in
-            positive powers of ``z``.
+        scipy.signal.lti or scipy.signal.dlti or list of scipy.signal.lti
+            ``B(s) / A(s)`` (numerator in descending powers of s; one per input for several inputs), or
+            ``B(z^-1) / A(z^-1)`` written in positive powers of ``z``.
 
         Raises
         ------
@@ -148,6 +151,9 @@ class LpRefit:
             For an improper continuous model (numerator degree above the denominator's) or ``a_n = 0``.
         """
         if self.dt is None:
+            if isinstance(self.b, list):
+                pairs = zip(self.b, self.zeros, strict=True)
+                return [dataclasses.replace(self, b=b, zeros=z).to_scipy() for b, z in pairs]
             num = np.trim_zeros(self.b[::-1], "f")
             if self.a[0] == 0 or num.size > self.a.size:
                 raise ValueError(
@@ -175,7 +181,7 @@ class LpRefit:
         """
         sys = self.to_scipy()
         if self.dt is None:
-            return signal.step(sys, T=t)
+            return _per_input(signal.step, sys, t)
         tk, (yk,) = signal.dstep(sys, n=100 if t is None else integer("t", t, minimum=1))
         return tk, yk[:, 0]
 
@@ -193,7 +199,7 @@ class LpRefit:
         """
         sys = self.to_scipy()
         if self.dt is None:
-            return signal.impulse(sys, T=t)
+            return _per_input(signal.impulse, sys, t)
         tk, (yk,) = signal.dimpulse(sys, n=100 if t is None else integer("t", t, minimum=1))
         return tk, yk[:, 0]
 
@@ -212,6 +218,14 @@ class LpRefit:
                 "stable": self.stable,
             }
         )
+
+
+def _per_input(response: Callable, sys: Any, t: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``scipy.signal.step``/``impulse`` of one lti, or of several on one time grid (columns)."""
+    if not isinstance(sys, list):
+        return response(sys, T=t)
+    tt, first = response(sys[0], T=t)
+    return tt, np.column_stack([first] + [response(si, T=tt)[1] for si in sys[1:]])
 
 
 @dataclass(frozen=True)
@@ -239,8 +253,8 @@ class LpCheckResult:
     order_too_low: bool
     refit: LpRefit | None
     p: int
-    q: int
-    b0: float
+    q: Any  # int, or one per input
+    b0: Any  # float, or one per input (None: estimated)
     nonnegative: bool
     integration: str | None
     filter: str | None
@@ -318,8 +332,9 @@ def _top_order(rel_desc: np.ndarray, top: int, zero_tol: float, floor: int) -> i
 
 
 def _detect_order(
-    over: Any, fit: Callable[[int, int], Any], p: int, q: int, zero_tol: float, proper: bool
-) -> tuple[int, int, list[dict[str, Any]], dict[tuple[int, int], Any]]:
+    over: Any, fit: Callable[[int, tuple[int, ...]], Any], p: int, q: tuple[int, ...], zero_tol: float,
+    proper: bool,
+) -> tuple[int, tuple[int, ...], list[dict[str, Any]], dict[tuple[int, tuple[int, ...]], Any]]:
     """Detected order (n, r) by the two zero rules (module docstring, "Zero test").
 
     ``over`` is the over-parameterised fit, ``fit(n, r)`` fits a candidate order on the same equation
@@ -331,15 +346,15 @@ def _detect_order(
     solved, by order.
     """
     n = _top_order(over.rel_a, p, zero_tol, floor=0)
-    r = _top_order(over.rel_b[::-1], q, zero_tol, floor=0)
+    r = tuple(_top_order(rb[::-1], qi, zero_tol, floor=0) for rb, qi in zip(over.rel_b, q, strict=True))
     if proper:
-        n = max(n, r)
-    fits: dict[tuple[int, int], Any] = {(p, q): over}
+        n = max(n, *r)
+    fits: dict[tuple[int, tuple[int, ...]], Any] = {(p, q): over}
     tests: list[dict[str, Any]] = []
     s_over = float(over.objective)
     scale = float(over.rows) * float(over.largest_term)
 
-    def as_good(nc: int, rc: int) -> bool:
+    def as_good(nc: int, rc: tuple[int, ...]) -> bool:
         if (nc, rc) not in fits:
             fits[(nc, rc)] = fit(nc, rc)
         rise = max(float(fits[(nc, rc)].objective) - s_over, 0.0)
@@ -349,7 +364,7 @@ def _detect_order(
         tests.append(
             {
                 "n": nc,
-                "r": rc,
+                "r": rc[0] if len(rc) == 1 else list(rc),
                 "objective": float(fits[(nc, rc)].objective),
                 "rise_vs_largest_term": vs_term,
                 "rise_vs_objective": vs_obj,
@@ -358,19 +373,23 @@ def _detect_order(
         )
         return ok
 
+    def lower(rc: tuple[int, ...], i: int) -> tuple[int, ...]:
+        return rc[:i] + (rc[i] - 1,) + rc[i + 1 :]
+
     moved, failed = True, set()
     while moved:
         moved = False
-        while n > (r if proper else 0) and (n - 1, r) not in failed:
+        while n > (max(r) if proper else 0) and (n - 1, r) not in failed:
             if not as_good(n - 1, r):
                 failed.add((n - 1, r))
                 break
             n, moved = n - 1, True
-        while r > 0 and (n, r - 1) not in failed:
-            if not as_good(n, r - 1):
-                failed.add((n, r - 1))
-                break
-            r, moved = r - 1, True
+        for i in range(len(r)):
+            while r[i] > 0 and (n, lower(r, i)) not in failed:
+                if not as_good(n, lower(r, i)):
+                    failed.add((n, lower(r, i)))
+                    break
+                r, moved = lower(r, i), True
     return n, r, tests, fits
 
 
@@ -386,11 +405,11 @@ def _fit_percent(y: np.ndarray, y_sim: np.ndarray) -> float:
 
 @dataclass
 class _CtData:
-    Zu: np.ndarray
+    Zu: list[np.ndarray]  # one cascade per input
     Zy: np.ndarray
     lam: float
     t: np.ndarray
-    b0: float
+    b0: tuple[float | None, ...]  # per input: fixed b_0, or None (estimated)
     ic: bool
     nonnegative: bool
     order: int
@@ -399,12 +418,12 @@ class _CtData:
 @dataclass
 class _CtFit:
     a: np.ndarray  # a_n .. a_0 (physical)
-    b: np.ndarray  # b_0 .. b_r (physical)
+    b: list[np.ndarray]  # per input: b_0 .. b_r (physical)
     gamma: np.ndarray | None
     objective: float
     equation_error: np.ndarray
     rel_a: np.ndarray  # a_n .. a_0
-    rel_b: np.ndarray  # b_0 .. b_r
+    rel_b: list[np.ndarray]  # per input: b_0 .. b_r
     P: int
     solver: dict[str, Any]
     largest_term: float  # mean |.| of the largest term (b_0's included): the zero test's reference
@@ -418,19 +437,20 @@ def _ct_data(
     p: int,
     lam: float,
     integration: str,
-    b0: float,
+    b0: Any,
     ic: bool,
     nonnegative: bool,
 ) -> _CtData:
     """Filter (or integrate) u and y once; every fit of orders <= p reuses the cascades."""
     # SVF order p + 1 (see SVF_EXTRA_ORDER); plain integration p times, as in the paper.
     order = p + SVF_EXTRA_ORDER if lam > 0 else p
+    u2 = u.reshape(u.shape[0], -1)
     return _CtData(
-        Zu=cascade(u, dt, order, lam, integration),
+        Zu=[cascade(u2[:, i], dt, order, lam, integration) for i in range(u2.shape[1])],
         Zy=cascade(y, dt, order, lam, integration),
         lam=lam,
         t=dt * np.arange(y.size),
-        b0=b0,
+        b0=tuple(b0) if isinstance(b0, tuple | list) else (b0,),
         ic=ic,
         nonnegative=nonnegative,
         order=order,
@@ -438,12 +458,14 @@ def _ct_data(
 
 
 def _ct_design(
-    d: _CtData, n: int, r: int, same_rows: bool = False
+    d: _CtData, n: int, r: Any, same_rows: bool = False
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
-    """The LP's matrix for ``sum_{i<=n} a_i y^(i) = sum_{j<=r} b_j u^(j)`` through the order-P filter.
+    """The LP's matrix for ``sum_{i<=n} a_i y^(i) = sum_k sum_{j<=r_k} b_kj u_k^(j)`` through the order-P
+    filter (``r``: one order per input, or an int for one input).
 
-    Returns ``X`` (columns ``a~_n .. a~_0, b~_1 .. b~_r``, then initial-condition terms), the target
-    ``b_0 u_f``, the non-negativity mask, the number of model columns and the filter order P.
+    Returns ``X`` (columns ``a~_n .. a~_0``, then per input ``b~_1 .. b~_r`` -- from ``b~_0`` for an
+    input whose b_0 is estimated -- then initial-condition terms), the target ``sum_k b_k0 u_k,f`` over
+    the inputs with a fixed b_0, the non-negativity mask, the number of model columns and the order P.
 
     P is the filter (integration) order of the over-parameterised fit for the SVF -- keeping the filter
     and dropping only the zero terms: the refit then weights the equation error as the first fit did (at
@@ -454,19 +476,24 @@ def _ct_design(
     one's).
     """
     lam = d.lam
-    P = d.order if lam > 0 or same_rows else max(n, r, 1)
+    r = (r,) if isinstance(r, int) else tuple(r)
+    top = max(n, *r, 1)
+    P = d.order if lam > 0 or same_rows else top
     Dy = filtered_derivatives(d.Zy, lam, P, n)
-    Du = filtered_derivatives(d.Zu, lam, P, r)
-    cols = [Dy[i] for i in range(n, -1, -1)] + [-Du[j] for j in range(1, r + 1)]
+    cols = [Dy[i] for i in range(n, -1, -1)]
+    target = np.zeros(d.Zy.shape[1])
+    for Zu, rk, b0 in zip(d.Zu, r, d.b0, strict=True):
+        Du = filtered_derivatives(Zu, lam, P, rk)
+        cols += [-Du[j] for j in range(0 if b0 is None else 1, rk + 1)]
+        if b0 is not None:
+            target += b0 * Du[0]
     n_model = len(cols)
     if d.ic:
         # A Y - B U = P_ic(s) with deg P_ic <= max(n, r) - 1; filtered by an order-P filter that is
         # spanned by the last max(n, r) of the P basis functions t^m e^(-lam t), m = P - max(n, r) .. P - 1.
         T = d.t[-1] if d.t[-1] > 0 else 1.0
-        m0 = P - max(n, r, 1)
-        cols += list(-initial_condition_columns(d.t, lam, P, T)[m0:])
+        cols += list(-initial_condition_columns(d.t, lam, P, T)[P - top :])
     X = np.column_stack(cols)
-    target = d.b0 * Du[0]
     mask = np.zeros(X.shape[1], dtype=bool)
     mask[:n_model] = d.nonnegative
     return X, target, mask, n_model, P
@@ -480,24 +507,30 @@ def _lad(X: np.ndarray, target: np.ndarray, nonnegative: Any, n: int, r: int) ->
         raise ValueError(f"LP check at orders (n={n}, r={r}): {exc}") from exc
 
 
-def _fit_ct(d: _CtData, n: int, r: int, same_rows: bool = False) -> _CtFit:
+def _fit_ct(d: _CtData, n: int, r: Any, same_rows: bool = False) -> _CtFit:
     """L1 fit of the filtered equation of orders (n, r) (see :func:`_ct_design`)."""
     lam = d.lam
     X, target, mask, n_model, P = _ct_design(d, n, r, same_rows)
     sol = _lad(X, target, mask, n, r)
     theta = sol.coef
+    r = (r,) if isinstance(r, int) else tuple(r)
     # Scaled -> physical coefficients: a_i = a~_i / lambda^i, b_j = b~_j / lambda^j (lambda > 0).
     pw_a = np.arange(n, -1, -1)
-    pw_b = np.arange(1, r + 1)
-    sa = lam**pw_a if lam > 0 else np.ones(n + 1)
-    sb = lam**pw_b if lam > 0 else np.ones(r)
-    a = theta[: n + 1] / sa
-    b = np.concatenate([[d.b0], theta[n + 1 : n_model] / sb])
+    a = theta[: n + 1] / (lam**pw_a if lam > 0 else 1.0)
     terms = np.abs(theta[:n_model]) * _size(X[:, :n_model])
-    b0_term = float(_size(target[:, None])[0])
-    ref = max(float(terms.max(initial=0.0)), b0_term) or 1.0
-    rel = terms / ref
-    rel_b = np.concatenate([[b0_term / ref], rel[n + 1 :]])
+    # the fixed b_0 terms' sizes (the target's parts)
+    fixed = [abs(b0) * float(np.mean(np.abs(filtered_derivatives(Zu, lam, P, 0)[0]))) if b0 is not None
+             else None for Zu, b0 in zip(d.Zu, d.b0, strict=True)]
+    ref = max(float(terms.max(initial=0.0)), *[f for f in fixed if f is not None]) or 1.0
+    b, rel_b, k = [], [], n + 1
+    for rk, b0, f in zip(r, d.b0, fixed, strict=True):
+        j0 = 0 if b0 is None else 1
+        pw_b = np.arange(j0, rk + 1)
+        bk = theta[k : k + pw_b.size] / (lam**pw_b if lam > 0 else 1.0)
+        rk_rel = terms[k : k + pw_b.size] / ref
+        b.append(bk if b0 is None else np.concatenate([[b0], bk]))
+        rel_b.append(rk_rel if b0 is None else np.concatenate([[f / ref], rk_rel]))
+        k += pw_b.size
     gamma = theta[n_model:] if d.ic else None
     return _CtFit(
         a=a,
@@ -505,7 +538,7 @@ def _fit_ct(d: _CtData, n: int, r: int, same_rows: bool = False) -> _CtFit:
         gamma=gamma,
         objective=sol.objective,
         equation_error=-sol.residual,
-        rel_a=rel[: n + 1],
+        rel_a=terms[: n + 1] / ref,
         rel_b=rel_b,
         P=P,
         solver={"method": sol.method, "lp_rows": sol.lp_rows, "rounds": sol.rounds},
@@ -540,12 +573,14 @@ def _free_response(fit: _CtFit, lam: float, t: np.ndarray) -> np.ndarray:
 
 
 def _simulate_ct(fit: _CtFit, u: np.ndarray, t: np.ndarray, lam: float) -> np.ndarray:
-    a, b = fit.a, fit.b
-    n, r = a.size - 1, b.size - 1
-    if n < r or a[0] == 0 or not np.all(np.isfinite(a)):
+    a = fit.a
+    n, u2 = a.size - 1, u.reshape(u.shape[0], -1)
+    if any(b.size - 1 > n for b in fit.b) or a[0] == 0 or not np.all(np.isfinite(a)):
         return np.full_like(t, np.nan)
     with np.errstate(all="ignore"):
-        _, y_sim, _ = signal.lsim((b[::-1], a), u, t)
+        y_sim = np.zeros_like(t)
+        for k, b in enumerate(fit.b):
+            y_sim = y_sim + signal.lsim((b[::-1], a), u2[:, k], t)[1]
         if fit.gamma is not None:
             y_sim = y_sim + _free_response(fit, lam, t)
     return np.asarray(y_sim, dtype=float)
@@ -553,13 +588,13 @@ def _simulate_ct(fit: _CtFit, u: np.ndarray, t: np.ndarray, lam: float) -> np.nd
 
 
 def _refit_summary(
-    fit: Any, poles: np.ndarray, zeros: np.ndarray, dc: float, dt: float | None, stable: bool,
-    y: np.ndarray, y_sim: np.ndarray,
+    fit: Any, poles: np.ndarray, zeros: Any, dc: Any, dt: float | None, stable: bool,
+    y: np.ndarray, y_sim: np.ndarray, b: Any = None,
 ) -> LpRefit:
     """The refit's document part; ``dt=None`` for s-plane poles (continuous domain)."""
     return LpRefit(
         a=fit.a,
-        b=fit.b,
+        b=fit.b if b is None else b,
         objective=fit.objective,
         poles=poles,
         zeros=zeros,
@@ -573,13 +608,20 @@ def _refit_summary(
 def _refit_ct(
     fit: _CtFit, u: np.ndarray, y: np.ndarray, t: np.ndarray, lam: float
 ) -> tuple[LpRefit, np.ndarray]:
-    a, b = fit.a, fit.b
+    a = fit.a
     poles = np.roots(a) if a.size > 1 and a[0] != 0 else np.array([], dtype=complex)
-    zeros = np.roots(b[::-1]) if b.size > 1 and b[-1] != 0 else np.array([], dtype=complex)
-    dc = float(b[0] / a[-1]) if a[-1] != 0 else float("inf")
+    zeros = [np.roots(b[::-1]) if b.size > 1 and b[-1] != 0 else np.array([], dtype=complex) for b in fit.b]
+    dc = [float(b[0] / a[-1]) if a[-1] != 0 else float("inf") for b in fit.b]
     y_sim = _simulate_ct(fit, u, t, lam)
     stable = bool(poles.size == 0 or np.all(poles.real < 0))
-    return _refit_summary(fit, poles, zeros, dc, None, stable, y, y_sim), y_sim
+    one = len(fit.b) == 1
+    return (
+        _refit_summary(
+            fit, poles, zeros[0] if one else zeros, dc[0] if one else dc, None, stable, y, y_sim,
+            b=fit.b[0] if one else fit.b,
+        ),
+        y_sim,
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -593,7 +635,7 @@ class _DtFit:
     objective: float
     equation_error: np.ndarray  # aligned with samples; NaN before the first usable row
     rel_a: np.ndarray  # a_n .. a_1 (descending, for the zero scan)
-    rel_b: np.ndarray  # b_0 .. b_r
+    rel_b: list[np.ndarray]  # [b_0 .. b_r] (one input)
     solver: dict[str, Any]
     largest_term: float
     rows: int
@@ -623,7 +665,7 @@ def _fit_dt(
         objective=sol.objective,
         equation_error=e,
         rel_a=rel[:n][::-1],
-        rel_b=rel[n:],
+        rel_b=[rel[n:]],
         solver={"method": sol.method, "lp_rows": sol.lp_rows, "rounds": sol.rounds},
         largest_term=ref,
         rows=X.shape[0],
@@ -685,19 +727,55 @@ def _at_rest(y: np.ndarray) -> bool:
 
 
 def _offsets(
-    u: np.ndarray, y: np.ndarray, detrend: str, estimate_ic: bool = False
-) -> tuple[str, float, float]:
-    """The rule applied ("auto" resolved) and the levels it removes from u and y."""
+    U: np.ndarray, y: np.ndarray, detrend: str, estimate_ic: bool = False
+) -> tuple[str, np.ndarray, float]:
+    """The rule applied ("auto" resolved) and the levels it removes from the inputs (columns of ``U``)
+    and y."""
     if detrend == "auto":
         head = slice(0, INITIAL_SAMPLES)
-        still = all(np.ptp(x[head]) <= AT_REST_SHARE * max(np.ptp(x), 1e-300) for x in (u, y))
+        chans = [*U.T, y]
+        still = all(np.ptp(x[head]) <= AT_REST_SHARE * max(np.ptp(x), 1e-300) for x in chans)
         rest = _at_rest(y) or estimate_ic
         detrend = "none" if rest else ("initial" if still else "mean")
     if detrend == "none":
-        return detrend, 0.0, 0.0
+        return detrend, np.zeros(U.shape[1]), 0.0
     if detrend == "mean":
-        return detrend, float(u.mean()), float(y.mean())
-    return detrend, float(u[:INITIAL_SAMPLES].mean()), float(y[:INITIAL_SAMPLES].mean())
+        return detrend, U.mean(axis=0), float(y.mean())
+    return detrend, U[:INITIAL_SAMPLES].mean(axis=0), float(y[:INITIAL_SAMPLES].mean())
+
+
+def _input_name(k: int, m: int) -> str:
+    return "u" if m == 1 else f"input {k} of u"
+
+
+def _order_text(n: int, r: tuple[int, ...]) -> str:
+    return f"({n}, {r[0]})" if len(r) == 1 else f"(n={n}, r={list(r)})"
+
+
+def _per_input_orders(q: Any, m: int) -> tuple[int, ...]:
+    """``q`` as one order per input: an int (the same for every input) or a sequence of m."""
+    if isinstance(q, list | tuple):
+        if len(q) != m:
+            raise ValueError(f"q must hold one order per input ({m}); got {len(q)}")
+        return tuple(integer(f"q[{k}]", qk, minimum=0, maximum=MAX_ORDER) for k, qk in enumerate(q))
+    return (integer("q", q, minimum=0, maximum=MAX_ORDER),) * m
+
+
+def _per_input_b0(b0: Any, m: int, domain: str) -> tuple[float | None, ...]:
+    """``b0`` as one fixed value (or None: estimated) per input. A number fixes the first input's b_0
+    and leaves the others' free; a sequence gives each input's (at least one fixed)."""
+    if isinstance(b0, list | tuple):
+        if len(b0) != m:
+            raise ValueError(f"b0 must hold one value (or null) per input ({m}); got {len(b0)}")
+        vals = tuple(None if v is None else number(f"b0[{k}]", v) for k, v in enumerate(b0))
+    else:
+        vals = (number("b0", b0),) + (None,) * (m - 1)
+    if domain == "continuous":
+        if all(v is None for v in vals):
+            raise ValueError("b0 must fix at least one input's b_0 (the normalisation); got only nulls")
+        if any(v == 0 for v in vals):
+            raise ValueError(f"b0 (the normalisation) must be non-zero in the continuous domain; got {b0}")
+    return vals
 
 
 def _near_cancelling(poles: np.ndarray, zeros: np.ndarray) -> list[tuple[complex, complex]]:
@@ -711,19 +789,30 @@ def _near_cancelling(poles: np.ndarray, zeros: np.ndarray) -> list[tuple[complex
     return pairs
 
 
+def _cancelling(refit: LpRefit) -> list[tuple[complex, complex]]:
+    """Near-cancelling pole-zero pairs (one input; with several a pole cancelled in one input's path
+    may be another's)."""
+    return [] if isinstance(refit.zeros, list) else _near_cancelling(refit.poles, refit.zeros)
+
+
 def _sound(refit: LpRefit) -> bool:
     """A refit that can be the answer: stable, simulable, no near-cancelling pole-zero pair."""
-    return refit.stable and np.isfinite(refit.fit_percent) and not _near_cancelling(refit.poles, refit.zeros)
+    return refit.stable and np.isfinite(refit.fit_percent) and not _cancelling(refit)
 
 
 def _sound_lower_order(
-    data: _CtData, fits: dict[tuple[int, int], Any], n: int, r: int, u: np.ndarray, y: np.ndarray,
+    data: _CtData, fits: dict[Any, Any], n: int, r: tuple[int, ...], u: np.ndarray, y: np.ndarray,
     t: np.ndarray, lam: float,
-) -> tuple[tuple[int, int], Any, LpRefit, np.ndarray] | None:
+) -> tuple[tuple[int, tuple[int, ...]], Any, LpRefit, np.ndarray] | None:
     """Rule 3: when the refit at the detected (n, r) is not sound (:func:`_sound`), the lower proper
-    order (n' <= n, r' <= min(r, n'), n' >= 1) with the least objective on the order tests' rows whose
-    refit is sound; ``None`` if there is none."""
-    cands = [(nc, rc) for nc in range(1, n + 1) for rc in range(min(r, nc) + 1) if (nc, rc) != (n, r)]
+    order (n' <= n, r'_k <= min(r_k, n'), n' >= 1) with the least objective on the order tests' rows
+    whose refit is sound; ``None`` if there is none."""
+    cands = [
+        (nc, rc)
+        for nc in range(1, n + 1)
+        for rc in itertools.product(*[range(min(rk, nc) + 1) for rk in r])
+        if (nc, rc) != (n, r)
+    ]
     for nc, rc in cands:
         if (nc, rc) not in fits:
             fits[(nc, rc)] = _fit_ct(data, nc, rc, same_rows=True)
@@ -749,11 +838,11 @@ def _warnings(
         )
     if n == 0:
         notes.append("the detected model is static (n = 0): no dynamics were found at these settings")
-    elif domain == "continuous" and r > n:
+    elif domain == "continuous" and max(r) > n:
         notes.append(f"the detected model is improper (r = {r} > n = {n}): it cannot be simulated")
     if not refit.stable:
         notes.append(f"the {what} is unstable (poles {_fmt(refit.poles[refit.poles.real >= 0])})")
-    for pole, zero in _near_cancelling(refit.poles, refit.zeros):
+    for pole, zero in _cancelling(refit):
         notes.append(
             f"the {what} has a near-cancelling pole-zero pair (pole {_fmt([pole])}, zero {_fmt([zero])}): "
             "its order is likely too high"
@@ -783,15 +872,16 @@ def _fmt(values: Any) -> str:
 
 def _counted_fits(
     report: Callable[[float, str], None], most: int
-) -> Callable[[Callable[[int, int], Any]], Callable[[int, int], Any]]:
+) -> Callable[[Callable[[int, Any], Any]], Callable[[int, Any], Any]]:
     """Wraps an order test's ``fit(n, r)`` so that each solve reports progress (0.35..0.8 over ``most``)."""
     solved = 0
 
-    def wrap(fit: Callable[[int, int], Any]) -> Callable[[int, int], Any]:
-        def run(nc: int, rc: int) -> Any:
+    def wrap(fit: Callable[[int, Any], Any]) -> Callable[[int, Any], Any]:
+        def run(nc: int, rc: Any) -> Any:
             nonlocal solved
             solved += 1
-            report(0.35 + 0.45 * min(solved / most, 1.0), f"testing order n={nc}, r={rc}")
+            shown = rc[0] if len(rc) == 1 else list(rc)
+            report(0.35 + 0.45 * min(solved / most, 1.0), f"testing order n={nc}, r={shown}")
             return fit(nc, rc)
 
         return run
@@ -882,12 +972,18 @@ def lp_check(
         For bad input (shapes, non-finite samples, orders, option names, too few samples, flat output),
         and when HiGHS cannot solve a linear program (the message names the orders and HiGHS' status).
     """
-    u, y = siso_record(u, y)
+    U = signal_2d("u", u)
+    y = signal_("y", y)
+    if y.size != U.shape[0]:
+        raise ValueError(f"y must have as many samples as u ({U.shape[0]}); got {y.size}")
+    m = U.shape[1]
     dt = number("dt", dt, minimum=0, open_low=True)
     domain = choice("domain", domain, ("continuous", "discrete"))
+    if domain == "discrete" and m > 1:
+        raise ValueError(f"the discrete domain takes one input; got {m} (use domain='continuous')")
     p = integer("p", p, minimum=1, maximum=MAX_ORDER)
-    q = integer("q", q, minimum=0, maximum=MAX_ORDER)
-    if domain == "continuous" and q > p:
+    qs = _per_input_orders(q, m)
+    if domain == "continuous" and max(qs) > p:
         raise ValueError(
             f"q must not exceed p in the continuous domain (got p={p}, q={q}): "
             "the integrated equation would need derivatives of u"
@@ -899,74 +995,82 @@ def lp_check(
     nonnegative = boolean("nonnegative", nonnegative)
     refit = boolean("refit", refit)
     zero_tol = number("zero_tol", zero_tol, minimum=0, maximum=1, open_high=True)
-    b0 = number("b0", b0)
-    if domain == "continuous" and b0 == 0:
-        raise ValueError(f"b0 (the normalisation) must be non-zero in the continuous domain; got {b0}")
+    b0s = _per_input_b0(b0, m, domain)
     N = y.size
-    need = required_samples(p, q, initial_conditions)
+    need = required_samples(p, sum(qs) + m - 1, initial_conditions)
     if need > N:
         raise ValueError(f"{N} samples are too few for p={p}, q={q}: need at least {need}")
     varying("y", y)
-    if np.ptp(u) == 0 and not np.any(u):
-        raise ValueError("u is zero everywhere: the input does not excite the system")
+    for k in range(m):
+        if not np.any(U[:, k]):
+            raise ValueError(f"{_input_name(k, m)} is zero everywhere: the input does not excite the system")
     t = dt * np.arange(N)
     y_raw = y
     fallback_from = None
-    detrend, u_off, y_off = _offsets(u, y, detrend, initial_conditions == "estimate")
-    u, y = u - u_off, y - y_off
+    detrend, u_off, y_off = _offsets(U, y, detrend, initial_conditions == "estimate")
+    U, y = U - u_off, y - y_off
     path = None
     if domain == "continuous":
         path = filter if filter != "auto" else ("integral" if N <= AUTO_INTEGRAL_MAX_SAMPLES else "svf")
     if initial_conditions == "auto":
         # plain integration from t = 0 needs the initial state; the SVF forgets it within its memory
-        free = path == "integral" and not _at_rest(y) and required_samples(p, q, "estimate") <= N
+        free = path == "integral" and not _at_rest(y) and required_samples(p, sum(qs), "estimate") <= N
         initial_conditions = "estimate" if free else "zero"
-    if not np.any(u):
-        raise ValueError(f"u is zero after detrend={detrend!r}: the input does not excite the system")
+    for k in range(m):
+        if not np.any(U[:, k]):
+            raise ValueError(
+                f"{_input_name(k, m)} is zero after detrend={detrend!r}: the input does not excite the system"
+            )
 
     report = progress or (lambda fraction, stage: None)
-    tested = _counted_fits(report, p + q + 2)  # at most p + q steps down and one failed try per side
+    tested = _counted_fits(report, p + sum(qs) + 1 + m)  # p + sum(q) steps down, one failed try per side
     if domain == "discrete":
+        u1 = U[:, 0]
         report(0.2, f"solving the over-parameterised LP (p={p}, q={q})")
-        over = _fit_dt(u, y, p, q, nonnegative)
-        m_over = max(p, q)
+        over = _fit_dt(u1, y, p, qs[0], nonnegative)
+        m_over = max(p, qs[0])
         n, r, tests, _ = _detect_order(
-            over, tested(lambda nc, rc: _fit_dt(u, y, nc, rc, nonnegative, first_row=m_over)), p, q,
+            over, tested(lambda nc, rc: _fit_dt(u1, y, nc, rc[0], nonnegative, first_row=m_over)), p, qs,
             zero_tol, proper=False,
         )
-        too_low = bool(n == p or r == q)
-        report(0.85, f"refitting at the detected order (n={n}, r={r})")
+        too_low = bool(n == p or r[0] == qs[0])
+        report(0.85, f"refitting at the detected order {_order_text(n, r)}")
         # the refit on every row its lags allow (the order tests used the over-parameterised rows)
-        fit_final = _fit_dt(u, y, n, r, nonnegative) if refit else over
-        ref_obj, y_sim = _refit_dt(fit_final, u, y, dt)
-        labels = [f"a{i}" for i in range(0, p + 1)] + [f"b{j}" for j in range(q + 1)]
+        fit_final = _fit_dt(u1, y, n, r[0], nonnegative) if refit else over
+        ref_obj, y_sim = _refit_dt(fit_final, u1, y, dt)
+        labels = [f"a{i}" for i in range(0, p + 1)] + [f"b{j}" for j in range(qs[0] + 1)]
         a_slot = slice(0, fit_final.a.size)  # labels a0 .. ap: the refit's a fills the first slots
         integration_used, bw, ic_terms = None, None, None
         relative_a = np.concatenate([[1.0], over.rel_a[::-1]])
+        over_b, final_b = [over.b], [fit_final.b]
     else:
         bw, lam = _filter_bandwidth(path, bandwidth_hz, y, dt)
         report(0.1, f"filtering the record ({path})")
-        data = _ct_data(u, y, dt, p, lam, integration, b0, initial_conditions == "estimate", nonnegative)
+        data = _ct_data(U, y, dt, p, lam, integration, b0s, initial_conditions == "estimate", nonnegative)
         report(0.2, f"solving the over-parameterised LP (p={p}, q={q})")
-        over = _fit_ct(data, p, q)
+        over = _fit_ct(data, p, qs)
         n, r, tests, fits = _detect_order(
-            over, tested(lambda nc, rc: _fit_ct(data, nc, rc, same_rows=True)), p, q, zero_tol, proper=True
+            over, tested(lambda nc, rc: _fit_ct(data, nc, rc, same_rows=True)), p, qs, zero_tol, proper=True
         )
-        too_low = bool(n == p or (q > 0 and r == q))
-        report(0.85, f"refitting at the detected order (n={n}, r={r})")
+        too_low = bool(n == p or any(qk > 0 and rk == qk for rk, qk in zip(r, qs, strict=True)))
+        report(0.85, f"refitting at the detected order {_order_text(n, r)}")
         # the refit: the order test's fit for the SVF; integrated max(n, r) times (the paper) otherwise
-        reuse = fits.get((n, r)) if lam > 0 else (over if (n, r) == (p, q) else None)
+        reuse = fits.get((n, r)) if lam > 0 else (over if (n, r) == (p, qs) else None)
         fit_final = (reuse or _fit_ct(data, n, r)) if refit else over
-        ref_obj, y_sim = _refit_ct(fit_final, u, y, t, lam)
-        if refit and (n, r) != (0, 0) and not _sound(ref_obj):
-            fallback = _sound_lower_order(data, fits, n, r, u, y, t, lam)
+        ref_obj, y_sim = _refit_ct(fit_final, U, y, t, lam)
+        if refit and n > 0 and not _sound(ref_obj):
+            fallback = _sound_lower_order(data, fits, n, r, U, y, t, lam)
             if fallback is not None:
-                fallback_from = (n, r)
+                fallback_from = _order_text(n, r)
                 (n, r), fit_final, ref_obj, y_sim = fallback
-        labels = [f"a{i}" for i in range(p, -1, -1)] + [f"b{j}" for j in range(q + 1)]
+        b_labels = [
+            f"b{j}" if m == 1 else f"u{k}.b{j}" for k, qk in enumerate(qs) for j in range(qk + 1)
+        ]
+        labels = [f"a{i}" for i in range(p, -1, -1)] + b_labels
         a_slot = slice(p + 1 - fit_final.a.size, p + 1)  # labels ap .. a0: the refit's a fills the last
         integration_used, ic_terms = integration, over.gamma
         relative_a = over.rel_a
+        over_b, final_b = over.b, fit_final.b
 
     notes = _warnings(
         ref_obj, n, r, too_low, domain, detrend, path, initial_conditions, y, y_raw, y_off, refit
@@ -975,24 +1079,28 @@ def lp_check(
         notes.insert(
             0,
             f"the refit at the order the objective test found, (n, r) = {fallback_from}, is unstable or "
-            f"has a near-cancelling pole-zero pair; the best-fitting sound lower order ({n}, {r}) is "
-            "reported (the data do not support the higher one)",
+            f"has a near-cancelling pole-zero pair; the best-fitting sound lower order "
+            f"{_order_text(n, r)} is reported (the data do not support the higher one)",
         )
-    over_vec = np.concatenate([over.a, over.b])
+    one = m == 1
+    over_vec = np.concatenate([over.a, *over_b])
     ref_vec = np.zeros_like(over_vec)
     ref_vec[a_slot] = fit_final.a
-    ref_vec[p + 1 : p + 1 + fit_final.b.size] = fit_final.b
+    at = p + 1
+    for qk, bk in zip(qs, final_b, strict=True):
+        ref_vec[at : at + bk.size] = bk
+        at += qk + 1
     return LpCheckResult(
         domain=domain,
         a=over.a,
-        b=over.b,
+        b=over_b[0] if one else over_b,
         objective=over.objective,
-        detected_order={"n": int(n), "r": int(r)},
+        detected_order={"n": int(n), "r": int(r[0]) if one else [int(x) for x in r]},
         order_too_low=too_low,
         refit=ref_obj if refit else None,
         p=p,
-        q=q,
-        b0=b0,
+        q=qs[0] if one else list(qs),
+        b0=b0s[0] if one else list(b0s),
         nonnegative=nonnegative,
         integration=integration_used,
         filter=path,
@@ -1000,13 +1108,13 @@ def lp_check(
         initial_conditions=initial_conditions,
         initial_condition_terms=ic_terms,
         zero_tol=zero_tol,
-        relative_magnitude={"a": relative_a, "b": over.rel_b},
+        relative_magnitude={"a": relative_a, "b": over.rel_b[0] if one else over.rel_b},
         order_tests=tests,
         dt=dt,
         n_samples=N,
         solver=over.solver,
         detrend=detrend,
-        offsets={"u": float(u_off), "y": float(y_off)},
+        offsets={"u": float(u_off[0]) if one else [float(x) for x in u_off], "y": float(y_off)},
         warnings=tuple(notes),
         time=t,
         equation_error=over.equation_error,

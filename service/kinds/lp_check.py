@@ -1,6 +1,7 @@
 """Job kind ``lp_check``: continuous-time identification by linear programming (``sysid.lp_check``).
 
-One input, one output. ``params`` are the keyword arguments of ``sysid.lp_check`` but ``dt`` (which comes
+One or more inputs (several in the continuous domain: ``q`` and ``b0`` per input or one for all), one
+output. ``params`` are the keyword arguments of ``sysid.lp_check`` but ``dt`` (which comes
 from the record). Curves (issue 5): ``equation_error`` (x = time), ``simulated_output`` (measured vs the
 refit model's ``scipy.signal.lsim`` response) and ``coefficients`` (x = coefficient index; the
 over-parameterised and the refit values).
@@ -8,7 +9,7 @@ over-parameterised and the refit values).
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -16,14 +17,24 @@ from pydantic import Field, model_validator
 from service.kinds.base import Curve, JobContext, JobKind, KindParams, RecordInfo, SubmissionError
 
 _MAX_ORDER = 12  # = sysid.lp_check.MAX_ORDER (a test checks it); the params model needs no sysid import
+_Order = Annotated[int, Field(ge=0, le=_MAX_ORDER)]
 
 
 class LpCheckParams(KindParams):
     """Parameters of ``sysid.lp_check`` (the library's arguments and defaults, without ``dt``)."""
 
     p: int = Field(..., ge=1, le=_MAX_ORDER, description="Assumed denominator order (highest y derivative).")
-    q: int = Field(..., ge=0, le=_MAX_ORDER, description="Assumed numerator order (highest u derivative).")
-    b0: float = Field(1.0, description="Fixed normalisation coefficient of u (continuous domain; non-zero).")
+    q: _Order | list[_Order] = Field(
+        ..., description="Assumed numerator order (highest u derivative): one for all inputs, or per input."
+    )
+    b0: float | list[float | None] = Field(
+        1.0,
+        description=(
+            "Fixed normalisation coefficient of u (continuous domain; non-zero). With several inputs a number"
+            " fixes the first input's b_0 and the others are estimated; a list gives one per input (null:"
+            " estimated; at least one fixed)."
+        ),
+    )
     nonnegative: bool = Field(False, description="Constrain the coefficients to >= 0 (the paper's form).")
     integration: Literal["spline", "trapezoid"] = Field(
         "spline",
@@ -66,10 +77,12 @@ class LpCheckParams(KindParams):
 
     @model_validator(mode="after")
     def _orders(self) -> LpCheckParams:
-        if self.domain == "continuous" and self.q > self.p:
+        qs = self.q if isinstance(self.q, list) else [self.q]
+        b0s = self.b0 if isinstance(self.b0, list) else [self.b0]
+        if self.domain == "continuous" and max(qs, default=0) > self.p:
             raise ValueError(f"q ({self.q}) must not exceed p ({self.p}) in the continuous domain")
-        if self.domain == "continuous" and self.b0 == 0:
-            raise ValueError("b0 (the normalisation) must be non-zero")
+        if self.domain == "continuous" and (0 in b0s or all(b is None for b in b0s)):
+            raise ValueError("b0 (the normalisation) must be non-zero, and fix at least one input's b_0")
         if self.filter == "integral" and self.bandwidth_hz is not None:
             raise ValueError(
                 "bandwidth_hz applies to the state-variable filter only (filter 'svf' or 'auto')"
@@ -82,7 +95,20 @@ def check(
 ) -> None:
     from sysid.lp_check import required_samples
 
-    need = required_samples(params.p, params.q, params.initial_conditions)
+    for name, value in (("q", params.q), ("b0", params.b0)):
+        if isinstance(value, list) and len(value) != len(inputs):
+            raise SubmissionError(
+                f"{name} holds {len(value)} values for {len(inputs)} inputs",
+                [{"loc": ["params", name], "msg": f"must hold one value per input ({len(inputs)})",
+                  "type": "inputs_mismatch"}],
+            )
+    if params.domain == "discrete" and len(inputs) > 1:
+        raise SubmissionError(
+            f"the discrete domain takes one input; got {len(inputs)}",
+            [{"loc": ["inputs"], "msg": "one input in the discrete domain", "type": "too_long"}],
+        )
+    qs = params.q if isinstance(params.q, list) else [params.q] * len(inputs)
+    need = required_samples(params.p, sum(qs) + len(inputs) - 1, params.initial_conditions)
     if record.n_samples < need:
         raise SubmissionError(
             f"record {record.id} has {record.n_samples} samples; "
@@ -107,7 +133,10 @@ def compute(ctx: JobContext) -> Any:
     from sysid.lp_check import lp_check
 
     p: LpCheckParams = ctx.params  # type: ignore[assignment]
-    return lp_check(ctx.u[:, 0], ctx.y[:, 0], dt=ctx.dt, progress=ctx.progress, **p.model_dump())
+    u = ctx.u
+    return lp_check(
+        u[:, 0] if u.shape[1] == 1 else u, ctx.y[:, 0], dt=ctx.dt, progress=ctx.progress, **p.model_dump()
+    )
 
 
 def curves(result: Any, ctx: JobContext) -> list[Curve]:
@@ -156,6 +185,8 @@ def model_of(result: Any) -> Any:
     from sysid.validation import ContinuousModel
 
     fit = result.refit if result.refit is not None else result
+    if isinstance(fit.b, list):
+        return None  # several inputs: b per input
     a, b = np.asarray(fit.a, dtype=float), np.asarray(fit.b, dtype=float)
     off = getattr(result, "offsets", None) or {"u": 0.0, "y": 0.0}
     if b.ndim != 1 or a.ndim != 1 or not np.all(np.isfinite(a)) or a.size < 1 or a[0] == 0:
@@ -172,7 +203,7 @@ KIND = JobKind(
     name="lp_check",
     summary="Continuous-time model and its true order by L1 linear programming (paper 003).",
     params_model=LpCheckParams,
-    inputs=(1, 1),
+    inputs=(1, None),
     outputs=(1, 1),
     references=(0, 0),
     check=check,

@@ -98,3 +98,27 @@ def test_compute_document_curves():
     assert curves["coefficients"].x.shape == (8,)  # a4..a0, b0..b2
     for c in curves.values():
         Curve.to_npz_bytes(c)  # shapes consistent
+
+
+def test_two_inputs_compute_and_check():
+    u, y = _record()
+    rng = np.random.default_rng(1)
+    bb, aa = signal.butter(4, 3.0, fs=50.0)
+    u2 = signal.lfilter(bb, aa, rng.standard_normal(u.size))
+    a = [1.0, 2 * 0.1 * 2 * np.pi, (2 * np.pi) ** 2]
+    y = y + signal.lsim(([-5.0, 20.0], a), u2, 0.02 * np.arange(u.size))[1]
+    params = LpCheckParams(p=3, q=[1, 1], b0=(2 * np.pi) ** 2)
+    ctx = JobContext(
+        job_id="j1", record_id="r1", dt=0.02, t0=0.0, channels={"u": u, "u2": u2, "y": y},
+        inputs=["u", "u2"], outputs=["y"], references=[], params=params,
+    )
+    doc = KIND.document(KIND.compute(ctx))
+    assert doc["detected_order"] == {"n": 2, "r": [1, 1]}
+    np.testing.assert_allclose(doc["refit"]["b"][1], [20.0, -5.0], rtol=0.02)
+    rec = RecordInfo(id="r1", n_samples=600, dt=0.02, channels=("u", "u2", "y"), summary={})
+    with pytest.raises(SubmissionError, match="q holds 3 values for 2 inputs"):
+        KIND.check(rec, ["u", "u2"], ["y"], [], LpCheckParams(p=3, q=[1, 1, 1]))
+    with pytest.raises(SubmissionError, match="discrete domain takes one input"):
+        KIND.check(rec, ["u", "u2"], ["y"], [], LpCheckParams(p=3, q=1, domain="discrete"))
+    with pytest.raises(ValidationError, match="at least one input"):
+        LpCheckParams(p=3, q=1, b0=[None, None])

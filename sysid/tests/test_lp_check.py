@@ -443,8 +443,14 @@ def test_bad_signals_raise():
         lp_check(u[:10], y[:10], dt=0.02, p=4, q=2)
     with pytest.raises(ValueError, match="y must vary"):
         lp_check(u, np.ones_like(y), dt=0.02, p=2, q=1)
-    with pytest.raises(ValueError, match=r"u must be .* shape \(samples,\) or \(samples, 1\)"):
-        lp_check(np.c_[u, u], y, dt=0.02, p=2, q=1)
+    with pytest.raises(ValueError, match="the discrete domain takes one input; got 2"):
+        lp_check(np.c_[u, u], y, dt=0.02, p=2, q=1, domain="discrete")
+    with pytest.raises(ValueError, match=r"q must hold one order per input \(2\); got 3"):
+        lp_check(np.c_[u, u], y, dt=0.02, p=2, q=[1, 1, 1])
+    with pytest.raises(ValueError, match="at least one input's b_0"):
+        lp_check(np.c_[u, u], y, dt=0.02, p=2, q=1, b0=[None, None])
+    with pytest.raises(ValueError, match="input 1 of u is zero everywhere"):
+        lp_check(np.c_[u, 0 * u], y, dt=0.02, p=2, q=1)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -648,3 +654,33 @@ def test_refit_exports_to_scipy_and_reproduces_the_simulated_curve():
     np.testing.assert_allclose(yd[:, 0], dres.simulated_output, rtol=1e-8, atol=1e-10)
     _, ydstep = dres.refit.step_response(50)
     assert ydstep.shape == (50,)
+
+
+def test_two_inputs_known_system():
+    # y = G1 u1 + G2 u2 with a common denominator: G1 = B0 (1 + s/WZ) / A, G2 = (20 - 5 s) / A; b0 fixes
+    # the first input's b_0 (the normalisation), the second input's b_0 is estimated.
+    rng = np.random.default_rng(5)
+    dt, N, fine = 0.02, 2000, 10
+    tf = np.arange(N * fine) * dt / fine
+    bb, aa = signal.butter(4, 3.0, fs=fine / dt)
+    uf = signal.lfilter(bb, aa, rng.standard_normal((2, tf.size)), axis=1)
+    uf /= uf.std(axis=1, keepdims=True)
+    b2 = np.array([20.0, -5.0])
+    y = signal.lsim((_b_true()[::-1], A_TRUE), uf[0], tf)[1] + signal.lsim((b2[::-1], A_TRUE), uf[1], tf)[1]
+    U, y = uf[:, ::fine].T, _noisy(y[::fine], 0.01, 6)
+    res = lp_check(U, y, dt=dt, p=4, q=[2, 2], b0=B0)
+    assert res.detected_order == {"n": 2, "r": [1, 1]} and res.order_too_low is False
+    assert res.q == [2, 2] and res.b0 == [B0, None] and len(res.b) == 2
+    ref = res.refit
+    assert np.max(np.abs(ref.a / A_TRUE - 1)) < 0.02
+    np.testing.assert_allclose(ref.b[0], _b_true(), rtol=0.02)
+    np.testing.assert_allclose(ref.b[1], b2, rtol=0.03)
+    assert ref.fit_percent > 95
+    assert res.coefficient_labels[5:] == [f"u{k}.b{j}" for k in (0, 1) for j in range(3)]
+    # the exported models (one lti per input) reproduce the simulated curve
+    systems = ref.to_scipy()
+    sim = sum(signal.lsim(sk, U[:, k] - res.offsets["u"][k], res.time)[1] for k, sk in enumerate(systems))
+    np.testing.assert_allclose(sim + res.offsets["y"], res.simulated_output, rtol=1e-6, atol=1e-9)
+    t, steps = ref.step_response(np.linspace(0, 30, 1501))
+    np.testing.assert_allclose(steps[-1], ref.dc_gain, rtol=1e-3)
+    assert json.loads(json.dumps(res.to_dict()))["detected_order"]["r"] == [1, 1]
