@@ -37,7 +37,7 @@ paths:
     get:
       tags:
       - health
-      summary: Broker and storage are reachable
+      summary: Broker and storage are usable
       operationId: readyz_readyz_get
       responses:
         '200':
@@ -2284,6 +2284,13 @@ components:
           default: null
           description: Field-level errors (validation).
           title: Errors
+        error_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          description: 'Server errors: the id the details were logged under.'
+          title: Error Id
       required:
       - title
       - status

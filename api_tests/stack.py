@@ -1,4 +1,4 @@
-"""A real stack for the API tests: broker (own port), uvicorn and the worker supervisor (RQ workers)."""
+"""A real stack for the API tests: broker (own port, a password), uvicorn and the worker supervisor."""
 
 from __future__ import annotations
 
@@ -12,7 +12,18 @@ import httpx
 import redis
 from rq import Worker
 
-from service.run import child_env, free_port, start_api, start_broker, start_workers, stop, wait_http
+from service.run import (
+    broker_password,
+    broker_url,
+    child_env,
+    default_broker_dir,
+    free_port,
+    start_api,
+    start_broker,
+    start_workers,
+    stop,
+    wait_http,
+)
 
 
 def pick_broker_binary() -> str:
@@ -39,7 +50,9 @@ class Stack:
         self.api: subprocess.Popen | None = None
         self.workers: subprocess.Popen | None = None
         self.url = f"http://127.0.0.1:{self.api_port}"
-        self.redis_url = f"redis://127.0.0.1:{self.broker_port}/0"
+        self.broker_dir = default_broker_dir(self.data_dir)
+        self.broker_password = broker_password(self.broker_dir)
+        self.redis_url = broker_url(self.broker_port, self.broker_password)
 
     @property
     def env(self) -> dict[str, str]:
@@ -60,8 +73,9 @@ class Stack:
 
     def start_broker(self) -> None:
         self.broker, _ = start_broker(
-            self.data_dir,
+            self.broker_dir,
             self.broker_port,
+            password=self.broker_password,
             binary=pick_broker_binary(),
             log_file=self.data_dir / "broker.log",
         )

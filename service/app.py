@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 
 from fastapi import Depends, FastAPI
 
 from service import __version__
 from service.auth import is_open, require_api_key
+from service.diskspace import clean_scratch, require_free_space
+from service.headers import SecurityHeaders
 from service.metrics import install_metrics
 from service.problems import install_problem_handlers, patch_openapi
 from service.routes import routers
@@ -15,6 +18,7 @@ from service.routes.ui import install_pages
 from service.schemas import RecordData
 from service.settings import Settings, get_settings
 from service.storage import Storage
+from service.tenants import KeyRing
 
 DESCRIPTION = """System identification as a service. Upload input/output records (JSON, CSV, MCAP),
 submit identification jobs (order sweep, ...), poll their status, fetch result documents and curves.
@@ -46,8 +50,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         ],
     )
     app.state.settings = settings
+    app.state.keys = KeyRing(settings.api_keys, settings.api_keys_file, frozenset(settings.admin_tenants))
+    refuse_open_exposure(settings, app.state.keys)
     app.state.storage = Storage(settings.data_dir)
+    clean_scratch(app.state.storage.root, scratch_age_s(settings))
     install_problem_handlers(app)
+    app.add_middleware(SecurityHeaders, base_url=settings.public_base_url)
     for r in routers():
         open_routes = [is_open(getattr(route, "path", "")) for route in r.routes]
         if any(open_routes) and not all(open_routes):
@@ -55,10 +63,40 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if all(open_routes):
             app.include_router(r)
         else:  # protected by default: a new router is not left open by accident
-            app.include_router(r, dependencies=[Depends(require_api_key)], responses={401: {}})
-    if settings.api_keys:
-        logging.getLogger("sysid.service").info("API keys required on /v1 (%d keys)", len(settings.api_keys))
+            app.include_router(
+                r, dependencies=[Depends(require_api_key), Depends(require_free_space)], responses={401: {}}
+            )
+    keys = app.state.keys
+    if keys.configured:
+        logging.getLogger("sysid.service").info(
+            "API keys required on /v1 (%d keys, %d tenants)", len(keys), len(keys.tenants())
+        )
     install_pages(app)
     install_metrics(app)
     patch_openapi(app, extra_models=(RecordData,))
     return app
+
+
+def scratch_age_s(settings: Settings) -> float:
+    """How old an entry of ``tmp/`` or ``trash/`` must be to be left over (no job can still be writing it)."""
+    return max(settings.tmp_max_age_s, settings.job_timeout_s + 120.0)
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (``SYSID_HOST``) is a loopback address (or ``localhost``)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def refuse_open_exposure(settings: Settings, keys: KeyRing) -> None:
+    """Raise unless the API has keys, binds a loopback address, or ``SYSID_ALLOW_OPEN=1`` wants it open."""
+    if keys.configured or is_loopback(settings.host) or settings.allow_open:
+        return
+    raise RuntimeError(
+        f"refusing to serve an open API (no SYSID_API_KEYS / SYSID_API_KEYS_FILE) on {settings.host!r}, "
+        "which is not a loopback address: configure keys, bind 127.0.0.1, or set SYSID_ALLOW_OPEN=1"
+    )

@@ -1,10 +1,11 @@
-"""Optional API-key authentication of the ``/v1`` routes (``SYSID_API_KEYS``).
+"""Optional API-key authentication of the ``/v1`` routes (``SYSID_API_KEYS``, ``SYSID_API_KEYS_FILE``).
 
 ``require_api_key`` is a router-level dependency (``create_app`` adds it to every ``/v1`` router): with no
-keys configured it lets every request through (development, the default); with keys it wants one of them
-as ``Authorization: Bearer <key>`` or ``X-API-Key: <key>`` and answers anything else with a ``401``
-problem document and ``WWW-Authenticate: Bearer``. Missing and wrong keys get the same answer but for the
-detail text. Keys are compared in constant time and never logged.
+keys configured it lets every request through as the open principal (development, the default); with keys
+it wants one of them as ``Authorization: Bearer <key>`` or ``X-API-Key: <key>`` and answers anything else
+with a ``401`` problem document and ``WWW-Authenticate: Bearer``. Missing and wrong keys get the same
+answer but for the detail text. Keys are compared in constant time and never logged. A valid key names
+its tenant (service/tenants.py); routes take the request's ``Principal`` as ``PrincipalDep``.
 
 The security schemes are declared in the OpenAPI document whether or not keys are configured, so the
 committed contract does not depend on the deployment.
@@ -12,16 +13,15 @@ committed contract does not depend on the deployment.
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 from collections.abc import Mapping
 from typing import Annotated
 
-from fastapi import Depends
+from fastapi import Depends, Request
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 
-from service.dependencies import SettingsDep
 from service.problems import TYPE_BASE, ProblemError
+from service.tenants import OPEN, KeyRing, Principal, digest
 
 API_KEY_HEADER = "X-API-Key"
 # routes that stay open when SYSID_API_KEYS is set (as do the OpenAPI document and the docs pages)
@@ -32,6 +32,8 @@ def is_open(path: str) -> bool:
     """Whether a route path stays open when keys are configured (the one rule ``create_app`` and
     ``routes/body.py`` both follow)."""
     return path in OPEN_PATHS
+
+
 _HOW = f"send 'Authorization: Bearer <key>' (or '{API_KEY_HEADER}: <key>') with one of the server's keys"
 
 # auto_error=False: the dependency below decides (and answers with a problem document, not FastAPI's 403)
@@ -45,11 +47,6 @@ api_key_scheme = APIKeyHeader(
     auto_error=False,
     description=f"The same API key in the `{API_KEY_HEADER}` header (an alternative to the bearer token).",
 )
-
-
-def _digest(key: str) -> bytes:
-    # equal-length digests: compare_digest then leaks neither the content nor the length of a key
-    return hashlib.sha256(key.encode("utf-8", "surrogateescape")).digest()
 
 
 def key_is_valid(candidate: str, keys: tuple[str, ...]) -> bool:
@@ -67,10 +64,10 @@ def key_is_valid(candidate: str, keys: tuple[str, ...]) -> bool:
     bool
         True if ``candidate`` equals one of ``keys``.
     """
-    sent = _digest(candidate)
+    sent = digest(candidate)
     found = False
     for key in keys:
-        found |= hmac.compare_digest(sent, _digest(key))
+        found |= hmac.compare_digest(sent, digest(key))
     return found
 
 
@@ -86,56 +83,79 @@ def unauthorized(detail: str) -> ProblemError:
 
 
 def require_api_key(
-    settings: SettingsDep,
+    request: Request,
     bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
     api_key: Annotated[str | None, Depends(api_key_scheme)],
-) -> None:
-    """Let the request through if no keys are configured or it carries one of them; else ``401``.
+) -> Principal:
+    """The request's principal: the open one if no keys are configured, else the tenant of its key; ``401``.
 
     Parameters
     ----------
-    settings : Settings
-        The app's settings (``api_keys``).
+    request : Request
+        The request (its app's ``state.keys`` is the key ring).
     bearer : HTTPAuthorizationCredentials or None
         The ``Authorization: Bearer`` credentials, if sent.
     api_key : str or None
         The ``X-API-Key`` header, if sent.
+
+    Returns
+    -------
+    Principal
+        Who sent the request.
     """
-    check_key(settings.api_keys, bearer.credentials if bearer else None, api_key)
+    principal = check_key(request.app.state.keys, bearer.credentials if bearer else None, api_key)
+    request.state.principal = principal
+    return principal
 
 
-def check_key(keys: tuple[str, ...], bearer: str | None, api_key: str | None) -> None:
-    """Raise the ``401`` problem unless ``keys`` is empty or one of the keys sent is among them.
+PrincipalDep = Annotated[Principal, Depends(require_api_key)]
+
+
+def check_key(keys: KeyRing, bearer: str | None, api_key: str | None) -> Principal:
+    """The principal of the keys sent; raise the ``401`` problem unless ``keys`` is empty or one matches.
 
     Parameters
     ----------
-    keys : tuple of str
-        The configured keys (empty: open).
+    keys : KeyRing
+        The configured keys (none: open).
     bearer, api_key : str or None
         The ``Authorization: Bearer`` credentials and the ``X-API-Key`` header, if sent.
+
+    Returns
+    -------
+    Principal
+        ``OPEN`` without keys configured, else the key's tenant.
     """
-    if not keys:
-        return
+    if not keys.configured:
+        return OPEN
     sent = [c for c in (bearer, api_key) if c]
     if not sent:
         raise unauthorized(f"this API requires an API key: {_HOW}")
-    valid = False
+    tenant = None
     for candidate in sent:
-        valid |= key_is_valid(candidate, keys)
-    if not valid:
+        tenant = keys.lookup(candidate) or tenant
+    if tenant is None:
         raise unauthorized(f"the API key sent is not valid: {_HOW}")
+    return keys.principal(tenant)
 
 
-def check_headers(keys: tuple[str, ...], headers: Mapping[str, str]) -> None:
+def check_headers(keys: KeyRing, headers: Mapping[str, str]) -> Principal:
     """:func:`check_key` on a request's raw headers, for code that runs before FastAPI's dependencies
     (``routes/body.py`` checks the key before it reads a JSON body).
 
     Parameters
     ----------
-    keys : tuple of str
-        The configured keys (empty: open).
+    keys : KeyRing
+        The configured keys (none: open).
     headers : mapping
         The request headers (case-insensitive, as Starlette's).
+
+    Returns
+    -------
+    Principal
+        Who sent the request.
     """
     scheme, _, credentials = headers.get("authorization", "").partition(" ")
-    check_key(keys, credentials.strip() if scheme.lower() == "bearer" else None, headers.get(API_KEY_HEADER))
+    return check_key(
+        keys, credentials.strip() if scheme.lower() == "bearer" else None, headers.get(API_KEY_HEADER)
+    )

@@ -1,4 +1,5 @@
-"""FastAPI dependencies shared by the routers: the app's settings and storage."""
+"""FastAPI dependencies shared by the routers: the app's settings and storage (as the request's tenant
+sees it)."""
 
 from __future__ import annotations
 
@@ -6,8 +7,10 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
+from service.auth import PrincipalDep
 from service.settings import Settings
 from service.storage import Storage
+from service.tenants import TenantStorage
 
 
 def get_app_settings(request: Request) -> Settings:
@@ -18,9 +21,17 @@ def get_app_settings(request: Request) -> Settings:
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 
 
-def get_storage(request: Request) -> Storage:
-    """The storage the app was created on (``create_app`` puts it in ``app.state``)."""
+def get_base_storage(request: Request) -> Storage:
+    """The storage the app was created on (``create_app`` puts it in ``app.state``), every tenant's."""
     return request.app.state.storage
+
+
+BaseStorageDep = Annotated[Storage, Depends(get_base_storage)]
+
+
+def get_storage(request: Request, principal: PrincipalDep) -> TenantStorage:
+    """The storage as the request's principal sees it (service/tenants.py)."""
+    return TenantStorage(request.app.state.storage, principal)
 
 
 StorageDep = Annotated[Storage, Depends(get_storage)]

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
 import re
+import uuid
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -40,6 +42,7 @@ class Problem(BaseModel):
     detail: str | None = Field(None, description="What went wrong in this occurrence, for a person.")
     instance: str | None = None
     errors: list[FieldError] | None = Field(None, description="Field-level errors (validation).")
+    error_id: str | None = Field(None, description="Server errors: the id the details were logged under.")
 
 
 class ProblemError(Exception):
@@ -166,6 +169,7 @@ _TITLES = {
     429: "Too many requests",
     500: "Internal server error",
     503: "Service unavailable",
+    507: "Insufficient storage",
 }
 
 
@@ -203,15 +207,43 @@ def install_problem_handlers(app: FastAPI) -> None:
             type_ = TYPE_BASE + "unparseable-body"
         return problem_response(exc.status_code, title, detail, type_=type_, headers=headers or None)
 
+    @app.exception_handler(OSError)
+    async def _on_os_error(request: Request, exc: OSError) -> JSONResponse:
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            error_id = _log_with_id(request, exc, "storage full")
+            return problem_response(
+                507,
+                "Insufficient storage",
+                "the server's storage is full; nothing was stored, retry later",
+                type_=TYPE_BASE + "insufficient-storage",
+                headers={"Retry-After": "60"},
+                error_id=error_id,
+            )
+        return _internal_error(request, exc)
+
     @app.exception_handler(Exception)
     async def _on_crash(request: Request, exc: Exception) -> JSONResponse:
-        log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return problem_response(
-            500,
-            "Internal server error",
-            "The server failed to answer this request; the error was logged.",
-            type_=TYPE_BASE + "internal-error",
-        )
+        return _internal_error(request, exc)
+
+
+def _log_with_id(request: Request, exc: BaseException, what: str) -> str:
+    """Log ``exc`` with its traceback under a new error id (what a client may quote); returns the id."""
+    error_id = "err_" + uuid.uuid4().hex[:16]
+    log.error("%s on %s %s [error_id=%s]", what, request.method, request.url.path, error_id,
+              exc_info=(type(exc), exc, exc.__traceback__))
+    return error_id
+
+
+def _internal_error(request: Request, exc: BaseException) -> JSONResponse:
+    """The ``500`` problem: an ``error_id`` for the client, the traceback in the log under it."""
+    error_id = _log_with_id(request, exc, "unhandled error")
+    return problem_response(
+        500,
+        "Internal server error",
+        f"The server failed to answer this request; the error was logged under {error_id}.",
+        type_=TYPE_BASE + "internal-error",
+        error_id=error_id,
+    )
 
 
 def _allowed_methods(request: Request) -> list[str]:

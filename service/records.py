@@ -62,7 +62,7 @@ def record_time(storage: Storage, summary: dict[str, Any]) -> np.ndarray | None:
         return z[f"c{len(summary['channels'])}"]
 
 
-_INTERNAL = ("created_ts", "units", "time_stored")
+_INTERNAL = ("created_ts", "units", "time_stored", "tenant")
 
 
 def public_summary(summary: dict[str, Any]) -> dict[str, Any]:

@@ -24,6 +24,22 @@ class Settings(BaseSettings):
 
     # authentication: comma-separated API keys; empty = every route open (service/auth.py)
     api_keys: Annotated[tuple[str, ...], NoDecode] = Field((), validation_alias="SYSID_API_KEYS", repr=False)
+    # hardening (README "Security and limits"): tenants, open mode, quotas, disk, retention
+    api_keys_file: Path | None = Field(None, validation_alias="SYSID_API_KEYS_FILE")
+    admin_tenants: Annotated[tuple[str, ...], NoDecode] = Field(
+        ("admin",), validation_alias="SYSID_ADMIN_TENANTS"
+    )
+    allow_open: bool = Field(False, validation_alias="SYSID_ALLOW_OPEN")
+    public_base_url: str | None = Field(None, validation_alias="SYSID_PUBLIC_BASE_URL")
+    broker_dir: Path | None = Field(None, validation_alias="SYSID_BROKER_DIR")
+    min_free_bytes: int = Field(256 * 1024 * 1024, ge=0, validation_alias="SYSID_MIN_FREE_BYTES")
+    tmp_max_age_s: float = Field(3600.0, gt=0, validation_alias="SYSID_TMP_MAX_AGE_S")
+    quota_stored_bytes: int = Field(10 * 1024**3, ge=0, validation_alias="SYSID_QUOTA_STORED_BYTES")
+    quota_records: int = Field(10_000, ge=0, validation_alias="SYSID_QUOTA_RECORDS")
+    quota_active_jobs: int = Field(1_000, ge=0, validation_alias="SYSID_QUOTA_ACTIVE_JOBS")
+    rate_limit_rps: float = Field(100.0, ge=0, validation_alias="SYSID_RATE_LIMIT_RPS")
+    rate_limit_burst: int = Field(200, ge=1, validation_alias="SYSID_RATE_LIMIT_BURST")
+    max_queue_length: int = Field(10_000, ge=0, validation_alias="SYSID_MAX_QUEUE_LENGTH")
 
     # limits
     max_upload_bytes: int = Field(512 * 1024 * 1024, validation_alias="SYSID_MAX_UPLOAD_BYTES")
@@ -54,9 +70,15 @@ class Settings(BaseSettings):
 
     # retention (0 = keep until the client deletes it)
     job_retention_days: float = Field(30.0, ge=0, validation_alias="SYSID_JOB_RETENTION_DAYS")
+    record_retention_days: float = Field(90.0, ge=0, validation_alias="SYSID_RECORD_RETENTION_DAYS")
 
     # development / tests only: registers the `sleep` kind (service/kinds/testing.py)
     test_kinds: bool = Field(False, validation_alias="SYSID_TEST_KINDS")
+
+    @field_validator("admin_tenants", mode="before")
+    @classmethod
+    def _split_tenants(cls, value: Any) -> Any:
+        return tuple(t.strip() for t in value.split(",") if t.strip()) if isinstance(value, str) else value
 
     @field_validator("api_keys", mode="before")
     @classmethod

@@ -258,8 +258,9 @@ def _broker_down(exc: Exception) -> ProblemError:
     )
 
 
-def _idempotent_id(idempotency_key: str) -> str:
-    """The job id an ``Idempotency-Key`` maps to (the same key always names the same job)."""
+def _idempotent_id(idempotency_key: str, tenant: str | None = None) -> str:
+    """The job id an ``Idempotency-Key`` maps to (the same key of the same tenant always names the same
+    job; keys are per tenant)."""
     key = idempotency_key.strip().strip('"')
     if not key or not key.isprintable():
         raise ProblemError(
@@ -268,7 +269,8 @@ def _idempotent_id(idempotency_key: str) -> str:
             "Idempotency-Key must be a non-empty printable string",
             type_=TYPE_BASE + "bad-idempotency-key",
         )
-    return "job_" + hashlib.sha256(("idem:" + key).encode()).hexdigest()[:20]
+    scope = "" if tenant is None else f"tenant:{tenant}:"
+    return "job_" + hashlib.sha256(("idem:" + scope + key).encode()).hexdigest()[:20]
 
 
 def _job_doc(
@@ -305,7 +307,8 @@ def submit(
     and nothing new is queued; used for a different spec, ``422``.
     """
     params, plan = _checked_spec(storage, settings, spec, ["body"])
-    job_id = _new_id() if idempotency_key is None else _idempotent_id(idempotency_key)
+    tenant = getattr(storage, "tenant", None)  # a TenantStorage's (service/tenants.py)
+    job_id = _new_id() if idempotency_key is None else _idempotent_id(idempotency_key, tenant)
     doc = _job_doc(job_id, spec, params, plan)
     if not storage.create_job(doc):
         first = storage.load_job(job_id)

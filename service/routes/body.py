@@ -118,7 +118,7 @@ class JSONBodyRoute(APIRoute):
         async def bounded(request: Request) -> Response:
             settings = request.app.state.settings
             if protected:
-                check_headers(settings.api_keys, request.headers)
+                check_headers(request.app.state.keys, request.headers)
             body = await read_body(request, settings.max_json_body_bytes, "SYSID_MAX_JSON_BODY_BYTES")
             return await handler(replayed(request, body))
 

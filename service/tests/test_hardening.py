@@ -1,0 +1,132 @@
+"""Leaks, headers, a full disk, scratch cleanup and the broker password (README "Security and limits")."""
+
+from __future__ import annotations
+
+import errno
+import logging
+import os
+import shutil
+import stat
+import time
+
+import pytest
+import redis
+from fastapi.testclient import TestClient
+
+from service import diskspace
+from service.app import create_app
+from service.run import broker_password, free_port, start_broker, stop
+from service.settings import Settings
+from service.storage import Storage
+
+RECORD = {"dt": 0.1, "channels": {"u": [1.0, 2.0, 3.0, 4.0], "y": [0.0, 1.0, 2.0, 3.0]}}
+SECRET_URL = "redis://:hunter2-pw@10.11.12.13:6390/0"
+
+
+def _client(tmp_path, **kw) -> TestClient:
+    settings = Settings(SYSID_DATA_DIR=str(tmp_path), REDIS_URL=SECRET_URL, **kw)
+    return TestClient(create_app(settings), raise_server_exceptions=False)
+
+
+def test_api_answers_carry_nosniff_and_no_store(tmp_path):
+    c = _client(tmp_path)
+    for r in (c.get("/v1/records"), c.get("/v1/records/nope"), c.get("/healthz"), c.post("/v1/records")):
+        assert r.headers["x-content-type-options"] == "nosniff", r.request.url
+        assert r.headers["cache-control"] == "no-store", r.request.url
+        assert "server" not in r.headers
+
+
+def test_location_is_relative_and_ignores_the_host_header(tmp_path):
+    c = _client(tmp_path)
+    r = c.post("/v1/records", json=RECORD, headers={"Host": "evil.example"})
+    assert r.status_code == 201 and r.headers["location"] == f"/v1/records/{r.json()['id']}"
+    c = _client(tmp_path / "b", SYSID_PUBLIC_BASE_URL="https://sysid.example.org/")
+    r = c.post("/v1/records", json=RECORD, headers={"Host": "evil.example"})
+    assert r.headers["location"] == f"https://sysid.example.org/v1/records/{r.json()['id']}"
+
+
+def test_a_crash_answers_an_error_id_and_logs_the_traceback(tmp_path, monkeypatch, caplog):
+    def boom(self):
+        raise ValueError(f"secret detail in {__file__}")
+
+    monkeypatch.setattr(Storage, "list_records", boom)
+    caplog.set_level(logging.ERROR)
+    r = _client(tmp_path).get("/v1/records")
+    assert r.status_code == 500
+    body = r.json()
+    assert body["error_id"].startswith("err_") and body["error_id"] in body["detail"]
+    assert "secret detail" not in r.text and "Traceback" not in r.text and __file__ not in r.text
+    assert body["error_id"] in caplog.text and "secret detail" in caplog.text and "Traceback" in caplog.text
+
+
+def test_readyz_does_not_name_the_broker(tmp_path, caplog):
+    caplog.set_level(logging.WARNING)
+    r = _client(tmp_path).get("/readyz")
+    assert r.status_code == 503 and r.headers["retry-after"]
+    assert r.json()["checks"]["broker"].startswith("unreachable")
+    for leak in ("10.11.12.13", "6390", "hunter2"):
+        assert leak not in r.text
+    assert "readyz: broker unreachable" in caplog.text
+
+
+def test_disk_full_is_507_and_leaves_nothing_behind(tmp_path, monkeypatch):
+    c = _client(tmp_path)
+
+    def full(self, *a, **kw):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Storage, "save_record", full)
+    r = c.post("/v1/records", json=RECORD)
+    assert r.status_code == 507, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    assert r.json()["type"].endswith("insufficient-storage") and r.json()["error_id"]
+    assert r.headers["retry-after"]
+    assert list((tmp_path / "tmp").iterdir()) == [] and list((tmp_path / "records").iterdir()) == []
+
+
+def test_below_the_free_space_reserve_writes_are_507_and_not_ready(tmp_path, monkeypatch):
+    monkeypatch.setattr(diskspace, "_cache", {})
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**9, 10**9 - 1000, 1000))
+    c = _client(tmp_path, SYSID_MIN_FREE_BYTES=10**6)
+    r = c.post("/v1/records", json=RECORD)
+    assert r.status_code == 507 and "SYSID_MIN_FREE_BYTES" in r.json()["detail"], r.text
+    assert c.get("/v1/records").status_code == 200  # reads still work
+    ready = c.get("/readyz")
+    assert ready.status_code == 503 and "nearly full" in ready.json()["checks"]["storage"]
+
+
+def test_scratch_leftovers_are_removed_at_start(tmp_path):
+    Storage(tmp_path)
+    old_tmp = tmp_path / "tmp" / "deadbeef"
+    old_tmp.mkdir()
+    (old_tmp / "data.npz").write_bytes(b"x" * 1000)  # a crash mid-save
+    old_trash = tmp_path / "trash" / "cafe"
+    old_trash.mkdir()
+    young = tmp_path / "tmp" / "in-progress"
+    young.mkdir()
+    past = time.time() - 10 * 86400
+    for p in (old_tmp, old_trash):
+        os.utime(p, (past, past))
+    _client(tmp_path)
+    assert not old_tmp.exists() and not old_trash.exists()
+    assert young.exists()  # another process may be assembling it
+    assert diskspace.clean_scratch(tmp_path, 0.0) == 1 and not young.exists()
+
+
+@pytest.mark.skipif(shutil.which("redis-server") is None, reason="needs redis-server")
+def test_broker_requires_its_password(tmp_path):
+    pw = broker_password(tmp_path / "b")
+    assert broker_password(tmp_path / "b") == pw and len(pw) >= 32  # kept per directory
+    assert stat.S_IMODE((tmp_path / "b" / "password").stat().st_mode) == 0o600
+    port = free_port()
+    proc, url = start_broker(tmp_path / "b", port, password=pw, binary=shutil.which("redis-server"))
+    try:
+        with pytest.raises(redis.AuthenticationError):
+            redis.Redis(port=port).rpush("rq:queue:sysid", "x")
+        with pytest.raises(redis.AuthenticationError):
+            redis.Redis(port=port, password="wrong").ping()
+        assert redis.Redis.from_url(url).ping()
+        assert pw not in " ".join(proc.args)  # not in the process list
+    finally:
+        redis.Redis.from_url(url).shutdown(save=False)
+        stop(proc)
