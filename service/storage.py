@@ -32,6 +32,7 @@ import contextlib
 import fcntl
 import io
 import json
+import logging
 import os
 import shutil
 import threading
@@ -44,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from service.index import Key, ListingIndex
 from service.jobs import TERMINAL
 
 OUTCOME = "outcome.zip"
@@ -112,6 +114,9 @@ class Storage:
             (self.root / sub).mkdir(parents=True, exist_ok=True)
         self._locks: dict[str, threading.Lock] = {}
         self._locks_guard = threading.Lock()
+        self.index = ListingIndex(self.root)
+        if self.index.needs_rebuild():
+            self.rebuild_index()
 
     # ------------------------------------------------------------------ helpers
     def _tmpdir(self) -> Path:
@@ -153,6 +158,7 @@ class Storage:
             atomic_write_json(tmp / "summary.json", summary)
             os.rename(tmp, final)  # fails if final appeared meanwhile: ids are never reused
             _fsync_dir(final.parent)
+            self.index.put_record(summary, _tree_bytes(final))
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
@@ -182,6 +188,7 @@ class Storage:
         if not _safe_id(record_id) or not self.record_dir(record_id).exists():
             raise NotFound(record_id)
         self._remove_tree(self.record_dir(record_id))
+        self.index.drop_record(record_id)
 
     # ------------------------------------------------------------------ jobs
     def job_dir(self, job_id: str) -> Path:
@@ -200,6 +207,7 @@ class Storage:
                 return False
             raise
         _fsync_dir(final.parent)
+        self.index.put_job(doc)
         return True
 
     def load_job(self, job_id: str) -> dict[str, Any]:
@@ -227,6 +235,32 @@ class Storage:
             with contextlib.suppress(NotFound, json.JSONDecodeError, NotADirectoryError):
                 out.append(self.load_job(d.name))
         return out
+
+    # ------------------------------------------------------------------ listing index (service/index.py)
+    def rebuild_index(self) -> int:
+        """Rebuild the listing index from the documents under ``records/`` and ``jobs/``; returns rows."""
+        jobs = [(d, _tree_bytes(self.job_dir(d["id"]))) for d in self.list_jobs()]
+        records = [(s, _tree_bytes(self.record_dir(s["id"]))) for s in self.list_records()]
+        n = self.index.rebuild(jobs, records)
+        logging.getLogger("sysid.index").info(
+            "listing index rebuilt: %d jobs, %d records", len(jobs), len(records)
+        )
+        return n
+
+    def page_jobs(
+        self, filters: dict[str, Any], after: Key | None, limit: int, tenant: str | None = None
+    ) -> tuple[list[dict[str, Any]], Key | None]:
+        """One page of job documents, newest first, from the index: (documents, key of the last one if
+        more follow). ``tenant``: only that tenant's (``None``: all)."""
+        rows = self.index.page("jobs", tenant, filters, after, limit + 1)
+        return [doc for _, doc in rows[:limit]], (rows[limit - 1][0] if len(rows) > limit else None)
+
+    def page_records(
+        self, after: Key | None, limit: int, tenant: str | None = None
+    ) -> tuple[list[dict[str, Any]], Key | None]:
+        """One page of record summaries, newest first (as :meth:`page_jobs`)."""
+        rows = self.index.page("records", tenant, {}, after, limit + 1)
+        return [doc for _, doc in rows[:limit]], (rows[limit - 1][0] if len(rows) > limit else None)
 
     @contextlib.contextmanager
     def job_lock(self, job_id: str) -> Iterator[None]:
@@ -275,6 +309,7 @@ class Storage:
     def _write_job_doc(self, job_id: str, doc: dict[str, Any], *, fsync: bool) -> None:
         """Write the job document (the one place a job document is written after its creation)."""
         atomic_write_json(self.job_dir(job_id) / "job.json", doc, fsync=fsync)
+        self.index.put_job(doc)  # every status change passes here: the listing index follows
 
     def _install_outcome(self, job_id: str, doc: dict[str, Any], outputs: JobOutputs) -> None:
         """Write ``outcome.zip`` (document + outputs) with one fsync; rename it into the job's directory."""
@@ -291,6 +326,7 @@ class Storage:
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, self.job_dir(job_id) / OUTCOME)
+            self.index.set_job_bytes(job_id, (self.job_dir(job_id) / OUTCOME).stat().st_size)
         finally:
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
@@ -299,6 +335,7 @@ class Storage:
         if not _safe_id(job_id) or not self.job_dir(job_id).exists():
             raise NotFound(job_id)
         self._remove_tree(self.job_dir(job_id))
+        self.index.drop_job(job_id)
 
     # ------------------------------------------------------------------ job outputs
     def _outputs(self, job_id: str) -> _Outputs:
@@ -380,6 +417,11 @@ class _Outputs:
             return (self.tree / member).stat().st_size
         except (FileNotFoundError, NotADirectoryError):
             raise NotFound(member) from None
+
+
+def _tree_bytes(path: Path) -> int:
+    """The bytes of the regular files under ``path``."""
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
 def _safe_id(value: str, *, allow_dot: bool = False) -> bool:

@@ -213,6 +213,9 @@ class TenantStorage:
     def list_records(self) -> list[dict[str, Any]]:
         return [s for s in self.base.list_records() if self.principal.sees(s.get("tenant"))]
 
+    def page_records(self, after: Any, limit: int) -> tuple[list[dict[str, Any]], Any]:
+        return self.base.page_records(after, limit, tenant=self.principal.scope)
+
     def delete_record(self, record_id: str) -> None:
         self.record_summary(record_id)
         self.base.delete_record(record_id)
@@ -227,6 +230,9 @@ class TenantStorage:
 
     def list_jobs(self) -> list[dict[str, Any]]:
         return [d for d in self.base.list_jobs() if self.principal.sees(d.get("tenant"))]
+
+    def page_jobs(self, filters: dict[str, Any], after: Any, limit: int) -> tuple[list[dict[str, Any]], Any]:
+        return self.base.page_jobs(filters, after, limit, tenant=self.principal.scope)
 
     def update_job(self, job_id: str, change: Any, **kw: Any) -> dict[str, Any]:
         self.load_job(job_id)

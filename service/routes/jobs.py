@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 from typing import Annotated, Any, Literal
 
@@ -105,7 +106,9 @@ def list_jobs(
     record_id: Annotated[str | None, Query()] = None,
     page_size: Annotated[int, Query(ge=1, le=200)] = 50,
     page_token: Annotated[str | None, Query()] = None,
-) -> dict[str, Any]:
+) -> Response:
+    """A page from the listing index (service/index.py); the body is the documents as stored, so it is
+    sent without another validation pass (``JobPage`` documents it)."""
     if kind is not None and kind not in registry(settings):
         known = sorted(registry(settings))
         raise ProblemError(
@@ -114,11 +117,12 @@ def list_jobs(
             f"unknown job kind {kind[:100]!r} in the filter; known kinds: {known}",
             errors=[{"loc": ["query", "kind"], "msg": f"expected one of {known}", "type": "enum"}],
         )
-    docs = storage.list_jobs()
     filters = {"status": status, "kind": kind, "record_id": record_id}
-    docs = [d for d in docs if all(v is None or d.get(k) == v for k, v in filters.items())]
-    page, token = pagination.paginate(docs, page_size, page_token, filters)
-    return {"items": [public_view(d) for d in page], "next_page_token": token}
+    after = pagination.decode_token(page_token, filters)
+    page, last = storage.page_jobs(filters, after, page_size)
+    token = pagination.encode_token(last, filters)
+    body = {"items": [public_view(d) for d in page], "next_page_token": token}
+    return Response(json.dumps(body, separators=(",", ":")), media_type="application/json")
 
 
 @router.get("/{job_id}", response_model=JobView, summary="A job's status and progress", responses={404: {}})

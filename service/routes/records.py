@@ -234,9 +234,9 @@ def list_records(
     page_size: Annotated[int, Query(ge=1, le=200)] = 50,
     page_token: Annotated[str | None, Query()] = None,
 ) -> dict[str, Any]:
-    items = [x for x in storage.list_records() if _listable(x)]
-    page, token = pagination.paginate(items, page_size, page_token, {})
-    return {"items": [public_summary(x) for x in page], "next_page_token": token}
+    page, last = storage.page_records(pagination.decode_token(page_token, {}), page_size)
+    items = [public_summary(x) for x in page if _listable(x)]
+    return {"items": items, "next_page_token": pagination.encode_token(last, {})}
 
 
 def _listable(summary: Any) -> bool:

@@ -46,10 +46,10 @@ def test_location_is_relative_and_ignores_the_host_header(tmp_path):
 
 
 def test_a_crash_answers_an_error_id_and_logs_the_traceback(tmp_path, monkeypatch, caplog):
-    def boom(self):
+    def boom(self, *a, **kw):
         raise ValueError(f"secret detail in {__file__}")
 
-    monkeypatch.setattr(Storage, "list_records", boom)
+    monkeypatch.setattr(Storage, "page_records", boom)
     caplog.set_level(logging.ERROR)
     r = _client(tmp_path).get("/v1/records")
     assert r.status_code == 500

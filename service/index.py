@@ -1,0 +1,310 @@
+"""The listing index: an embedded SQLite file next to the data (``<data dir>/index.sqlite3``).
+
+The files under ``records/`` and ``jobs/`` stay the truth; the index holds what listings filter and sort on
+(tenant, status, kind, record, creation time), a copy of each document (a page is one indexed query, no
+file reads: O(page), not O(all jobs)) and what quotas count (records, stored bytes, active jobs).
+``Storage`` keeps it current on every write (a record saved or deleted, a job created, updated through
+``update_job`` or deleted); it is rebuilt from the data directory when it is missing, unreadable or of
+another schema version, and ``python -m service.index <data dir>`` rebuilds it by hand.
+
+SQLite in WAL mode lets the API and the workers (separate processes on one host) write it concurrently.
+A failed index write never fails the data write: it is logged and the index is marked stale, so the next
+start rebuilds it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import sqlite3
+import sys
+import threading
+import time
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger("sysid.index")
+
+SCHEMA_VERSION = 2
+FILE_NAME = "index.sqlite3"
+ACTIVE = ("queued", "running")
+JOB_FILTERS = ("status", "kind", "record_id")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS jobs (
+    id TEXT PRIMARY KEY, tenant TEXT, status TEXT NOT NULL, kind TEXT, record_id TEXT,
+    created_ts REAL NOT NULL, finished_ts REAL, bytes INTEGER NOT NULL DEFAULT 0, doc TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS jobs_by_time ON jobs (created_ts DESC, id DESC);
+CREATE INDEX IF NOT EXISTS jobs_by_tenant ON jobs (tenant, created_ts DESC, id DESC);
+CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs (status, created_ts DESC, id DESC);
+CREATE INDEX IF NOT EXISTS jobs_by_record ON jobs (record_id, created_ts DESC, id DESC);
+CREATE TABLE IF NOT EXISTS records (
+    id TEXT PRIMARY KEY, tenant TEXT, created_ts REAL NOT NULL, bytes INTEGER NOT NULL DEFAULT 0,
+    doc TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS records_by_time ON records (created_ts DESC, id DESC);
+CREATE INDEX IF NOT EXISTS records_by_tenant ON records (tenant, created_ts DESC, id DESC);
+"""
+
+Key = tuple[float, str]  # (created_ts, id): the listing order, newest first
+_Q9 = ", ".join("?" * 9)
+
+
+def _iso_ts(iso: str | None) -> float | None:
+    if not iso:
+        return None
+    from datetime import datetime
+
+    return datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
+
+
+def _json(doc: dict[str, Any]) -> str:
+    return json.dumps(doc, separators=(",", ":"), allow_nan=False)
+
+
+def job_row(doc: dict[str, Any], size: int = 0) -> tuple[Any, ...]:
+    """The index row of a job document (``size``: bytes of its outputs)."""
+    return (
+        doc["id"],
+        doc.get("tenant"),
+        str(doc.get("status")),
+        doc.get("kind"),
+        doc.get("record_id"),
+        float(doc.get("created_ts") or 0.0),
+        _iso_ts(doc.get("finished_at")),
+        size,
+        _json(doc),
+    )
+
+
+def record_row(summary: dict[str, Any], size: int) -> tuple[Any, ...]:
+    """The index row of a record summary (``size``: bytes of its files)."""
+    return (
+        summary["id"], summary.get("tenant"), float(summary.get("created_ts") or 0.0), size, _json(summary)
+    )
+
+
+def _rows(make: Any, items: list[tuple[dict[str, Any], int]]) -> list[tuple[Any, ...]]:
+    """Index rows of (document, bytes) pairs; a malformed document is left out (and logged)."""
+    out = []
+    for doc, size in items:
+        try:
+            out.append(make(doc, size))
+        except (KeyError, TypeError, ValueError, RecursionError) as exc:
+            ident = str(doc.get("id"))[:64] if isinstance(doc, dict) else "?"
+            log.warning("listing index: %r left out (%s: %s)", ident, type(exc).__name__, exc)
+    return out
+
+
+class ListingIndex:
+    """The SQLite listing index of one data directory (one connection per process, used under a lock)."""
+
+    def __init__(self, root: Path) -> None:
+        self.path = Path(root) / FILE_NAME
+        self._lock = threading.RLock()
+        self._conn: sqlite3.Connection | None = None
+        self._pid = -1
+
+    # ------------------------------------------------------------------ connection
+    @contextlib.contextmanager
+    def _db(self) -> Iterator[sqlite3.Connection]:
+        with self._lock:
+            if self._conn is None or self._pid != os.getpid():  # a forked work horse opens its own
+                self._conn = self._connect()
+                self._pid = os.getpid()
+            yield self._conn
+
+    def _connect(self) -> sqlite3.Connection:
+        conn = sqlite3.connect(self.path, timeout=10.0, isolation_level=None, check_same_thread=False)
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA synchronous=NORMAL")
+        conn.executescript(_SCHEMA)
+        return conn
+
+    def close(self) -> None:
+        with self._lock:
+            if self._conn is not None and self._pid == os.getpid():
+                self._conn.close()
+            self._conn = None
+
+    def _write(self, sql: str, params: Iterable[Any] = ()) -> None:
+        """Run one write; on failure log it and mark the index stale (rebuilt at the next start)."""
+        try:
+            with self._db() as db:
+                db.execute(sql, tuple(params))
+        except sqlite3.Error as exc:
+            log.error("listing index write failed (%s); it will be rebuilt at the next start", exc)
+            with contextlib.suppress(OSError):
+                (self.path.parent / (FILE_NAME + ".stale")).touch()
+
+    # ------------------------------------------------------------------ state
+    def needs_rebuild(self) -> bool:
+        """Whether the index is missing, marked stale, unreadable or of another schema version."""
+        if not self.path.exists() or (self.path.parent / (FILE_NAME + ".stale")).exists():
+            return True
+        try:
+            with self._db() as db:
+                row = db.execute("SELECT value FROM meta WHERE key = 'version'").fetchone()
+        except sqlite3.Error:
+            return True
+        return row is None or row[0] != str(SCHEMA_VERSION)
+
+    def rebuild(
+        self, jobs: Iterable[tuple[dict[str, Any], int]], records: Iterable[tuple[dict[str, Any], int]]
+    ) -> int:
+        """Replace the index with rows for ``jobs`` and ``records`` ((document, bytes stored) pairs);
+        returns the number of rows."""
+        jobs, records = list(jobs), list(records)
+        try:
+            return self._fill(jobs, records)
+        except sqlite3.DatabaseError as exc:  # a corrupt file: start a new one
+            log.warning("listing index %s unusable (%s): recreating it", self.path, exc)
+            self.close()
+            for suffix in ("", "-wal", "-shm"):
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(str(self.path) + suffix)
+            return self._fill(jobs, records)
+
+    def _fill(self, jobs: list[tuple[dict[str, Any], int]], records: list[tuple[dict[str, Any], int]]) -> int:
+        with self._db() as db:
+            try:
+                db.execute("BEGIN IMMEDIATE")
+                db.execute("DELETE FROM jobs")
+                db.execute("DELETE FROM records")
+                db.executemany(f"INSERT OR REPLACE INTO jobs VALUES ({_Q9})", _rows(job_row, jobs))
+                db.executemany("INSERT OR REPLACE INTO records VALUES (?, ?, ?, ?, ?)",
+                               _rows(record_row, records))
+                n = len(jobs) + len(records)
+                db.execute("INSERT OR REPLACE INTO meta VALUES ('version', ?)", (str(SCHEMA_VERSION),))
+                db.execute("INSERT OR REPLACE INTO meta VALUES ('built_at', ?)", (str(time.time()),))
+                db.execute("COMMIT")
+            except BaseException:
+                if db.in_transaction:
+                    db.execute("ROLLBACK")
+                raise
+        with contextlib.suppress(FileNotFoundError):
+            (self.path.parent / (FILE_NAME + ".stale")).unlink()
+        return n
+
+    # ------------------------------------------------------------------ writes
+    def put_job(self, doc: dict[str, Any]) -> None:
+        self._write(
+            f"INSERT INTO jobs VALUES ({_Q9}) ON CONFLICT(id) DO UPDATE SET status = excluded.status, "
+            "finished_ts = excluded.finished_ts, doc = excluded.doc",
+            job_row(doc),
+        )
+
+    def set_job_bytes(self, job_id: str, size: int) -> None:
+        self._write("UPDATE jobs SET bytes = ? WHERE id = ?", (size, job_id))
+
+    def drop_job(self, job_id: str) -> None:
+        self._write("DELETE FROM jobs WHERE id = ?", (job_id,))
+
+    def put_record(self, summary: dict[str, Any], size: int) -> None:
+        self._write("INSERT OR REPLACE INTO records VALUES (?, ?, ?, ?, ?)", record_row(summary, size))
+
+    def drop_record(self, record_id: str) -> None:
+        self._write("DELETE FROM records WHERE id = ?", (record_id,))
+
+    # ------------------------------------------------------------------ reads
+    def page(
+        self, table: str, tenant: str | None, filters: dict[str, Any], after: Key | None, limit: int
+    ) -> list[tuple[Key, dict[str, Any]]]:
+        """Up to ``limit`` documents of ``table`` after ``after``, newest first, with their keys.
+
+        Parameters
+        ----------
+        table : {"jobs", "records"}
+            What to list.
+        tenant : str or None
+            Only this tenant's rows (``None``: every tenant's).
+        filters : dict
+            Column -> value (``None`` values are ignored); jobs: status, kind, record_id.
+        after : tuple of (float, str) or None
+            The key of the last row of the previous page.
+        limit : int
+            Rows wanted.
+
+        Returns
+        -------
+        list of tuple of ((float, str), dict)
+            (created_ts, id) key and document, newest first.
+        """
+        if table not in ("jobs", "records"):
+            raise ValueError(table)
+        where, params = [], []
+        if tenant is not None:
+            where.append("tenant = ?")
+            params.append(tenant)
+        for col, value in filters.items():
+            if value is not None:
+                if col not in JOB_FILTERS:
+                    raise ValueError(col)
+                where.append(f"{col} = ?")
+                params.append(value)
+        if after is not None:
+            where.append("(created_ts < ? OR (created_ts = ? AND id < ?))")
+            params += [after[0], after[0], after[1]]
+        sql = f"SELECT created_ts, id, doc FROM {table}"
+        if where:
+            sql += " WHERE " + " AND ".join(where)
+        sql += " ORDER BY created_ts DESC, id DESC LIMIT ?"
+        with self._db() as db:
+            rows = db.execute(sql, (*params, limit)).fetchall()
+        return [((float(ts), str(i)), json.loads(doc)) for ts, i, doc in rows]
+
+    def usage(self, tenant: str | None) -> dict[str, int]:
+        """What a tenant holds: records, stored bytes (records' samples and jobs' outputs), active jobs."""
+        cond, params = ("tenant IS ?", (tenant,))
+        with self._db() as db:
+            n_rec, rec_bytes = db.execute(
+                f"SELECT COUNT(*), COALESCE(SUM(bytes), 0) FROM records WHERE {cond}", params
+            ).fetchone()
+            job_bytes, active = db.execute(
+                f"SELECT COALESCE(SUM(bytes), 0), COALESCE(SUM(status IN {ACTIVE}), 0) FROM jobs "
+                f"WHERE {cond}",
+                params,
+            ).fetchone()
+        return {"records": int(n_rec), "stored_bytes": int(rec_bytes + job_bytes), "active_jobs": int(active)}
+
+    def queued_total(self) -> int:
+        """Jobs of every tenant waiting or running (the service-wide queue length)."""
+        with self._db() as db:
+            return int(db.execute(f"SELECT COUNT(*) FROM jobs WHERE status IN {ACTIVE}").fetchone()[0])
+
+    def statuses(self) -> dict[str, str]:
+        """Job id -> status as indexed (the reaper compares it with the documents)."""
+        with self._db() as db:
+            return dict(db.execute("SELECT id, status FROM jobs"))
+
+    def expired(self, table: str, before_ts: float, limit: int = 1000) -> list[str]:
+        """Ids of finished jobs (``finished_ts``) or records (``created_ts``) older than ``before_ts``."""
+        col = "finished_ts" if table == "jobs" else "created_ts"
+        if table not in ("jobs", "records"):
+            raise ValueError(table)
+        with self._db() as db:
+            rows = db.execute(f"SELECT id FROM {table} WHERE {col} IS NOT NULL AND {col} < ? LIMIT ?",
+                              (before_ts, limit))
+            return [r[0] for r in rows]
+
+
+def main(argv: list[str]) -> int:
+    """``python -m service.index <data dir>``: rebuild the listing index from the data directory."""
+    from service.storage import Storage
+
+    if len(argv) != 1:
+        print("usage: python -m service.index <data dir>", file=sys.stderr)
+        return 2
+    storage = Storage(argv[0])
+    n = storage.rebuild_index()
+    print(json.dumps({"index": str(storage.index.path), "rows": n}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,87 @@
+"""The listing index (service/index.py): pages in O(page), filters, tenants, rebuild from the data."""
+
+from __future__ import annotations
+
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.index import FILE_NAME
+from service.jobs import new_job_doc, now_iso
+from service.settings import Settings
+from service.storage import Storage
+
+
+def _jobs(st: Storage, n: int, tenant: str | None = None, prefix: str = "job_") -> list[str]:
+    ids = []
+    for i in range(n):
+        doc = new_job_doc(f"{prefix}{i:05d}", "order_sweep" if i % 2 else "sleep", f"rec_{i % 3}", [], [], [],
+                          {}, None)
+        doc.update(created_ts=1000.0 + i // 2, tenant=tenant)  # pairs share a timestamp: ties by id
+        assert st.create_job(doc)
+        ids.append(doc["id"])
+    return ids
+
+
+def _walk(client: TestClient, **params) -> list[str]:
+    seen, token = [], None
+    while True:
+        q = {**params, **({"page_token": token} if token else {})}
+        body = client.get("/v1/jobs", params=q).json()
+        seen += [j["id"] for j in body["items"]]
+        token = body["next_page_token"]
+        if token is None:
+            return seen
+
+
+def _client(tmp_path) -> TestClient:
+    return TestClient(create_app(Settings(SYSID_DATA_DIR=str(tmp_path), REDIS_URL="redis://127.0.0.1:1/0")))
+
+
+def test_a_page_is_read_from_the_index_alone(tmp_path, monkeypatch):
+    st = Storage(tmp_path)
+    ids = _jobs(st, 300)
+    reads = []
+    original = Storage.load_job
+    monkeypatch.setattr(Storage, "load_job", lambda self, jid: reads.append(jid) or original(self, jid))
+    client = _client(tmp_path)
+    body = client.get("/v1/jobs", params={"page_size": 20}).json()
+    newest = sorted(ids, key=lambda i: (1000 + int(i[4:]) // 2, i), reverse=True)
+    assert [j["id"] for j in body["items"]] == newest[:20]
+    assert reads == []  # not 300 documents read: the index holds the page
+
+
+def test_pages_walk_every_job_once_with_filters(tmp_path):
+    st = Storage(tmp_path)
+    ids = _jobs(st, 57)
+    client = _client(tmp_path)
+    assert sorted(_walk(client, page_size=7)) == sorted(ids)
+    sleeps = _walk(client, page_size=5, kind="sleep")
+    assert sorted(sleeps) == sorted(i for n, i in enumerate(ids) if n % 2 == 0)
+    on_rec = _walk(client, page_size=4, record_id="rec_1", kind="order_sweep")
+    assert sorted(on_rec) == sorted(i for n, i in enumerate(ids) if n % 3 == 1 and n % 2)
+
+
+def test_status_changes_through_update_job_reach_the_index(tmp_path):
+    st = Storage(tmp_path)
+    ids = _jobs(st, 6)
+    st.update_job(ids[2], lambda d: {**d, "status": "succeeded", "finished_at": now_iso()})
+    client = _client(tmp_path)
+    assert _walk(client, status="succeeded") == [ids[2]]
+    assert sorted(_walk(client, status="queued")) == sorted(set(ids) - {ids[2]})
+    st.delete_job(ids[2])
+    assert _walk(client, status="succeeded") == []
+
+
+def test_index_is_rebuilt_from_the_data_directory(tmp_path):
+    st = Storage(tmp_path)
+    ids = _jobs(st, 12, tenant="acme")
+    st.index.close()
+    (tmp_path / FILE_NAME).unlink()
+    st2 = Storage(tmp_path)  # a start without the index file
+    docs, last = st2.page_jobs({}, None, 100, tenant="acme")
+    assert sorted(d["id"] for d in docs) == sorted(ids) and last is None
+    assert st2.page_jobs({}, None, 100, tenant="globex") == ([], None)
+    assert st2.index.usage("acme")["active_jobs"] == 12
+    (tmp_path / FILE_NAME).write_bytes(b"this is not a database" * 100)  # corrupt: recreated
+    st3 = Storage(tmp_path)
+    assert len(st3.page_jobs({}, None, 100)[0]) == 12
