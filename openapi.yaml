@@ -567,6 +567,9 @@ paths:
       tags:
       - jobs
       summary: List jobs (newest first)
+      description: 'A page from the listing index (service/index.py); the body is the documents as stored, so it is
+
+        sent without another validation pass (``JobPage`` documents it).'
       operationId: list_jobs_v1_jobs_get
       security:
       - HTTPBearer: []
