@@ -13,6 +13,7 @@ from service.diskspace import clean_scratch, require_free_space
 from service.headers import SecurityHeaders
 from service.metrics import install_metrics
 from service.problems import install_problem_handlers, patch_openapi
+from service.quotas import RateLimiter, enforce
 from service.routes import routers
 from service.routes.ui import install_pages
 from service.schemas import RecordData
@@ -53,6 +54,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.keys = KeyRing(settings.api_keys, settings.api_keys_file, frozenset(settings.admin_tenants))
     refuse_open_exposure(settings, app.state.keys)
     app.state.storage = Storage(settings.data_dir)
+    app.state.rate_limiter = RateLimiter(settings.rate_limit_rps, settings.rate_limit_burst)
     clean_scratch(app.state.storage.root, scratch_age_s(settings))
     install_problem_handlers(app)
     app.add_middleware(SecurityHeaders, base_url=settings.public_base_url)
@@ -63,9 +65,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if all(open_routes):
             app.include_router(r)
         else:  # protected by default: a new router is not left open by accident
-            app.include_router(
-                r, dependencies=[Depends(require_api_key), Depends(require_free_space)], responses={401: {}}
-            )
+            deps = [Depends(require_api_key), Depends(require_free_space), Depends(enforce)]
+            app.include_router(r, dependencies=deps, responses={401: {}, 429: {}})
     keys = app.state.keys
     if keys.configured:
         logging.getLogger("sysid.service").info(

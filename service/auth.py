@@ -131,12 +131,14 @@ def check_key(keys: KeyRing, bearer: str | None, api_key: str | None) -> Princip
     sent = [c for c in (bearer, api_key) if c]
     if not sent:
         raise unauthorized(f"this API requires an API key: {_HOW}")
-    tenant = None
+    tenant = key = None
     for candidate in sent:
-        tenant = keys.lookup(candidate) or tenant
+        found = keys.lookup(candidate)
+        if found is not None and tenant is None:
+            tenant, key = found, candidate
     if tenant is None:
         raise unauthorized(f"the API key sent is not valid: {_HOW}")
-    return keys.principal(tenant)
+    return keys.principal(tenant, key)
 
 
 def check_headers(keys: KeyRing, headers: Mapping[str, str]) -> Principal:

@@ -277,6 +277,12 @@ class ListingIndex:
         with self._db() as db:
             return int(db.execute(f"SELECT COUNT(*) FROM jobs WHERE status IN {ACTIVE}").fetchone()[0])
 
+    def has_active_jobs(self, record_id: str) -> bool:
+        """Whether a job on ``record_id`` is queued or running."""
+        with self._db() as db:
+            sql = f"SELECT 1 FROM jobs WHERE record_id = ? AND status IN {ACTIVE} LIMIT 1"
+            return db.execute(sql, (record_id,)).fetchone() is not None
+
     def statuses(self) -> dict[str, str]:
         """Job id -> status as indexed (the reaper compares it with the documents)."""
         with self._db() as db:

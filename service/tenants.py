@@ -40,6 +40,7 @@ class Principal:
 
     tenant: str | None
     admin: bool = False
+    key_id: str | None = None  # a short digest of the key (rate limits), never the key
 
     def sees(self, owner: str | None) -> bool:
         """Whether an object owned by ``owner`` (its stored ``tenant``) is visible to this principal."""
@@ -51,7 +52,7 @@ class Principal:
         return None if self.admin else self.tenant
 
     def to_dict(self) -> dict[str, object]:
-        return {"tenant": self.tenant, "admin": self.admin}
+        return {"tenant": self.tenant, "admin": self.admin, "key_id": self.key_id}
 
 
 OPEN = Principal(None, admin=True)
@@ -173,8 +174,10 @@ class KeyRing:
                 found = found or tenant
         return found
 
-    def principal(self, tenant: str) -> Principal:
-        return Principal(tenant, admin=tenant in self.admin_tenants)
+    def principal(self, tenant: str, key: str | None = None) -> Principal:
+        """The principal of ``tenant`` (``key``: the key it sent, for its rate limit's id)."""
+        key_id = digest(key).hex()[:16] if key is not None else None
+        return Principal(tenant, admin=tenant in self.admin_tenants, key_id=key_id)
 
 
 class TenantStorage:

@@ -10,7 +10,7 @@ walks the set of active jobs and compares each job document with its RQ job:
 - RQ job missing (broker lost it) -> re-queued.
 
 Every minute it also reconciles storage with the broker (a non-terminal job missing from the active
-set is added back) and applies retention (``SYSID_JOB_RETENTION_DAYS``).
+set is added back) and runs the maintenance (worker/maintenance.py: retention, scratch cleanup).
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from service import queue as q
 from service.jobs import is_current, is_terminal, job_problem, now_iso, timeout_problem
 from service.settings import Settings, get_settings
 from service.storage import NotFound, Storage
+from worker.maintenance import maintain
 
 log = logging.getLogger("sysid.reaper")
 LOCK_KEY = "sysid:reaper:lock"
@@ -210,19 +211,18 @@ class Reaper:
         return 1
 
     def reconcile(self) -> int:
-        """Storage is the truth: put every non-terminal job back on the worklist; apply retention."""
+        """Storage is the truth: put every non-terminal job back on the worklist; run the maintenance."""
         acted = 0
-        retention_s = self.settings.job_retention_days * 86400
         active = {m.decode() for m in self.conn.smembers(q.ACTIVE_SET)}
-        for doc in self.storage.list_jobs():
-            if not is_terminal(doc):
-                if doc["id"] not in active:
-                    self.conn.sadd(q.ACTIVE_SET, doc["id"])
-                    acted += 1
-            elif retention_s > 0 and _age_s(doc.get("finished_at")) > retention_s:
-                try:
-                    self.storage.delete_job(doc["id"])
-                    log.info("retention: deleted job %s (finished %s)", doc["id"], doc.get("finished_at"))
-                except NotFound:
-                    pass
+        for status in ("queued", "running"):
+            after = None
+            while True:  # every active job, from the listing index, a page at a time
+                page, after = self.storage.page_jobs({"status": status}, after, 500)
+                for doc in page:
+                    if not is_terminal(doc) and doc["id"] not in active:
+                        self.conn.sadd(q.ACTIVE_SET, doc["id"])
+                        acted += 1
+                if after is None:
+                    break
+        maintain(self.storage, self.settings)
         return acted

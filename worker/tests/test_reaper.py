@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import time
 from datetime import UTC, datetime, timedelta
 
+import numpy as np
 import pytest
 import redis
 
@@ -13,6 +15,7 @@ from service.jobs import new_job_doc
 from service.run import free_port, start_broker
 from service.settings import Settings
 from service.storage import Storage
+from worker.maintenance import maintain, purge_expired
 from worker.reaper import Reaper
 
 
@@ -97,3 +100,23 @@ def test_only_one_reaper_sweeps_at_a_time(env):
     assert b.sweep() == 0  # a holds the lock
     time.sleep(0.01)
     assert storage.load_job("job_x")["attempt"] == 2
+
+
+def test_retention_deletes_old_records_not_needed_by_active_jobs(env):
+    settings, storage, conn = env
+    settings = settings.model_copy(update={"record_retention_days": 1.0})
+    now = time.time()
+    for rid, age_days in (("rec_old", 3), ("rec_busy", 3), ("rec_new", 0.5)):
+        summary = {"id": rid, "created_ts": now - age_days * 86400, "channels": []}
+        storage.save_record(rid, summary, [np.zeros(3)])
+    _job(storage, "job_on_busy", record_id="rec_busy", status="running")
+    assert purge_expired(storage, settings) == (0, 1)
+    assert {r["id"] for r in storage.list_records()} == {"rec_busy", "rec_new"}
+    storage.update_job("job_on_busy", lambda d: {**d, "status": "succeeded", "finished_at": _ago(60)})
+    leftover = storage.root / "tmp" / "crashed-upload"
+    leftover.mkdir()
+    old = now - 10 * 86400
+    os.utime(leftover, (old, old))
+    report = maintain(storage, settings)
+    assert report.records_deleted == 1 and report.scratch_removed == 1 and not leftover.exists()
+    assert {r["id"] for r in storage.list_records()} == {"rec_new"}
