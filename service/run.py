@@ -35,6 +35,15 @@ import redis
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def die_with_parent() -> None:
+    """In a child before ``exec``: get SIGTERM when the parent dies (Linux ``PR_SET_PDEATHSIG``), so a
+    supervisor killed with ``kill -9`` leaves no orphans behind; elsewhere a no-op."""
+    with contextlib.suppress(OSError, AttributeError):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -93,6 +102,7 @@ def start_broker(
     password: str | None = None,
     binary: str | None = None,
     log_file: Path | None = None,
+    supervised: bool = False,
 ) -> tuple[subprocess.Popen, str]:
     """Start a persistent (AOF, noeviction) broker on 127.0.0.1 with its files in ``broker_dir`` and, if
     given, ``password`` required; returns the process and its URL (carrying the password)."""
@@ -130,6 +140,7 @@ def start_broker(
         stdout=out,
         stderr=subprocess.STDOUT,
         start_new_session=True,
+        preexec_fn=die_with_parent if supervised else None,  # noqa: PLW1509
     )
     if password and proc.stdin is not None:
         proc.stdin.write(f'requirepass "{password}"\n'.encode())
@@ -160,7 +171,13 @@ def child_env(extra: dict[str, str] | None = None) -> dict[str, str]:
 
 
 def start_api(
-    env: dict[str, str], host: str, port: int, *, log_file: Path | None = None, wait: bool = True
+    env: dict[str, str],
+    host: str,
+    port: int,
+    *,
+    log_file: Path | None = None,
+    wait: bool = True,
+    supervised: bool = False,
 ) -> subprocess.Popen:
     out = open(log_file, "ab") if log_file else None  # noqa: SIM115
     proc = subprocess.Popen(
@@ -184,6 +201,7 @@ def start_api(
         stdout=out,
         stderr=subprocess.STDOUT if out else None,
         start_new_session=True,
+        preexec_fn=die_with_parent if supervised else None,  # noqa: PLW1509
     )
     if wait:
         wait_http(f"http://{host}:{port}/healthz", proc)
@@ -204,7 +222,9 @@ def wait_http(url: str, proc: subprocess.Popen | None = None, timeout: float = 3
     raise RuntimeError(f"{url} did not answer within {timeout} s")
 
 
-def start_workers(env: dict[str, str], *, log_file: Path | None = None) -> subprocess.Popen:
+def start_workers(
+    env: dict[str, str], *, log_file: Path | None = None, supervised: bool = False
+) -> subprocess.Popen:
     out = open(log_file, "ab") if log_file else None  # noqa: SIM115
     return subprocess.Popen(
         [sys.executable, "-m", "worker"],
@@ -213,6 +233,7 @@ def start_workers(env: dict[str, str], *, log_file: Path | None = None) -> subpr
         stdout=out,
         stderr=subprocess.STDOUT if out else None,
         start_new_session=True,
+        preexec_fn=die_with_parent if supervised else None,  # noqa: PLW1509
     )
 
 
@@ -288,7 +309,8 @@ def main() -> int:
         url = broker_url(port, password)
 
         def start_own_broker() -> subprocess.Popen:
-            return start_broker(broker_dir, port, password=password, log_file=data_dir / "broker.log")[0]
+            log_file = data_dir / "broker.log"
+            return start_broker(broker_dir, port, password=password, log_file=log_file, supervised=True)[0]
 
         children.append(Child("broker", start_own_broker))
         name = Path(broker_binary()).name
@@ -296,8 +318,8 @@ def main() -> int:
     else:
         print("broker: REDIS_URL", flush=True)
     env = child_env({"REDIS_URL": url, "SYSID_DATA_DIR": str(data_dir)})
-    children.append(Child("api", lambda: start_api(env, s.host, s.port)))
-    children.append(Child("workers", lambda: start_workers(env)))
+    children.append(Child("api", lambda: start_api(env, s.host, s.port, supervised=True)))
+    children.append(Child("workers", lambda: start_workers(env, supervised=True)))
     stopping = False
 
     def on_signal(signum: int, frame: object) -> None:

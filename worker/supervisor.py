@@ -17,6 +17,7 @@ import sys
 import time
 
 import worker  # noqa: F401
+from service.run import die_with_parent
 from service.settings import Settings, get_settings
 
 log = logging.getLogger("sysid.supervisor")
@@ -36,7 +37,10 @@ class Supervisor:
 
     def _spawn(self, i: int) -> None:
         self.procs[i] = subprocess.Popen(
-            [sys.executable, "-m", "worker.main"], start_new_session=True, env=os.environ.copy()
+            [sys.executable, "-m", "worker.main"],
+            start_new_session=True,
+            env=os.environ.copy(),
+            preexec_fn=die_with_parent,  # noqa: PLW1509  (a killed supervisor leaves no orphan workers)
         )
         log.info("worker %d started (pid %d)", i, self.procs[i].pid)
 
