@@ -30,6 +30,7 @@ from rq.timeouts import JobTimeoutException
 
 from service import notify
 from service import queue as q
+from service.diskspace import is_disk_full
 from service.jobs import in_channel_terms, is_current, job_problem, now_iso, timeout_problem
 from service.kinds import JobCanceled, JobContext, get_kind
 from service.settings import get_settings
@@ -150,6 +151,10 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
         _finish(st, job_id, attempt, "failed", error=error)
         return _outcome(job_id, attempt, "failed")
     except Exception as exc:  # the kind failed: the job fails, the worker lives on
+        if is_disk_full(exc):  # not the job's fault: RQ marks the attempt failed, the reaper re-queues it
+            log.error("job %s attempt %s: storage full (%s); the attempt goes back to the queue", job_id,
+                      attempt, exc)
+            raise
         error_id = uuid.uuid4().hex[:16]
         log.error("job %s attempt %s failed (error_id %s)", job_id, attempt, error_id, exc_info=True)
         error = job_problem(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import time
@@ -164,3 +165,20 @@ def test_a_new_stage_is_published_at_once_within_the_throttle(st, monkeypatch):
     report(0.2, "long step")  # within 0.2 s of the last one, but a new stage
     report(0.25, "long step")  # the same stage within 0.2 s: not published
     assert published == ["first", "long step"]
+
+
+def test_a_full_disk_sends_the_attempt_back_not_to_failed(st, monkeypatch):
+    """ENOSPC while writing the outputs is not the job's fault: the attempt raises (RQ records it failed,
+    the reaper queues the next attempt, up to SYSID_MAX_ATTEMPTS) and the job is not ended ``failed``."""
+    _kind(monkeypatch, lambda ctx: 1.0)
+    _job(st)
+
+    def full(*a, **kw):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(tasks, "_write_outputs", full)
+    with pytest.raises(OSError, match="No space left"):
+        tasks.run_job("job_1", 1)
+    doc = st.load_job("job_1")
+    assert doc["status"] == "running" and doc["error"] is None  # the reaper's to re-queue
+    assert list((st.root / "tmp").iterdir()) == []  # the half-written outputs were discarded
