@@ -239,8 +239,11 @@ class Storage:
     # ------------------------------------------------------------------ listing index (service/index.py)
     def rebuild_index(self) -> int:
         """Rebuild the listing index from the documents under ``records/`` and ``jobs/``; returns rows."""
-        jobs = [(d, _tree_bytes(self.job_dir(d["id"]))) for d in self.list_jobs()]
-        records = [(s, _tree_bytes(self.record_dir(s["id"]))) for s in self.list_records()]
+        def ok(doc: Any) -> bool:
+            return isinstance(doc, dict) and _safe_id(str(doc.get("id", "")))
+
+        jobs = [(d, _tree_bytes(self.job_dir(d["id"]))) for d in self.list_jobs() if ok(d)]
+        records = [(s, _tree_bytes(self.record_dir(s["id"]))) for s in self.list_records() if ok(s)]
         n = self.index.rebuild(jobs, records)
         logging.getLogger("sysid.index").info(
             "listing index rebuilt: %d jobs, %d records", len(jobs), len(records)
