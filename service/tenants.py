@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import io
 import logging
 import re
 import threading
@@ -253,14 +254,18 @@ class TenantStorage:
         self.load_job(job_id)
         return self.base.curve_names(job_id)
 
-    def curve_path(self, job_id: str, name: str) -> Path:
+    def curve_file(self, job_id: str, name: str) -> io.BytesIO:
         self.load_job(job_id)
-        return self.base.curve_path(job_id, name)
+        return self.base.curve_file(job_id, name)
 
     def artifact_names(self, job_id: str) -> list[str]:
         self.load_job(job_id)
         return self.base.artifact_names(job_id)
 
-    def artifact_path(self, job_id: str, name: str) -> Path:
+    def artifact_size(self, job_id: str, name: str) -> int:
         self.load_job(job_id)
-        return self.base.artifact_path(job_id, name)
+        return self.base.artifact_size(job_id, name)
+
+    def artifact_bytes(self, job_id: str, name: str) -> bytes:
+        self.load_job(job_id)
+        return self.base.artifact_bytes(job_id, name)

@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.jobs import new_job_doc
 from service.settings import Settings
+from service.storage import JobOutputs
 from service.submission import _idempotent_id
 from service.tenants import DEFAULT_TENANT, KeyRing, parse_entry
 
@@ -36,14 +37,10 @@ def _job_for(client: TestClient, record_id: str, tenant: str) -> str:
     """A finished job document owned by ``tenant`` (written as the worker would; no broker here)."""
     storage = client.app.state.storage
     doc = new_job_doc("job_" + tenant + "0" * 12, "order_sweep", record_id, ["u"], ["y"], [], {}, None)
-    doc.update(tenant=tenant, status="succeeded")
+    doc["tenant"] = tenant
     assert storage.create_job(doc)
-    out = storage.new_output_dir()
-    (out / "result.json").write_text('{"kind": "order_sweep"}')
-    (out / "artifacts").mkdir()
-    (out / "artifacts" / "model.json").write_text("{}")
-    with storage.job_lock(doc["id"]):
-        storage.install_outputs(doc["id"], out)
+    outputs = JobOutputs(result=b'{"kind": "order_sweep"}', artifacts={"model.json": b"{}"})
+    storage.update_job(doc["id"], lambda d: {**d, "status": "succeeded"}, outputs=outputs)
     return doc["id"]
 
 

@@ -176,9 +176,9 @@ def test_a_full_disk_sends_the_attempt_back_not_to_failed(st, monkeypatch):
     def full(*a, **kw):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(tasks, "_write_outputs", full)
+    monkeypatch.setattr(Storage, "_install_outcome", full)
     with pytest.raises(OSError, match="No space left"):
         tasks.run_job("job_1", 1)
     doc = st.load_job("job_1")
     assert doc["status"] == "running" and doc["error"] is None  # the reaper's to re-queue
-    assert list((st.root / "tmp").iterdir()) == []  # the half-written outputs were discarded
+    assert list((st.root / "tmp").iterdir()) == []  # nothing half-written left behind
