@@ -34,7 +34,8 @@ def _walk(client: TestClient, **params) -> list[str]:
 
 
 def _client(tmp_path) -> TestClient:
-    return TestClient(create_app(Settings(SYSID_DATA_DIR=str(tmp_path), REDIS_URL="redis://127.0.0.1:1/0")))
+    settings = Settings(SYSID_DATA_DIR=str(tmp_path), REDIS_URL="redis://127.0.0.1:1/0", SYSID_TEST_KINDS="1")
+    return TestClient(create_app(settings))
 
 
 def test_a_page_is_read_from_the_index_alone(tmp_path, monkeypatch):
