@@ -13,8 +13,16 @@ repeats and Monte Carlo runs.
 2. Accuracy (median relative error ``||theta_hat - theta|| / ||theta||`` over Monte Carlo runs) on the
    paper's example for LS, COR-LS, MSLS, FMLS (exact sums) and FMLS with the eq-12 closed form forced
    (the paper's approximation when the record is not whole m-sequence periods), and FMLS followed by one
-   prewhitened LS step (``refine=1``, what the FMLS order sweep uses): against the
-   noise/signal ratio at N = 450 (Figure 1) and against N at ratio 0.47 (Figure 2).
+   prewhitened LS step (``refine=1``) and the white-loss minimiser (``refine="pem"``, what the FMLS order
+   sweep uses): against the noise/signal ratio at N = 450 (Figure 1) and against N at ratio 0.47
+   (Figure 2).
+3. Measured records (``--records`` runs this part alone): the DaISy SISO sets and CascadedTanks, the FMLS
+   order sweep to max order 10 (m = 1). Per record: the worst ratio over orders of the sweep's white
+   loss to the least-squares loss (C = 1, numpy lstsq on the same rows; must be <= 1), to the paper's
+   one-pass FMLS loss, and to an independent prediction-error fit (``baselines_ls.pem_ararx``:
+   data-level residuals and Jacobian, scipy ``least_squares`` joint in a, b, c, four starts); the selected
+   order; the sweep's time against the LS sweep's in the same run. CascadedTanks also gets the validation
+   fit (uVal/yVal, estimation means put back) and DC gain of both selected models.
 """
 
 from __future__ import annotations
@@ -31,8 +39,11 @@ import scipy.signal
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from sysid.baselines_ls import cor_ls, ls_arx, msls  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from sysid.baselines_ls import cor_ls, ls_arx, msls, pem_ararx, regressor_matrix  # noqa: E402
 from sysid.fmls import fmls  # noqa: E402
+from sysid.order_sweep import order_sweep  # noqa: E402
 from sysid.signals import prbs  # noqa: E402
 
 SYSTEMS = {
@@ -144,7 +155,64 @@ METHODS = {
     "FMLS": lambda u, y: fmls(u, y, order=2, noise_order=1),
     "FMLS eq12 forced": lambda u, y: fmls(u, y, order=2, noise_order=1, ruu="closed_form"),
     "FMLS + 1 prewhitened LS step": lambda u, y: fmls(u, y, order=2, noise_order=1, refine=1),
+    "FMLS white-loss minimiser": lambda u, y: fmls(u, y, order=2, noise_order=1, refine="pem"),
 }
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DAISY_SISO = {"flutter": (0, 1), "robot_arm": (0, 1), "dryer": (0, 1), "ballbeam": (0, 1),
+              "exchanger": (1, 2), "heating_system": (1, 2)}
+
+
+def _validation_fit(mod, ue, ye, uv, yv):
+    y_sim = scipy.signal.lfilter(np.r_[np.zeros(mod.delay), mod.b], mod.a, uv - ue.mean()) + ye.mean()
+    return 100 * (1 - np.linalg.norm(yv - y_sim) / np.linalg.norm(yv - yv.mean()))
+
+
+def records(max_order=10):
+    print(f"## Measured records: FMLS order sweep, max order {max_order}, noise_order 1\n")
+    print("| record | N | worst loss / LS | best loss / LS | worst loss / one-pass | worst loss / PEM "
+          "reference | orders without one-pass | selected (LS) | time fmls / LS sweep |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    recs = {}
+    for name, (i, o) in DAISY_SISO.items():
+        X = np.loadtxt(DATA / "daisy" / f"{name}.dat")
+        recs[name] = (X[:, i], X[:, o], 1.0)
+    T = np.genfromtxt(DATA / "benchmarks" / "dataBenchmark.csv", delimiter=",", skip_header=1)
+    recs["CascadedTanks"] = (T[:, 0], T[:, 2], 4.0)
+    for name, (u, y, dt) in recs.items():
+        order_sweep(u, y, dt=dt, max_order=2, estimator="fmls")  # warm-up (numba kernel)
+        t = time.perf_counter()
+        r = order_sweep(u, y, dt=dt, max_order=max_order, estimator="fmls", noise_order=1)
+        t_f = time.perf_counter() - t
+        t = time.perf_counter()
+        ls = order_sweep(u, y, dt=dt, max_order=max_order, method="exact")
+        t_ls = time.perf_counter() - t
+        ud, yd = u - u.mean(), y - y.mean()
+        t0 = r.sample_range[0]
+        to_ls, to_one, to_pem = [], [], []
+        for n, loss, mod in zip(r.orders, r.loss, r.models, strict=True):
+            Phi = regressor_matrix(ud, yd, int(n), int(n), 1, t0)
+            res = yd[t0:] - Phi @ np.linalg.lstsq(Phi, yd[t0:], rcond=None)[0]
+            to_ls.append(loss / np.mean(res**2))
+            if mod.one_pass is not None:
+                to_one.append(loss / mod.one_pass.loss)
+            to_pem.append(loss / pem_ararx(ud, yd, order=int(n), noise_order=1, first_row=t0).loss)
+        singular = [int(m.order) for m in r.models if m.one_pass is None]
+        print(f"| {name} | {y.size} | {max(to_ls):.6f} | {min(to_ls):.4f} | {max(to_one):.4f} "
+              f"| {max(to_pem):.6f} | {singular or '-'} | {r.selected_order} ({ls.selected_order}) "
+              f"| {t_f:.2f} s / {t_ls:.3f} s |")
+    ue, ye, uv, yv = T[:, 0], T[:, 2], T[:, 1], T[:, 3]
+    r = order_sweep(ue, ye, dt=4.0, max_order=max_order, estimator="fmls", noise_order=1)
+    ls = order_sweep(ue, ye, dt=4.0, max_order=max_order, method="exact")
+    for label, res in (("fmls", r), ("ls", ls)):
+        m = res.models[res.selected_order - 1]
+        extra = ""
+        if label == "fmls":
+            extra = (f" (the paper's one-pass estimate: DC gain {m.one_pass.dc_gain:.3f}, validation fit "
+                     f"{_validation_fit(m.one_pass, ue, ye, uv, yv):.1f} %)")
+        print(f"\nCascadedTanks {label}: order {res.selected_order}, validation fit "
+              f"{_validation_fit(m, ue, ye, uv, yv):.1f} %, DC gain {m.dc_gain:.3f}{extra}")
+    print()
 
 
 def accuracy_table(title, xs, make, runs):
@@ -181,10 +249,13 @@ def accuracy(quick):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--records", action="store_true", help="only the measured-record table")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    speed(args.quick)
-    accuracy(args.quick)
+    if not args.records:
+        speed(args.quick)
+        accuracy(args.quick)
+    records()
     print(f"(bench wall time {time.perf_counter() - t0:.1f} s)")
 
 

@@ -10,9 +10,10 @@ for FMLS and as timing baselines (``bench/fmls.py``).
   auxiliary model ``E y = F u + e`` of order ``m + n`` with the ``(N - t0) x 2(m + n)`` regressor ``Phi``
   (eq 8, ``numpy.linalg.lstsq``), then LS of ``G theta = g`` (eq 19) with ``G`` built explicitly.
 - :func:`pem_ararx` -- the prediction-error ARARX fit ``A y = B u + e / C`` the straightforward way:
-  the residual vector ``eps = C (A y - B u)`` built from the data with ``scipy.signal.lfilter`` and
-  minimised by ``scipy.optimize.least_squares`` (finite-difference Jacobian) from several starts: the
-  independent reference for :func:`sysid.fmls` with ``refine="pem"``.
+  the residual vector ``eps = C (A y - B u)`` and its Jacobian built from the data with
+  ``scipy.signal.lfilter``, minimised jointly in ``a, b, c`` by ``scipy.optimize.least_squares`` (trust
+  region) from several starts: the independent reference for :func:`sysid.fmls` with ``refine="pem"``
+  (which works on the correlation sums' square root by variable projection).
 - :func:`cor_ls` -- COR-LS, "correlation analysis + least squares", the two-step method of Isermann's
   comparison of identification methods (the paper's reference [3], Isermann et al., Automatica 10,
   1974). What is implemented:
@@ -277,10 +278,22 @@ def pem_ararx(
     def split(x):
         return np.r_[1.0, x[:n]], x[n : 2 * n], np.r_[1.0, x[2 * n :]]
 
+    def equation_error(x):
+        a, b, _ = split(x)
+        return scipy.signal.lfilter(a, [1.0], y) - scipy.signal.lfilter(np.r_[np.zeros(d), b], [1.0], u)
+
     def residuals(x):
-        a, b, c = split(x)
-        w = scipy.signal.lfilter(a, [1.0], y) - scipy.signal.lfilter(np.r_[np.zeros(d), b], [1.0], u)
-        return scipy.signal.lfilter(c, [1.0], w)[t0:]
+        return scipy.signal.lfilter(split(x)[2], [1.0], equation_error(x))[t0:]
+
+    def jacobian(x):
+        # d eps / d a_i = (C y)(t - i), d eps / d b_j = -(C u)(t - d - j), d eps / d c_k = w(t - k)
+        c = split(x)[2]
+        yc, uc, w = scipy.signal.lfilter(c, [1.0], y), scipy.signal.lfilter(c, [1.0], u), equation_error(x)
+        N = y.size
+        cols = [yc[t0 - i : N - i] for i in range(1, n + 1)]
+        cols += [-uc[t0 - d - j : N - d - j] for j in range(n)]
+        cols += [w[t0 - k : N - k] for k in range(1, m + 1)]
+        return np.column_stack(cols)
 
     def prewhitened_ls(c):
         yf, uf = scipy.signal.lfilter(c, [1.0], y), scipy.signal.lfilter(c, [1.0], u)
@@ -294,8 +307,8 @@ def pem_ararx(
         x0s.append(prewhitened_ls(np.real(np.poly(rng.uniform(-0.9, 0.9, m)))))
     best = None
     for x0 in x0s:
-        sol = scipy.optimize.least_squares(residuals, x0, method="trf", x_scale="jac", xtol=1e-12,
-                                           ftol=1e-12, gtol=1e-12, max_nfev=200 * (x0.size + 1))
+        sol = scipy.optimize.least_squares(residuals, x0, jac=jacobian, method="trf", x_scale="jac",
+                                           xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=100 * (x0.size + 1))
         if best is None or sol.cost < best.cost:
             best = sol
     a, b, c = split(best.x)
