@@ -86,3 +86,17 @@ def test_flutter_fmls_sweeps_to_order_10(api: httpx.Client):
     # where the one-pass normal equations are singular, the result says so (and still has every order)
     singular = [e["order"] for e in res["models"] if e["one_pass"] is None]
     assert singular and any("one-pass normal equations" in w for w in res["warnings"])
+
+
+def test_cd_player_arm_two_inputs_under_fmls(api: httpx.Client):
+    X = np.loadtxt(DATA / "daisy" / "CD_player_arm.dat")
+    r = api.post("/v1/records", json={"name": "cd-arm", "dt": 1.0, "channels": {
+        "u1": X[:, 0].tolist(), "u2": X[:, 1].tolist(), "y1": X[:, 2].tolist()}})
+    assert r.status_code == 201, r.text
+    res = _result(api, {"record_id": r.json()["id"], "inputs": ["u1", "u2"], "outputs": ["y1"],
+                        "params": {"max_order": 6, "estimator": "fmls", "noise_order": 1}})
+    assert res["estimator"] == "fmls"
+    n = res["selected_order"]
+    assert np.shape(res["model"]["b"]) == (2, n)
+    entry = res["models"][n - 1]
+    assert entry["least_squares"]["loss"] >= entry["loss"] * (1 - 1e-9)
