@@ -1122,7 +1122,7 @@ def fmls_orders(
     """FMLS of every order ``min_order..max_order`` on one common sample range (for order selection).
 
     Each order's ``loss`` is its white one-step prediction error ``mean (C (A y - B u))^2`` over the same
-    equations ``t = t0 .. N-1``, ``t0 = max_order + noise_order + max(delay - 1, 0)`` (the start-up of the
+    equations ``t = t0 .. N-1``, ``t0 = max_order + noise_order + max(delay_i - 1, 0)`` (the start-up of the
     largest order), so criteria compare like with like. By default (``refine="pem"``) each loss is the
     minimum of the white loss, reached from the one-pass FMLS estimate and from least squares: it is at
     most the loss of the LS model (``C = 1``) of the same order on the same rows, so a criterion never
@@ -1132,13 +1132,14 @@ def fmls_orders(
     Parameters
     ----------
     u, y : array_like
-        Input and output records.
+        Input and output records; ``u`` as ``(N, k)`` for ``k >= 2`` inputs (then ``b`` is ``(k, n)``, the
+        one-pass stages run in their multi-input form and ``refine`` must be ``"pem"``).
     min_order, max_order : int
         Orders ``n`` swept.
     noise_order : int
         ``m``, the same for every order.
-    delay : int
-        Input delay in samples.
+    delay : int or sequence of int
+        Input delay in samples (one per input for several).
     dt : float
         Sample time in seconds.
     refine : int or "pem"

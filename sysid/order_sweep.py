@@ -185,7 +185,7 @@ class OrderSweepResult:
         The selected order fits the record to rounding (the residual tests are then not reported).
     estimator : str
         ``"ls"`` (least squares, ``method`` says how) or ``"fmls"`` (paper 001: ``sysid.fmls`` of every
-        order plus one prewhitened LS step; ``loss`` is then the white one-step error ``C (A y - B u)``).
+        order with ``refine="pem"``; ``loss`` is then the minimised white one-step error ``C (A y - B u)``).
     noise_order : int or None
         Order ``m`` of the AR noise model ``C`` under ``"fmls"`` (``None`` under ``"ls"``).
     """
@@ -848,12 +848,14 @@ def order_sweep(
         Lags of the residual whiteness (Ljung-Box) and residual/input tests.
     estimator : {"ls", "fmls"}
         ``"ls"``: least squares (``method``). ``"fmls"``: fast multi-step least squares (paper 001,
-        :func:`sysid.fmls`, one input), consistent under coloured noise ``A y = B u + e / C``: every order is
-        fitted with an AR noise model ``C`` of order ``noise_order`` and one prewhitened LS step, on one
-        common sample range, and its loss is the *white* one-step error ``mean (C (A y - B u))^2``, so the
-        criteria compare like with like (``method`` is not used; the criteria count ``2n + m``
-        parameters; standard errors are the prewhitened-LS ones, a little optimistic on short records:
-        docs/fmls.md).
+        :func:`sysid.fmls`), consistent under coloured noise ``A y = B u + e / C``: every order is fitted
+        with an AR noise model ``C`` of order ``noise_order`` on one common sample range, and its loss is
+        the minimum of the *white* one-step error ``mean (C (A y - B u))^2`` (``refine="pem"``, started
+        from the paper's one-pass estimate, which each model keeps as ``one_pass``, and from least
+        squares), so it never exceeds the LS loss of the same order on the same rows and the criteria
+        compare like with like (``method`` is not used; the criteria count ``n (k + 1) + m``
+        parameters; standard errors are the Gauss-Newton ones of ``a, b, C`` jointly; several inputs
+        are accepted; docs/fmls.md).
     noise_order : int
         ``m >= 0``, the order of ``C`` under ``estimator="fmls"`` (ignored under ``"ls"``).
     validation : (u_val, y_val), optional
