@@ -45,13 +45,13 @@ __all__ = ["WEIGHTINGS", "BatchFit", "BatchSubspaceResult", "batch_fit", "batch_
 WEIGHTINGS = ("cva", "n4sid")
 
 
+@dataclass(frozen=True)
 class BatchFit:
     """One batch estimate in scaled units: ``A`` (n x n), ``C`` (m x n), ``singular_values``."""
 
-    def __init__(self, A: np.ndarray, C: np.ndarray, singular_values: np.ndarray) -> None:
-        self.A = A
-        self.C = C
-        self.singular_values = singular_values
+    A: np.ndarray
+    C: np.ndarray
+    singular_values: np.ndarray
 
 
 def _inv_sqrt_and_sqrt(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
