@@ -109,6 +109,7 @@ class ListingIndex:
         self._lock = threading.RLock()
         self._conn: sqlite3.Connection | None = None
         self._pid = -1
+        self.last_sql = ""  # the last page query (its plan is checked in the tests)
 
     # ------------------------------------------------------------------ connection
     @contextlib.contextmanager
@@ -247,13 +248,14 @@ class ListingIndex:
                     raise ValueError(col)
                 where.append(f"{col} = ?")
                 params.append(value)
-        if after is not None:
-            where.append("(created_ts < ? OR (created_ts = ? AND id < ?))")
-            params += [after[0], after[0], after[1]]
+        if after is not None:  # a row value: SQLite seeks the index to it (an OR here scanned every row)
+            where.append("(created_ts, id) < (?, ?)")
+            params += [after[0], after[1]]
         sql = f"SELECT created_ts, id, doc FROM {table}"
         if where:
             sql += " WHERE " + " AND ".join(where)
         sql += " ORDER BY created_ts DESC, id DESC LIMIT ?"
+        self.last_sql = sql
         with self._db() as db:
             rows = db.execute(sql, (*params, limit)).fetchall()
         return [((float(ts), str(i)), json.loads(doc)) for ts, i, doc in rows]
@@ -282,11 +284,6 @@ class ListingIndex:
         with self._db() as db:
             sql = f"SELECT 1 FROM jobs WHERE record_id = ? AND status IN {ACTIVE} LIMIT 1"
             return db.execute(sql, (record_id,)).fetchone() is not None
-
-    def statuses(self) -> dict[str, str]:
-        """Job id -> status as indexed (the reaper compares it with the documents)."""
-        with self._db() as db:
-            return dict(db.execute("SELECT id, status FROM jobs"))
 
     def expired(self, table: str, before_ts: float, limit: int = 1000) -> list[str]:
         """Ids of finished jobs (``finished_ts``) or records (``created_ts``) older than ``before_ts``."""

@@ -86,3 +86,16 @@ def test_index_is_rebuilt_from_the_data_directory(tmp_path):
     (tmp_path / FILE_NAME).write_bytes(b"this is not a database" * 100)  # corrupt: recreated
     st3 = Storage(tmp_path)
     assert len(st3.page_jobs({}, None, 100)[0]) == 12
+
+
+def test_a_deep_page_seeks_the_index_instead_of_scanning(tmp_path):
+    st = Storage(tmp_path)
+    ids = _jobs(st, 40)
+    for filters, tenant in (({}, None), ({"status": "queued"}, None), ({"record_id": "rec_1"}, "acme")):
+        st.index.page("jobs", tenant, filters, (1010.0, ids[20]), 5)
+        with st.index._db() as db:
+            n = st.index.last_sql.count("?")
+            plan = db.execute("EXPLAIN QUERY PLAN " + st.index.last_sql, [0] * n).fetchall()
+        details = " ".join(str(row[-1]) for row in plan)
+        assert "SEARCH" in details and "(created_ts,id)<" in details.replace(" ", ""), details
+        assert "TEMP B-TREE" not in details  # no sort of the matching rows either
