@@ -24,7 +24,7 @@ import numpy as np
 import orjson
 
 from service.ingest import IngestError, Limits, RawRecord, open_bytes
-from service.ingest.grid import on_common_grid
+from service.ingest.grid import Series, on_common_grid
 
 Path = tuple[str | int, ...]
 _NUMBER = (int, float)
@@ -256,7 +256,7 @@ def _decode_json(topic: str, datas: list[bytes]) -> list[Any]:
         return [json.loads(d, parse_int=lambda x: int(x) if len(x) <= 300 else float(x)) for d in datas]
 
 
-def _series(t: _Topic, fields: list[str] | None, time_source: str, max_samples: int):
+def _series(t: _Topic, fields: list[str] | None, time_source: str) -> Series | None:
     """(times in ns as uint64, channels) of one topic, sorted by time; None if it has no numeric field."""
     msgs = t.decode()
     prefix = t.topic.rstrip("/")
@@ -289,9 +289,6 @@ def _series(t: _Topic, fields: list[str] | None, time_source: str, max_samples: 
         return None
     order = np.argsort(times, kind="stable")
     return times[order], {k: v[order] for k, v in cols.items()}
-
-
-Series = tuple[np.ndarray, dict[str, np.ndarray]]
 
 
 def _merge_duplicates(times: np.ndarray, cols: dict[str, np.ndarray]) -> Series:
@@ -404,7 +401,7 @@ def parse_mcap(
         raise IngestError("the MCAP file has no messages")
     per_topic: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
     for topic, t in by_topic.items():
-        series = _series(t, field_list, source, limits.max_samples)
+        series = _series(t, field_list, source)
         if series is not None:
             per_topic[topic] = series
     if not per_topic:
