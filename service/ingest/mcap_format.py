@@ -29,6 +29,7 @@ from service.ingest.grid import Series, on_common_grid
 Path = tuple[str | int, ...]
 _NUMBER = (int, float)
 TIME_SOURCES = ("log_time", "publish_time")
+_BATCH = 20_000  # messages decoded at once
 
 
 def _too_large(what: str) -> IngestError:
@@ -170,7 +171,7 @@ def _get(msg: Any, path: Path) -> Any:
     return msg
 
 
-def _column(values: list[Any], name: str, topic: str) -> np.ndarray:
+def _column(values: list[Any], name: str, topic: str, offset: int = 0) -> np.ndarray:
     try:
         arr = np.asarray(values, dtype=np.float64)
         ok = arr.ndim == 1 and set(map(type, values)) <= {int, float}
@@ -182,8 +183,8 @@ def _column(values: list[Any], name: str, topic: str) -> np.ndarray:
         )
         what = "missing" if values[i] is None else f"{str(values[i])[:30]!r}, not a number"
         raise IngestError(
-            f"channel {name!r}: message {i} of topic {topic!r} has it {what}; every message of a topic "
-            "needs the same numeric fields"
+            f"channel {name!r}: message {i + offset} of topic {topic!r} has it {what}; every message of a "
+            "topic needs the same numeric fields"
         )
     return arr
 
@@ -224,11 +225,14 @@ class _Topic:
         self.publish_times: list[int] = []
         self.datas: list[bytes] = []
 
-    def decode(self) -> list[Any]:
+    def decode(self, lo: int, hi: int) -> list[Any]:
+        """Messages ``lo`` to ``hi`` decoded; their payloads are released."""
+        datas = self.datas[lo:hi]
+        self.datas[lo:hi] = [b""] * len(datas)
         if self.decoder is None:
-            return _decode_json(self.topic, self.datas)
+            return _decode_json(self.topic, datas, lo)
         out = []
-        for i, d in enumerate(self.datas):
+        for i, d in enumerate(datas, start=lo):
             try:
                 out.append(self.decoder(d))
             except Exception as exc:  # noqa: BLE001 - any decoder failure is a corrupt message
@@ -238,13 +242,13 @@ class _Topic:
         return out
 
 
-def _decode_json(topic: str, datas: list[bytes]) -> list[Any]:
-    try:  # one C-level parse for the whole topic
+def _decode_json(topic: str, datas: list[bytes], offset: int) -> list[Any]:
+    try:  # one C-level parse for the whole batch
         return orjson.loads(b"[" + b",".join(datas) + b"]")
     except orjson.JSONDecodeError:
         import json
 
-        for i, d in enumerate(datas):
+        for i, d in enumerate(datas, start=offset):
             try:
                 json.loads(d)
             except RecursionError:
@@ -256,37 +260,54 @@ def _decode_json(topic: str, datas: list[bytes]) -> list[Any]:
         return [json.loads(d, parse_int=lambda x: int(x) if len(x) <= 300 else float(x)) for d in datas]
 
 
+def _stamps(msgs: list[Any], path: Path, offset: int, topic: str, time_source: str) -> np.ndarray:
+    stamps = [_stamp_ns(_get(m, path)) for m in msgs]
+    if any(s is None for s in stamps):
+        i = stamps.index(None) + offset
+        raise IngestError(
+            f"time_source={time_source!r}: message {i} of topic {topic!r} has no such time field "
+            "(seconds, or a ROS time with sec and nanosec); use log_time or publish_time"
+        )
+    return np.asarray(stamps, dtype=np.uint64)
+
+
 def _series(t: _Topic, fields: list[str] | None, time_source: str) -> Series | None:
-    """(times in ns as uint64, channels) of one topic, sorted by time; None if it has no numeric field."""
-    msgs = t.decode()
-    prefix = t.topic.rstrip("/")
+    """(times in ns as uint64, channels) of one topic, sorted by time; None if it has no numeric field.
+
+    The messages are decoded in batches of ``_BATCH`` (their field paths from the first message), so the
+    decoded objects of only one batch are alive at a time.
+    """
+    n = len(t.datas)
+    first = t.decode(0, 1)
     paths: list[tuple[str, Path]] = []
-    if not isinstance(msgs[0], (str, bytes, bool, int, float)) and msgs[0] is not None:
-        _paths(msgs[0], prefix, (), paths)
-    time_path: Path | None = None
-    if time_source == "log_time":
-        times = np.asarray(t.log_times, dtype=np.uint64)
-    elif time_source == "publish_time":
-        times = np.asarray(t.publish_times, dtype=np.uint64)
-    else:
+    if not isinstance(first[0], (str, bytes, bool, int, float)) and first[0] is not None:
+        _paths(first[0], t.topic.rstrip("/"), (), paths)
+    time_path = None
+    if time_source not in TIME_SOURCES:
         time_path = tuple(int(k) if k.isdigit() else k for k in time_source.strip("/").split("/"))
-        stamps = [_stamp_ns(_get(m, time_path)) for m in msgs]
-        if any(s is None for s in stamps):
-            i = stamps.index(None)
-            raise IngestError(
-                f"time_source={time_source!r}: message {i} of topic {t.topic!r} has no such time field "
-                "(seconds, or a ROS time with sec and nanosec); use log_time or publish_time"
-            )
-        times = np.asarray(stamps, dtype=np.uint64)
-    prefix_len = len(time_path) if time_path is not None else 0
-    cols: dict[str, np.ndarray] = {}
-    for name, path in paths:
-        if time_path is not None and path[:prefix_len] == time_path:
-            continue  # the time field itself is not a channel
-        if _selected(name, t.topic, fields):
-            cols[name] = _column([_get(m, path) for m in msgs], name, t.topic)
-    if not cols:
+    chosen = [
+        (name, path)
+        for name, path in paths
+        if (time_path is None or path[: len(time_path)] != time_path)  # the time field is not a channel
+        and _selected(name, t.topic, fields)
+    ]
+    if not chosen:
         return None
+    cols = {name: np.empty(n) for name, _ in chosen}
+    if time_path is None:
+        times = np.asarray(t.log_times if time_source == "log_time" else t.publish_times, dtype=np.uint64)
+    else:
+        times = np.empty(n, dtype=np.uint64)
+    batches = [(0, lambda: first)] + [
+        (lo, lambda lo=lo: t.decode(lo, min(n, lo + _BATCH))) for lo in range(1, n, _BATCH)
+    ]
+    for lo, decode in batches:
+        msgs = decode()
+        hi = lo + len(msgs)
+        for name, path in chosen:
+            cols[name][lo:hi] = _column([_get(m, path) for m in msgs], name, t.topic, lo)
+        if time_path is not None:
+            times[lo:hi] = _stamps(msgs, time_path, lo, t.topic, time_source)
     order = np.argsort(times, kind="stable")
     return times[order], {k: v[order] for k, v in cols.items()}
 

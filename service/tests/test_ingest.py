@@ -199,3 +199,23 @@ def test_csv_header_cells_that_look_like_formulas_are_escaped():
     from service.csv_export import csv_header
 
     assert csv_header(["time", "=1+2", "+x", "-3.5", "@sum", "u-1"]) == "time,'=1+2,'+x,-3.5,'@sum,u-1\n"
+
+
+def test_mcap_messages_decoded_in_batches_keep_order_and_message_numbers():
+    from mcap.writer import CompressionType
+
+    n = 45_000  # three batches of the decoder
+    buf = io.BytesIO()
+    w = Writer(buf, compression=CompressionType.NONE)  # uncompressed, so one message can be edited below
+    w.start()
+    cid = w.register_channel(topic="/rig", message_encoding=MessageEncoding.JSON, schema_id=0)
+    for i in range(n):
+        w.add_message(cid, log_time=i * 1000, publish_time=0, data=b'{"u": %d, "s": {"t": %d}}' % (i, i))
+    w.finish()
+    rec = finalize(parse_mcap(buf.getvalue()))
+    np.testing.assert_array_equal(rec.channels["/rig/u"], np.arange(n))
+    rec = finalize(parse_mcap(buf.getvalue(), time_source="s/t"))  # a field in seconds
+    assert rec.dt == 1.0 and list(rec.channels) == ["/rig/u"]
+    bad = buf.getvalue().replace(b'{"u": 30001,', b'{"v": 30001,')
+    with pytest.raises(IngestError, match="message 30001 of topic '/rig' has it missing"):
+        parse_mcap(bad)
