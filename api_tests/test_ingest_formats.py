@@ -316,6 +316,7 @@ def test_concurrent_uploads_beyond_the_limit_get_503_with_retry_after(api, stack
     for t in threads:
         t.start()
     try:
+        time.sleep(2)  # the slow uploads connect and take their slots
         deadline = time.monotonic() + 20
         while True:
             r = api.post("/v1/records", content=b"time,u\n0,1\n1,2\n", headers={"content-type": "text/csv"})
