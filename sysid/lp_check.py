@@ -11,31 +11,26 @@ HiGHS on the dual (:mod:`sysid.lad`). Theorem 1: when the assumed orders (p, q) 
 optimum has ``a_p = ... = a_(n+1) = 0`` and ``b_q = ... = b_(r+1) = 0``; so one over-parameterised solve
 reveals the order, and a re-solve at that order refines the parameters.
 
-Zero test. Trailing terms (``a_p, a_(p-1), ...`` and ``b_q, b_(q-1), ...``) are zero by either rule:
+Zero test. Trailing terms (``a_p, a_(p-1), ...`` and ``b_q, b_(q-1), ...``) are zero by these rules:
 
 1. *Size* (the paper's "|c| <= tol max|c|", made unit-free): a term is negligible in the equation,
    ``|c_k| * size(column_k) <= zero_tol * max_l |c_l| * size(column_l)`` over all terms (``b_0``'s
    included), size being the mean absolute value (the L1 norm the fit minimises, per row). Raw
    coefficients scale like ``omega^-i``, so a raw test would call a real ``a_2`` of a 10 Hz system zero;
    both agree when the columns have equal size. ``relative_magnitude`` lists these ratios.
-2. *The fit without them is as good* (Theorem 1 read on the objective: at the true order the optimum
-   equals the over-parameterised one). Re-solve without the trailing terms; they are zero when the
-   objective rises by at most ``zero_tol`` of the largest term (``rise <= zero_tol * rows * max term
-   size``) *and* by at most ``NOISE_SHARE`` (10 %) of the over-parameterised objective. By the triangle
-   inequality the rise never exceeds the dropped terms' sizes, so the first bound is rule 1 sharpened
-   to what the terms add that the kept ones cannot: a coefficient whose column is nearly collinear with
-   kept ones wanders with the noise. With 1 % output spikes on a lightly damped record, ``a_3 s^3 ~
-   -a_3 w_n^2 s`` near the resonance stands in for the damping term and the spikes push ``a_3`` to 1-5 %
-   of the largest term, while dropping it raises the objective by ~0.05 % of that term and ~1 % of
-   the objective. The second bound keeps real terms that are small but far above the noise: the
-   paper's ``a_3`` is under 1 % of the largest term by the first bound (a 2nd-order model nearly fits
-   its 25 step-response samples) but thousands of times the exact fit's objective.
-   Rule 2 steps down from rule 1's order -- a-side, then b-side, again while either moves -- solving one
-   LP per candidate (the accepted fit at the detected order is the refit); ``order_tests`` lists them.
-   A statistical LAD test does not fit here: the spikes sit in the regressors too (errors in
-   variables), so the extra terms are useful to the equation-error criterion, and a sparsity-based
-   HAC Wald test mis-states their spread ten-fold; the effect size is what separates them. See
-   docs/lp_check.md for the figures.
+2. *The fit without them is as good* (Theorem 1 read on the objective). Re-solve without the trailing
+   terms on the same equation rows; they are zero when the L1 objective at most doubles
+   (``rise <= NOISE_SHARE`` = 1.0 of the over-parameterised objective) and rises by at most
+   ``TERM_SHARE`` (5 %) of the largest term -- or by at most ``INTEGRATION_FLOOR`` (1e-4) of the largest
+   term whatever the ratio (noise-free records, where the extra terms fit the integration error). With
+   both p > n and q > r a noise-free record has a family of exact solutions ``A F, B F`` and rule 1 sees
+   no zero; the objective ratio does: the true order's rise stays under 0.4 of the objective at 0-10 %
+   noise (2 noise-free, under the floor), one term less raises it 3.7 to 3e4 times.
+   Rule 2 steps down from rule 1's order -- a-side, then each input's b-side, again while any moves,
+   never to ``r > n`` -- solving one LP per candidate; ``order_tests`` lists them.
+3. *The refit is sound*: an unstable refit, one that does not simulate, or one with a near-cancelling
+   pole-zero pair is replaced by the lower proper order of least objective whose refit is sound, with a
+   warning. See docs/lp_check.md for the figures and the alternatives rejected.
 
 ``domain="discrete"``: L1 ARX ``y_k + a_1 y_(k-1) + ... + a_p y_(k-p) = b_0 u_k + ... + b_q u_(k-q) + e_k``
 on the samples (robust to outliers), with the same zero test and order detection (rule 2's candidates are
@@ -912,17 +907,22 @@ def lp_check(
 
     Parameters
     ----------
-    u, y : array_like, shape (N,)
-        Input and output samples at ``t = 0, dt, 2 dt, ...``.
+    u : array_like, shape (N,) or (N, m)
+        Input samples at ``t = 0, dt, 2 dt, ...``; one column per input (several: continuous domain).
+    y : array_like, shape (N,)
+        Output samples.
     dt : float
         Sample time in seconds.
-    p, q : int
-        Assumed orders: denominator (highest y derivative, or ARX output lags) and numerator (highest u
-        derivative, or input lags). Continuous: ``q <= p``. Over-parameterise to let Theorem 1 show the
-        true order.
-    b0 : float
+    p : int
+        Assumed denominator order (highest y derivative, or ARX output lags).
+    q : int or sequence of int
+        Assumed numerator order (highest u derivative, or input lags): one for every input or one per
+        input. Continuous: ``q <= p``. Over-parameterise both to let the step-down find the true order.
+    b0 : float or sequence of (float or None)
         Continuous domain: the fixed normalisation coefficient of u (paper 003 fixes b_0; its example uses
-        10). Not used in the discrete domain, whose normalisation is a_0 = 1.
+        10). With several inputs a number fixes the first input's b_0 (the others are estimated); a
+        sequence gives one per input, ``None`` for an estimated one (at least one fixed). Not used in the
+        discrete domain, whose normalisation is a_0 = 1.
     nonnegative : bool
         Constrain the model coefficients to ``>= 0`` (the paper's standard form, eq 5). Default: free signs.
     integration : {"spline", "trapezoid"}
@@ -932,9 +932,8 @@ def lp_check(
         ``"estimate"`` adds free columns for the terms unknown initial states contribute to the
         p-times integrated (filtered) equation, for records that do not start at rest.
     zero_tol : float
-        Trailing terms whose relative magnitude is ``<= zero_tol`` (rule 1), or whose removal raises the
-        L1 objective by ``<= zero_tol`` of the largest term and ``<= 10 %`` of the objective (rule 2),
-        count as zero (see the module docstring, "Zero test").
+        Trailing terms whose relative magnitude is ``<= zero_tol`` count as zero (rule 1, the start of
+        the step-down; rule 2 then tests the objective, see the module docstring, "Zero test").
     refit : bool
         Solve again at the detected order (``result.refit``).
     domain : {"continuous", "discrete"}
@@ -963,8 +962,10 @@ def lp_check(
         Over-parameterised coefficients, detected order, the refit, and the arrays for the curves.
         ``order_tests`` lists rule 2's candidates: ``n``, ``r``, ``objective``, ``rise_vs_largest_term``,
         ``rise_vs_objective`` and ``zero`` (accepted).
-        ``order_too_low`` is set when ``a_p`` (or, for ``q >= 1``, ``b_q``) is not zero: raise p or q and
-        run again. With ``q = 0`` the numerator order is not tested (``b_0`` is the fixed normalisation).
+        ``order_too_low`` is set when the detected order reaches the assumed one (``n = p``, or
+        ``r = q >= 1`` for an input): the data cannot confirm that no higher term is needed; raise p and
+        q and run again. With ``q = 0`` the numerator order is not tested. ``detected_order["r"]`` is a
+        list with several inputs. ``warnings`` says what to check before trusting the result.
 
     Raises
     ------

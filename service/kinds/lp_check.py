@@ -52,8 +52,8 @@ class LpCheckParams(KindParams):
         ge=0,
         lt=1,
         description=(
-            "Trailing terms this small relative to the largest, or whose removal raises the L1 objective"
-            " by at most this share of the largest term (and 10 % of the objective), are zero."
+            "Trailing terms this small relative to the largest are zero (the size rule, the start of the"
+            " step-down; the step-down then drops terms whose removal at most doubles the L1 objective)."
         ),
     )
     refit: bool = Field(True, description="Solve again at the detected order.")
