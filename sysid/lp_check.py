@@ -581,7 +581,6 @@ def _simulate_ct(fit: _CtFit, u: np.ndarray, t: np.ndarray, lam: float) -> np.nd
     return np.asarray(y_sim, dtype=float)
 
 
-
 def _refit_summary(
     fit: Any, poles: np.ndarray, zeros: Any, dc: Any, dt: float | None, stable: bool,
     y: np.ndarray, y_sim: np.ndarray, b: Any = None,
@@ -599,6 +598,7 @@ def _refit_summary(
         stable=stable,
         dt=dt,
     )
+
 
 def _refit_ct(
     fit: _CtFit, u: np.ndarray, y: np.ndarray, t: np.ndarray, lam: float
@@ -820,8 +820,8 @@ def _sound_lower_order(
 
 
 def _warnings(
-    refit: LpRefit, n: int, r: int, too_low: bool, domain: str, detrend: str, path: str | None,
-    initial_conditions: str, y: np.ndarray, y_raw: np.ndarray, y_off: float, refitted: bool,
+    refit: LpRefit, n: int, r: tuple[int, ...], too_low: bool, domain: str, detrend: str, path: str | None,
+    initial_conditions: str, y: np.ndarray, y_raw: np.ndarray, refitted: bool,
 ) -> list[str]:
     """What the caller should know before trusting the detected order and the model."""
     what = "refit" if refitted else "over-parameterised model"
@@ -1074,7 +1074,7 @@ def lp_check(
         over_b, final_b = over.b, fit_final.b
 
     notes = _warnings(
-        ref_obj, n, r, too_low, domain, detrend, path, initial_conditions, y, y_raw, y_off, refit
+        ref_obj, n, r, too_low, domain, detrend, path, initial_conditions, y, y_raw, refit
     )
     if fallback_from is not None:
         notes.insert(
