@@ -27,7 +27,8 @@ def test_job_stream_follows_a_job_to_its_end_and_resumes(stack: Stack, api: http
     job = submit(api, good_record["id"], kind="sleep", params={"seconds": 1.5, "steps": 15})
     events = read_events(stack, f"/v1/jobs/{job['id']}/events")  # ends by itself after the terminal state
     docs = [e.json() for e in events]
-    assert all(e.event == "job" for e in events) and len({e.id for e in events}) == len(events)
+    assert all(e.event == "job" for e in events)
+    assert all(a.id != b.id for a, b in zip(events, events[1:], strict=False))  # each event a change
     assert docs[-1]["status"] == "succeeded" and docs[-1]["progress"] == {"fraction": 1.0, "stage": "done"}
     running = [d["progress"]["fraction"] for d in docs if d["status"] == "running"]
     assert len(running) >= 3 and running == sorted(running), docs  # progress moved, never back

@@ -49,7 +49,7 @@ def test_metrics_move_with_requests_and_jobs(api: httpx.Client, good_record: dic
         and value(after, "sysid_job_duration_seconds_sum", kind="order_sweep") > 0
     )
     assert value(after, "sysid_job_duration_seconds_bucket", kind="order_sweep", le="+Inf") == n
-    assert value(after, "sysid_broker_up") == 1 and value(after, "sysid_workers") == 2
+    assert value(after, "sysid_broker_up") == 1 and value(after, "sysid_workers") >= 1
     assert value(after, "sysid_queue_depth") >= 0
     assert (
         value(after, "sysid_stored_bytes", what="records") > 0

@@ -51,12 +51,10 @@ def test_multipart_upload_is_named_after_its_file(api: httpx.Client):
 
 
 def test_order_sweep_and_lp_check_report_named_stages(api: httpx.Client):
-    long_rec = upload_json(api, arx_record(n=100_000, seed=9))["id"]  # ~1.5 s sweep, ~1 s of diagnostics
-    rec = upload_json(api, arx_record(n=20_000, seed=9))["id"]  # ~5 s of LPs
-    for rid, kind, params in (
-        (long_rec, "order_sweep", {"max_order": 40, "method": "exact"}),
-        (rec, "lp_check", {"p": 6, "q": 5}),
-    ):
+    # the stages of a job long enough to show them (~5 s of LPs); the order sweep's stages, quicker than
+    # the 0.2 s in which a job publishes nothing, are tested in sysid/tests (its progress callback)
+    rec = upload_json(api, arx_record(n=20_000, seed=9))["id"]
+    for rid, kind, params in ((rec, "lp_check", {"p": 6, "q": 5}),):
         job = submit(api, rid, kind=kind, params=params)
         stages, deadline = [], time.monotonic() + 120
         while time.monotonic() < deadline:

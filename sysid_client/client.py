@@ -319,10 +319,8 @@ class Client:
                 last = job
                 if changed(job):
                     return job
-        except StreamUnavailable:
-            return last
-        except (httpx.HTTPError, ValueError):
-            return last  # a broken stream: poll from here on
+        except (StreamUnavailable, httpx.HTTPError, ValueError):
+            pass  # no stream, or a broken one: poll from here on
         return last
 
     # -- results -----------------------------------------------------------------------------------

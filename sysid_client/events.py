@@ -61,7 +61,8 @@ def iter_events(
     Raises ``StreamUnavailable`` if the path is no event stream, ``httpx.HTTPError`` if it breaks off.
     """
     headers = {"Accept": "text/event-stream", **({"Last-Event-ID": last_event_id} if last_event_id else {})}
-    timeout = httpx.Timeout(connect=10.0, read=60.0, write=10.0, pool=10.0)  # the service pings every 15 s
+    read = 60.0 if deadline is None else max(min(deadline - time.monotonic(), 60.0), 0.5)
+    timeout = httpx.Timeout(connect=10.0, read=read, write=10.0, pool=10.0)  # the service pings every 15 s
     with http.stream("GET", path, headers=headers, params=params, timeout=timeout) as response:
         ctype = response.headers.get("content-type", "")
         if response.status_code != 200 or not ctype.startswith("text/event-stream"):

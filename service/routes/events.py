@@ -101,6 +101,7 @@ async def job_events(
     client = notify.async_client(settings.redis_url) if settings.redis_url else None
     job_id = doc["id"]
     last = last_event_id
+    shown: tuple[int, float] = (0, -1.0)  # (attempt, fraction) last sent: a running job's never goes back
     async with _subscribed(client, jobs=[job_id]) as sub:
         while True:
             view = await _view(storage, client, job_id)
@@ -108,9 +109,11 @@ async def job_events(
                 yield ServerSentEvent(event="deleted", data={"id": job_id})
                 return
             state = _state_id(view)
-            if state != last:
+            fraction = (view["attempt"], float(view["progress"]["fraction"]))
+            stale = view["status"] == "running" and fraction < shown  # e.g. live progress not read this time
+            if state != last and not stale:
                 yield ServerSentEvent(event="job", id=state, data=view)
-                last = state
+                last, shown = state, fraction
             if view["status"] in TERMINAL or await request.is_disconnected():
                 return
             await _next(sub, 5.0)
