@@ -887,7 +887,7 @@ paths:
       tags:
       - jobs
       summary: Cancel a job
-      description: Cancel a queued job, or stop a running one (its work horse is killed); the job ends ``canceled``.
+      description: 'Cancel a queued job, or stop a running one (its executor process is killed): it ends ``canceled``.'
       operationId: cancel_job_v1_jobs__job_id__cancel_post
       security:
       - HTTPBearer: []

@@ -76,7 +76,7 @@ def test_kill_9_worker_mid_job_is_rerun_within_60s(own_stack):
         runner = _wait_runner(s, api, job["id"])
         t_kill = time.monotonic()
         os.kill(runner["worker_pid"], signal.SIGKILL)  # the RQ worker process ...
-        os.kill(runner["pid"], signal.SIGKILL)  # ... and its work horse
+        os.kill(runner["pid"], signal.SIGKILL)  # ... and its executor process
         done = wait_for(api, job["id"], timeout=60)
         assert done["status"] == "succeeded", done
         assert time.monotonic() - t_kill < 60
@@ -90,13 +90,13 @@ def test_kill_9_worker_mid_job_is_rerun_within_60s(own_stack):
         assert wait_for(api, a["id"])["status"] == wait_for(api, b["id"])["status"] == "succeeded"
 
 
-def test_killed_work_horse_alone_is_rerun(own_stack):
+def test_killed_executor_alone_is_rerun(own_stack):
     s = own_stack
     with s.client() as api:
         rec = upload_json(api)
         job = submit(api, rec["id"], kind="sleep", params={"seconds": 3, "steps": 30})
         runner = _wait_runner(s, api, job["id"])
-        os.kill(runner["pid"], signal.SIGKILL)  # OOM-killer style: only the horse dies
+        os.kill(runner["pid"], signal.SIGKILL)  # OOM-killer style: only the executor dies
         done = wait_for(api, job["id"], timeout=60)
         assert done["status"] == "succeeded" and done["attempt"] == 2
 

@@ -157,3 +157,11 @@ def timeout_problem(timeout_s: int) -> dict[str, Any]:
         "job-timeout",
         status=504,
     )
+
+
+_PATH = re.compile(r"(?<![\w.])(?:[A-Za-z]:)?(?:[/\\][\w.@+-]+){2,}[/\\]?")
+
+
+def without_paths(text: str) -> str:
+    """``text`` with file system paths replaced by ``<path>`` (what clients see names none)."""
+    return _PATH.sub("<path>", text)[:2000]

@@ -99,7 +99,7 @@ def fetch(rid: str, conn: redis.Redis | None = None) -> Job | None:
 
 
 def stop(rid: str, conn: redis.Redis | None = None) -> str:
-    """Stop an RQ job: cancel it if waiting, kill its work horse if running. Returns what was done."""
+    """Stop an RQ job: cancel it if waiting, kill its executor process if running. Returns what was done."""
     conn = conn or connection()
     job = fetch(rid, conn)
     if job is None:
@@ -119,7 +119,7 @@ def stop(rid: str, conn: redis.Redis | None = None) -> str:
 
 
 def cancel(job_id: str, attempt: int, settings: Settings | None = None) -> None:
-    """Stop the attempt of a canceled job (dequeue it or kill its work horse); drop it from the worklist."""
+    """Stop a canceled job's attempt (dequeue it or kill its executor process); drop it from the worklist."""
     conn = connection(settings)
     stop(rq_id(job_id, attempt), conn)
     deactivate(job_id, conn)

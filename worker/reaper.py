@@ -5,7 +5,7 @@ walks the set of active jobs and compares each job document with its RQ job:
 
 - RQ job ``started`` but its worker gone (worker key expired, or same host and the pid is dead) or its
   heartbeat older than ``SYSID_STALE_AFTER_S`` -> re-queued as the next attempt;
-- RQ job ``failed``/``stopped`` while the document is not terminal (work horse killed, OOM) -> re-queued,
+- RQ job ``failed``/``stopped`` while the document is not terminal (executor killed, OOM) -> re-queued,
   or ``failed`` once ``SYSID_MAX_ATTEMPTS`` attempts were used or the time limit was exceeded;
 - RQ job missing (broker lost it) -> re-queued.
 
@@ -30,7 +30,7 @@ from rq.worker import Worker
 
 from service import notify
 from service import queue as q
-from service.jobs import is_current, is_terminal, job_problem, now_iso, timeout_problem
+from service.jobs import is_current, is_terminal, job_problem, now_iso, timeout_problem, without_paths
 from service.settings import Settings, get_settings
 from service.storage import NotFound, Storage
 from worker.maintenance import maintain
@@ -117,10 +117,10 @@ class Reaper:
                 return 0
             if doc.get("started_at") and _age_s(doc["started_at"]) > self.settings.job_timeout_s:
                 return self.fail(job_id, attempt, timeout_problem(self.settings.job_timeout_s))
-            reason = "its work horse ended abnormally"
+            reason = "its executor ended abnormally"
             res = job.latest_result()
             if res is not None and res.exc_string:
-                reason += f" ({res.exc_string.strip().splitlines()[-1][:200]})"
+                reason += f" ({without_paths(res.exc_string.strip().splitlines()[-1])[:200]})"
             return self.requeue(job_id, attempt, reason)
         if status == JobStatus.FINISHED and _age_s(doc["updated_at"]) > 10:
             return self.requeue(job_id, attempt, "its attempt ended without an outcome")

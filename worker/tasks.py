@@ -17,7 +17,6 @@ import contextlib
 import json
 import logging
 import os
-import re
 import socket
 import time
 import uuid
@@ -31,7 +30,14 @@ from rq.timeouts import JobTimeoutException
 from service import notify
 from service import queue as q
 from service.diskspace import is_disk_full
-from service.jobs import in_channel_terms, is_current, job_problem, now_iso, timeout_problem
+from service.jobs import (
+    in_channel_terms,
+    is_current,
+    job_problem,
+    now_iso,
+    timeout_problem,
+    without_paths,
+)
 from service.kinds import JobCanceled, JobContext, get_kind
 from service.settings import get_settings
 from service.storage import JobOutputs, NotFound, Storage
@@ -159,7 +165,7 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
         log.error("job %s attempt %s failed (error_id %s)", job_id, attempt, error_id, exc_info=True)
         error = job_problem(
             "Job failed",
-            _without_paths(f"{type(exc).__name__}: {in_channel_terms(str(exc), doc)}"),
+            without_paths(f"{type(exc).__name__}: {in_channel_terms(str(exc), doc)}"),
             "job-failed",
             status=422,
             exception=type(exc).__name__,
@@ -167,14 +173,6 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
         )
         _finish(st, job_id, attempt, "failed", error=error)
         return _outcome(job_id, attempt, "failed")
-
-
-_PATH = re.compile(r"(?<![\w.])(?:[A-Za-z]:)?(?:[/\\][\w.@+-]+){2,}[/\\]?")
-
-
-def _without_paths(text: str) -> str:
-    """``text`` with file system paths replaced by ``<path>`` (a problem shown to clients names none)."""
-    return _PATH.sub("<path>", text)[:2000]
 
 
 def _outcome(job_id: str, attempt: int, outcome: str) -> dict[str, Any]:

@@ -1,17 +1,19 @@
 """Warm-up of the worker parent: each kind runs once on a tiny record before the worker takes jobs.
 
-RQ forks a work horse per job. A numba dispatcher (``@njit(cache=True)`` in ``sysid``) gets its machine
-code at its first call: compiled, or loaded from numba's on-disk cache (0.2-0.6 s per job for the kinds'
-kernels). Running every kind's ``compute`` once in the parent compiles or loads each kernel with the
-argument types a job really passes (same code path: ``JobContext`` arrays -> the public ``sysid``
-function), and imports the modules the kinds import lazily, so every forked horse inherits them ready.
+The worker forks an executor process that runs the jobs (``worker/executor.py``). A numba dispatcher
+(``@njit(cache=True)`` in ``sysid``) gets its machine code at its first call: compiled, or loaded from
+numba's on-disk cache (0.2-0.6 s per job for the kinds' kernels). Running every kind's ``compute`` once
+in the parent compiles or loads each kernel with the argument types a job really passes (same code
+path: ``JobContext`` arrays -> the public ``sysid`` function), and imports the modules the kinds import
+lazily, so the executor (and any executor forked again after a cancel) inherits them ready.
 
 On an empty numba cache the first warm-up compiles everything (tens of seconds) and writes the cache;
 later starts load it. The workers of one host take turns (a file lock per numba cache), so on an empty
 cache one compiles and the others then load its cache instead of all compiling at once. The warm-up
 runs before the worker registers with the broker (jobs wait in the queue meanwhile), in the worker's
-main thread: nothing is left running when RQ forks. A case that fails is logged and skipped; the
-worker starts anyway (that kernel is then loaded or compiled in each horse, as without the warm-up).
+main thread: nothing is left running when the executor is forked. A case that fails is logged and
+skipped; the worker starts anyway (that kernel is then loaded or compiled by the executor at its first
+job, as without the warm-up).
 """
 
 from __future__ import annotations
@@ -170,7 +172,7 @@ def _one_at_a_time(path: Path, wait_s: float = LOCK_WAIT_S) -> Iterator[None]:
             log.info("waited %.1f s for another worker's warm-up (shared numba cache)", time.monotonic() - t0)
         yield
     finally:
-        f.close()  # before RQ forks: no horse inherits the lock
+        f.close()  # before the executor is forked: it does not inherit the lock
 
 
 def warm_up(kinds: Mapping[str, JobKind], cases: tuple[WarmupCase, ...] = CASES) -> WarmupReport:
@@ -226,5 +228,5 @@ def warm_up(kinds: Mapping[str, JobKind], cases: tuple[WarmupCase, ...] = CASES)
         len(kernels),
     )
     if threads != 1:
-        log.warning("warm-up left %d threads in the worker process: forking work horses is unsafe", threads)
+        log.warning("warm-up left %d threads in the worker process: forking the executor is unsafe", threads)
     return report

@@ -165,7 +165,7 @@ async def get_job(
     responses={404: {}, 409: {}},
 )
 def cancel_job(storage: StorageDep, settings: SettingsDep, doc: JobDoc) -> JSONResponse:
-    """Cancel a queued job, or stop a running one (its work horse is killed); the job ends ``canceled``."""
+    """Cancel a queued job, or stop a running one (its executor process is killed): it ends ``canceled``."""
     doc = _cancel(storage, settings, doc["id"])
     return JSONResponse(public_view(doc), status_code=202, headers={"Location": f"/v1/jobs/{doc['id']}"})
 
