@@ -284,6 +284,7 @@ def test_cancel_running_and_queued(api, stack, good_record):
     r = api.post(f"/v1/jobs/{a['id']}/cancel")
     assert r.status_code == 202, r.text
     assert r.json()["status"] == "canceled"
+    assert r.json()["progress"]["fraction"] > 0  # the progress it had reached (kept in the broker)
     deadline = time.monotonic() + 15
     while _alive(horse) and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -426,7 +427,9 @@ def test_the_worker_runs_only_the_service_task(api, stack, good_record, tmp_path
 
 def test_a_failed_job_shows_an_error_id_not_a_traceback(api, stack, good_record):
     job = submit(api, good_record["id"], kind="sleep", params={"seconds": 0.1, "steps": 2, "fail_at": 0.5})
-    err = wait_for(api, job["id"])["error"]
+    done = wait_for(api, job["id"])
+    assert done["progress"] == {"fraction": 0.5, "stage": "failed"}  # where it stopped
+    err = done["error"]
     assert err["error_id"] and "traceback" not in err and "Traceback" not in json.dumps(err)
     assert "/" not in err["detail"]  # no install paths
     deadline = time.monotonic() + 10

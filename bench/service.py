@@ -84,7 +84,7 @@ def baseline_ms(u: np.ndarray, y: np.ndarray, reps: int = 30) -> tuple[float, fl
 
 
 def cpu_seconds(root: int) -> float:
-    """CPU seconds (user + system) used so far by the live processes of the tree under ``root``."""
+    """CPU seconds (user + system) used so far by the tree under ``root`` (exited children included)."""
     tick = os.sysconf("SC_CLK_TCK")
     stats = {}
     for d in Path("/proc").iterdir():
@@ -93,7 +93,8 @@ def cpu_seconds(root: int) -> float:
                 fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
             except OSError:
                 continue
-            stats[int(d.name)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / tick)
+            # utime + stime, and cutime + cstime: what its exited children used (forked work horses)
+            stats[int(d.name)] = (int(fields[1]), sum(int(f) for f in fields[11:15]) / tick)
     tree, total = {root}, 0.0
     while True:
         more = {pid for pid, (ppid, _) in stats.items() if ppid in tree} - tree

@@ -140,7 +140,8 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
         )
         return _outcome(job_id, attempt, "succeeded")
     except JobTimeoutException:
-        _finish(st, job_id, attempt, "failed", error=timeout_problem(get_settings().job_timeout_s))
+        error = timeout_problem(get_settings().job_timeout_s)
+        _finish(st, job_id, attempt, "failed", error=error, fraction=report.fraction)
         raise  # RQ must see its own timeout (never swallowed)
     except JobCanceled:
         return _outcome(job_id, attempt, "canceled")
@@ -154,7 +155,7 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
             status=410,
             record_id=str(exc),
         )
-        _finish(st, job_id, attempt, "failed", error=error)
+        _finish(st, job_id, attempt, "failed", error=error, fraction=report.fraction)
         return _outcome(job_id, attempt, "failed")
     except Exception as exc:  # the kind failed: the job fails, the worker lives on
         if is_disk_full(exc):  # not the job's fault: RQ marks the attempt failed, the reaper re-queues it
@@ -171,7 +172,7 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
             exception=type(exc).__name__,
             error_id=error_id,
         )
-        _finish(st, job_id, attempt, "failed", error=error)
+        _finish(st, job_id, attempt, "failed", error=error, fraction=report.fraction)
         return _outcome(job_id, attempt, "failed")
 
 
@@ -214,10 +215,12 @@ class _ProgressReport:
         self.job_id = doc["id"]
         self.tenant = doc.get("tenant")
         self.attempt = attempt
+        self.fraction = 0.0  # the latest fraction reported (written with the outcome)
         self.started = self.last_write = self.last_check = time.monotonic()
         self.last_stage = ""
 
     def __call__(self, fraction: float, stage: str, *, force: bool = False) -> None:
+        self.fraction = fraction
         now = time.monotonic()
         new_stage = stage != self.last_stage
         if not force and not new_stage and now - self.last_check < 0.05:
@@ -310,6 +313,16 @@ def _announce(doc: dict[str, Any]) -> None:
         notify.publish(q.connection(), notify.JobEvent.from_doc(doc))
 
 
+def _last_fraction(doc: dict[str, Any], fraction: float | None) -> float:
+    """The progress an ending attempt reached: as it reported it, else as the broker holds it."""
+    if fraction is None:
+        with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
+            live = notify.live_progress(q.connection(), doc["id"])
+            if live is not None and live.get("attempt") == doc["attempt"]:
+                fraction = live["fraction"]
+    return round(float(doc["progress"]["fraction"] if fraction is None else fraction), 4)
+
+
 def _finish(
     st: Storage,
     job_id: str,
@@ -321,6 +334,7 @@ def _finish(
     curves: list[str] | None = None,
     artifacts: list[str] | None = None,
     error: dict[str, Any] | None = None,
+    fraction: float | None = None,
 ) -> None:
     """Make the attempt's outcome the job's, unless the attempt was superseded (then discard it)."""
 
@@ -337,7 +351,7 @@ def _finish(
             curves=curves or [],
             artifacts=artifacts or [],
             progress={
-                "fraction": 1.0 if status == "succeeded" else doc["progress"]["fraction"],
+                "fraction": 1.0 if status == "succeeded" else _last_fraction(doc, fraction),
                 "stage": "done" if status == "succeeded" else status,
             },
         )

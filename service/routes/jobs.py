@@ -183,15 +183,19 @@ def _cancel(storage: Storage, settings: Settings, job_id: str) -> dict[str, Any]
                 status_now=doc["status"],
             )
         ts = now_iso()
+        fraction = notify.with_live_progress(doc, live)["progress"]["fraction"]
         doc.update(
             status="canceled",
             cancel_requested=True,
             finished_at=ts,
             updated_at=ts,
-            progress={"fraction": doc["progress"]["fraction"], "stage": "canceled"},
+            progress={"fraction": fraction, "stage": "canceled"},
         )
         return doc
 
+    live = None
+    with contextlib.suppress(redis.RedisError, OSError):  # the progress the job had reached
+        live = notify.live_progress(q.connection(settings), job_id)
     doc = storage.update_job(job_id, change)
     try:
         notify.finish(q.connection(settings), doc)
