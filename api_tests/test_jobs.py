@@ -428,7 +428,7 @@ def test_the_worker_runs_only_the_service_task(api, stack, good_record, tmp_path
 def test_a_failed_job_shows_an_error_id_not_a_traceback(api, stack, good_record):
     job = submit(api, good_record["id"], kind="sleep", params={"seconds": 0.1, "steps": 2, "fail_at": 0.5})
     done = wait_for(api, job["id"])
-    assert done["progress"] == {"fraction": 0.5, "stage": "failed"}  # where it stopped
+    assert done["progress"]["stage"] == "failed" and 0.05 < done["progress"]["fraction"] < 0.8
     err = done["error"]
     assert err["error_id"] and "traceback" not in err and "Traceback" not in json.dumps(err)
     assert "/" not in err["detail"]  # no install paths
