@@ -51,7 +51,7 @@ def refusal(job: Any) -> str | None:
 
 def make_worker_class() -> type:
     from rq.utils import now
-    from rq.worker import SimpleWorker, WorkerStatus
+    from rq.worker import BaseWorker, SimpleWorker, WorkerStatus
 
     from worker.executor import active
 
@@ -97,6 +97,11 @@ def make_worker_class() -> type:
             if pipeline is None and state == self.get_state():
                 return
             super().set_state(state, pipeline=pipeline)
+
+        # RQ's SimpleWorker keeps a busy worker's key for the job's whole timeout (it cannot heartbeat
+        # mid-job); this one heartbeats while it waits for its executor, so a worker killed mid-job
+        # vanishes from the broker as soon as one of RQ's forking workers would.
+        get_heartbeat_ttl = BaseWorker.get_heartbeat_ttl
 
         def handle_execution_ended(self, job: Any, queue: Any, heartbeat_ttl: int) -> None:
             job.ended_at = now()  # (RQ also stamps a last heartbeat here: the job ends now anyway)
