@@ -6,7 +6,8 @@ an order-sweep job (max_order 3) and polls ``GET /v1/jobs/{id}`` every 0.2 s unt
 After the S seconds no new job is submitted and the outstanding ones are waited for (at most 180 s).
 
 Prints: jobs/s (succeeded during the run), request latency p50/p99 (submit, poll), job latency p50/p99
-(submit -> seen succeeded), errors (answers other than 2xx, transport errors) and lost (submitted with a
+(submit -> seen succeeded), errors (answers other than 2xx, transport errors; a poll that meets a
+keep-alive connection closed by the server is retried and counted apart) and lost (submitted with a
 202 but not seen succeeded at the end). Baseline in the same run: the same ``order_sweep`` in-process, one
 at a time (what W workers could do at most is W / baseline jobs/s).
 
@@ -62,6 +63,7 @@ class Tally:
         self.poll: list[float] = []
         self.job: list[float] = []
         self.errors: list[str] = []
+        self.reconnects = 0
         self.accepted: set[str] = set()
         self.succeeded: set[str] = set()
         self.failed: set[str] = set()
@@ -87,6 +89,9 @@ async def client(c: httpx.AsyncClient, spec: dict, stop_at: float, grace_until: 
             p0 = time.perf_counter()
             try:
                 r = await c.get(f"/v1/jobs/{jid}")
+            except httpx.RemoteProtocolError:  # a keep-alive connection the server closed as it was reused
+                t.reconnects += 1  # a GET is idempotent: poll again on a new connection
+                continue
             except httpx.HTTPError as exc:
                 t.errors.append(f"poll: {type(exc).__name__}")
                 continue
@@ -170,7 +175,8 @@ def main() -> int:
               f"  ({len(tally.poll)} requests)")
         med = statistics.median(in_run) if in_run else float("nan")
         print(f"job (submit -> seen succeeded): p50 {med * 1e3:.0f} ms, p99 {pct(in_run, 0.99) * 1e3:.0f} ms")
-        print(f"errors = {len(tally.errors)}, lost = {len(lost)}")
+        print(f"errors = {len(tally.errors)}, lost = {len(lost)} (polls retried on a closed keep-alive "
+              f"connection: {tally.reconnects})")
         for e in tally.errors[:10]:
             print("  ", e)
         return 0 if not tally.errors and not lost else 1

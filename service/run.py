@@ -195,6 +195,8 @@ def start_api(
             "warning",
             "--no-access-log",
             "--no-server-header",
+            "--timeout-keep-alive",
+            "30",  # idle keep-alive connections live longer than a polling client's pause
         ],
         env=env,
         cwd=ROOT,
