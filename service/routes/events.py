@@ -167,7 +167,7 @@ async def all_events(
             for d in await changed_since(since):
                 yield event_of(notify.JobEvent.from_doc(d))
                 since = d["updated_at"]
-        docs_kinds: dict[str, dict[str, Any]] = {}
+        visible: dict[str, bool] = {}
         while loop.time() < end and not await request.is_disconnected():
             if sub is None:  # no broker: the documents changed since the last look
                 for d in await changed_since(since or ""):
@@ -178,12 +178,11 @@ async def all_events(
             event = await _next(sub, min(5.0, max(end - loop.time(), 0.0)))
             if event is None:
                 continue
-            if kind is not None or record_id is not None:
-                if event.job_id not in docs_kinds:
-                    try:
-                        docs_kinds[event.job_id] = await run_in_threadpool(storage.load_job, event.job_id)
-                    except NotFound:
-                        continue
-                if not wanted(docs_kinds[event.job_id]):
-                    continue
-            yield event_of(event)
+            # only jobs this request's storage shows (its tenant's), of the kind and record asked for
+            if event.job_id not in visible:
+                try:
+                    visible[event.job_id] = wanted(await run_in_threadpool(storage.load_job, event.job_id))
+                except NotFound:
+                    visible[event.job_id] = False
+            if visible[event.job_id]:
+                yield event_of(event)
