@@ -28,7 +28,7 @@ import scipy.stats
 
 from sysid._jsonable import jsonable
 from sysid._validation import integer, number
-from sysid.correlation import residual_tests, welch_spectra
+from sysid.correlation import residual_tests_inputs, welch_spectra
 from sysid.modes import Mode, modes_from_poles
 
 __all__ = [
@@ -37,6 +37,7 @@ __all__ = [
     "FrequencyResponse",
     "fit_diagnostics",
     "regressor_matrix",
+    "rms_scale",
     "scaled_fit",
     "simulation_fit_percent",
 ]
@@ -633,16 +634,10 @@ class ArxFit(ArxModel):
             e = self.residuals / r.s_y
             k0 = r.ys.size - e.size
             L = int(max(1, min(r.lags, e.size - 2)))
-            tests = [residual_tests(e, r.us[i, k0:], L, alpha=r.alpha) for i in range(r.us.shape[0])]
-            worst = int(np.argmin([t["cross_correlation"]["p_value"] for t in tests]))
-            cc = dict(tests[worst]["cross_correlation"])
-            if r.us.shape[0] > 1:
-                cc["input"] = worst
-                cc["passed"] = all(t["cross_correlation"]["passed"] for t in tests)
+            t = residual_tests_inputs(e, r.us[:, k0:], L, alpha=r.alpha)
             z = float(scipy.stats.norm.ppf(1.0 - r.alpha / 2.0))
-            return {"acf": tests[0]["acf"], "whiteness": tests[0]["whiteness"], "cc": cc,
-                    "ccf": tests[worst]["ccf"], "lags": np.arange(L + 1),
-                    "confidence": z / np.sqrt(max(e.size, 1))}
+            return {"acf": t["acf"], "whiteness": t["whiteness"], "cc": t["cross_correlation"],
+                    "ccf": t["ccf"], "lags": np.arange(L + 1), "confidence": z / np.sqrt(max(e.size, 1))}
 
         return self._cached("tests", compute)
 
@@ -969,8 +964,8 @@ def fit_diagnostics(
     y = np.asarray(y, dtype=float)
     du = model._inputs(u)  # (n_inputs, N) deviations
     dy = y - model.y_offset if model.y_offset else y
-    s_u = np.array([_scale(d) for d in du])
-    s_y = _scale(dy)
+    s_u = np.array([rms_scale(d) for d in du])
+    s_y = rms_scale(dy)
     return scaled_fit(model, du / s_u[:, None], dy / s_y, s_u, s_y, std_errors=std_errors,
                       covariance=covariance, lags=lags, alpha=alpha, t0=t0, nperseg=nperseg)
 
@@ -1028,8 +1023,19 @@ def scaled_fit(
     )
 
 
-def _scale(x: np.ndarray) -> float:
-    """RMS of ``x`` without overflow (1 for an all-zero ``x``)."""
+def rms_scale(x: np.ndarray) -> float:
+    """Root mean square of ``x`` without overflow or underflow (scaled by ``max |x|`` first, so the digits
+    are the same at any scale of the record); 1 for an all-zero ``x``.
+
+    Parameters
+    ----------
+    x : ndarray
+        Samples.
+
+    Returns
+    -------
+    float
+    """
     m = float(np.max(np.abs(x))) if x.size else 0.0
     if not m > 0 or not np.isfinite(m):
         return 1.0

@@ -18,6 +18,7 @@ from sysid._validation import integer
 __all__ = [
     "autocorrelation",
     "residual_tests",
+    "residual_tests_inputs",
     "cross_correlation_test",
     "lagged_products",
     "ljung_box",
@@ -233,6 +234,38 @@ def residual_tests(e: np.ndarray, u: np.ndarray, lags: int, *, alpha: float = 0.
     cc, ccf = cross_correlation_test(e, u, lags, alpha=alpha, products=c)
     return {"acf": acf, "whiteness": ljung_box(acf, e.size, lags, alpha=alpha), "cross_correlation": cc,
             "ccf": ccf}
+
+
+def residual_tests_inputs(e: np.ndarray, U: np.ndarray, lags: int, *, alpha: float = 0.01) -> dict:
+    """:func:`residual_tests` against each of several inputs: the whiteness test once, and the residual/input
+    test of the input with the smallest p-value.
+
+    Parameters
+    ----------
+    e : array_like
+        Residuals, length ``n``.
+    U : array_like, shape (n_inputs, n)
+        Inputs aligned with ``e``.
+    lags : int
+        Largest lag of both tests.
+    alpha : float
+        Significance level.
+
+    Returns
+    -------
+    dict
+        As :func:`residual_tests`; with several inputs ``cross_correlation`` also has ``input`` (the index of
+        that input) and ``passed`` is true only if every input's test passed.
+    """
+    U = np.atleast_2d(np.asarray(U, dtype=float))
+    tests = [residual_tests(e, U[i], lags, alpha=alpha) for i in range(U.shape[0])]
+    worst = int(np.argmin([t["cross_correlation"]["p_value"] for t in tests]))
+    cc = dict(tests[worst]["cross_correlation"])
+    if U.shape[0] > 1:
+        cc["input"] = worst
+        cc["passed"] = all(t["cross_correlation"]["passed"] for t in tests)
+    return {"acf": tests[0]["acf"], "whiteness": tests[0]["whiteness"], "cross_correlation": cc,
+            "ccf": tests[worst]["ccf"]}
 
 
 def welch_spectra(u: np.ndarray, y: np.ndarray, nperseg: int, dt: float) -> tuple[np.ndarray, ...]:

@@ -98,7 +98,7 @@ from numpy.typing import ArrayLike
 
 from sysid._jsonable import jsonable
 from sysid._validation import choice, integer, number, signal, signal_2d, siso_record, varying
-from sysid.arx import ArxFit, ArxModel, scaled_fit
+from sysid.arx import ArxFit, ArxModel, rms_scale, scaled_fit
 from sysid.correlation import lagged_products
 from sysid.delay import DelayEstimate, estimate_delay
 from sysid.fmls import FmlsModel, fmls_orders
@@ -743,15 +743,6 @@ def _check_signals(u, y, max_order: int, delays: tuple, noise_order: int = 0) ->
     return U, varying("y", y)
 
 
-def _rms(x: np.ndarray) -> float:
-    """Root mean square without overflow or underflow (scaled by max |x| first)."""
-    m = float(np.max(np.abs(x)))
-    if m == 0:
-        return 1.0
-    z = x / m  # the same digits for any scale of the record (the fit is scale-invariant to rounding)
-    return m * float(np.sqrt((z @ z) / x.size))
-
-
 def _detrend(x: np.ndarray, how: str) -> np.ndarray:
     """``x`` (``(N,)`` or ``(N, k)``, along axis 0) with its mean, linear trend or nothing removed."""
     if how == "mean":
@@ -908,8 +899,8 @@ def order_sweep(
 
     # Fit in units of each channel's RMS (any record scale works), then map back:
     # y = s_y y~, u_i = s_i u_i~  =>  a unchanged, b_i = b_i~ s_y / s_i, loss = loss~ s_y^2.
-    s_u = np.array([_rms(Ud[:, i]) for i in range(n_inputs)])
-    s_y = _rms(yd)
+    s_u = np.array([rms_scale(Ud[:, i]) for i in range(n_inputs)])
+    s_y = rms_scale(yd)
     Us, ys = (Ud / s_u).T, yd / s_y  # Us: (k, N)
     report = progress or (lambda fraction, stage: None)
     report(0.1, f"fitting orders 1..{max_order} ({estimator})")

@@ -25,7 +25,7 @@ import scipy.stats
 from sysid._jsonable import jsonable
 from sysid._validation import integer, number, signal, signal_2d
 from sysid.arx import simulation_fit_percent
-from sysid.correlation import residual_tests
+from sysid.correlation import residual_tests_inputs
 
 __all__ = ["ContinuousModel", "ValidationResult", "split_record", "validate"]
 
@@ -193,13 +193,8 @@ def validate(model, u, y, *, k: int = 1, lags: int = 25, alpha: float = 0.01, t0
     if np.all(np.isfinite(e)) and e.size > 4:
         L = int(max(1, min(lags, e.size - 2)))
         du = U[k0:] - U[k0:].mean(axis=0)
-        tests = [residual_tests(e, du[:, i], L, alpha=alpha) for i in range(U.shape[1])]
-        worst = int(np.argmin([t["cross_correlation"]["p_value"] for t in tests]))
-        white = tests[0]["whiteness"]
-        cc = dict(tests[worst]["cross_correlation"])
-        if U.shape[1] > 1:
-            cc["input"] = worst
-            cc["passed"] = all(t["cross_correlation"]["passed"] for t in tests)
+        tests = residual_tests_inputs(e, du.T, L, alpha=alpha)
+        white, cc = tests["whiteness"], tests["cross_correlation"]
         if not white["passed"]:
             notes.append("the validation residuals are not white (Ljung-Box)")
         if not cc["passed"]:
