@@ -240,7 +240,11 @@ class Validated:
         self.source = source
 
     def __getattr__(self, name: str) -> Any:
-        return getattr(self.__dict__["result"], name)
+        try:
+            result = self.__dict__["result"]
+        except KeyError:  # not yet initialised (e.g. while unpickling)
+            raise AttributeError(name) from None
+        return getattr(result, name)
 
 
 def _suffix(names: Sequence[str], i: int) -> str:

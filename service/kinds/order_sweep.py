@@ -138,9 +138,14 @@ def compute(ctx: JobContext) -> dict[str, Any]:
             ctx.progress((j + fraction) / k, stage if k == 1 else f"{name}: {stage}")
 
         validation = None if v is None else (u_val, v.channels[name])
-        out[name] = order_sweep(
+        r = order_sweep(
             u, ctx.channels[name], dt=ctx.dt, validation=validation, progress=progress, **p.model_dump()
         )
+        # the library computes the diagnostics on first use; the job shows them all, so compute them
+        # here, under their own stage (residual tests, simulation fit, Welch estimate)
+        progress(0.8, f"diagnostics of order {r.selected_order}")
+        _ = r.warnings, r.model.frequency_data
+        out[name] = r
     return out
 
 
