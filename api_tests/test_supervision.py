@@ -76,6 +76,17 @@ def _wait_ready(url: str, timeout: float) -> float:
     raise TimeoutError(f"{url} not ready after {timeout} s")
 
 
+def _restarted(pid: int, victim: str, old_pid: int, timeout: float) -> None:
+    """Wait until ``victim`` runs again under a new pid (the API can be ready before a worker is)."""
+    deadline = time.monotonic() + max(timeout, 0.0)
+    while True:
+        after = _children(pid)
+        if after.get(victim, old_pid) != old_pid:
+            return
+        assert time.monotonic() < deadline, f"{victim} not restarted within {RECOVERY_S} s: {after}"
+        time.sleep(0.1)
+
+
 @pytest.mark.parametrize("victim", ["broker", "api", "workers"])
 def test_a_killed_child_is_restarted_and_nothing_is_lost(run_stack, victim: str) -> None:
     proc, url, data = run_stack
@@ -88,8 +99,7 @@ def test_a_killed_child_is_restarted_and_nothing_is_lost(run_stack, victim: str)
         os.kill(before[victim], signal.SIGKILL)
         time.sleep(0.5)
         took = _wait_ready(url, RECOVERY_S)
-        after = _children(proc.pid)
-        assert after[victim] != before[victim], (before, after)
+        _restarted(proc.pid, victim, before[victim], RECOVERY_S - took)
         assert proc.poll() is None  # the supervisor itself did not stop
         assert api.get(f"/v1/records/{rec['id']}").status_code == 200
         done = wait_for(api, job["id"], timeout=90)
