@@ -14,7 +14,7 @@ import scipy.stats
 import sysid
 from sysid.order_sweep import _exact_fits, required_samples
 
-FLUTTER_DAT = Path("/work/shared/data/daisy/flutter.dat")
+FLUTTER_DAT = Path(__file__).resolve().parents[3] / "shared" / "data" / "daisy" / "flutter.dat"
 
 
 # --------------------------------------------------------------------------------------------------
