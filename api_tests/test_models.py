@@ -167,6 +167,9 @@ def test_validation_requests_refused_with_a_reason(api: httpx.Client):
     ]
     for extra, words in cases:
         assert_problem(api.post("/v1/jobs", json={**base, **extra}), 422, *words)
+    no_model = {**base, "kind": "sleep", "inputs": [], "params": {"seconds": 0.01},
+                "validation": {"fraction": 0.3}}
+    assert_problem(api.post("/v1/jobs", json=no_model), 422, "takes no validation part", "'sleep'")
 
 
 def test_criterion_validation_and_auto_delay(api: httpx.Client):

@@ -185,6 +185,13 @@ def _checked_spec(
             errs,
         ) from None
     plan = _validation_plan(storage, spec, summary, loc)
+    if plan is not None and kind.model_of is None:  # it would be ignored: say so rather than drop it
+        raise _invalid(
+            f"kind {spec.kind!r} takes no validation part (validation / validation_record_id); "
+            "its params say how it validates, if it does",
+            [{"loc": [*loc, "validation" if spec.validation is not None else "validation_record_id"],
+              "msg": "not taken by this kind", "type": "validation_not_supported"}],
+        )
     info = RecordInfo(
         id=spec.record_id,
         # the kind checks what it will be fitted on: the estimation part of a split record
