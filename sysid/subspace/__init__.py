@@ -324,10 +324,7 @@ def _batch(R: np.ndarray, Y: np.ndarray, *, dt: float, order: int, M: int, weigh
     C = est["C"] * y_std[:, None]
     ysim = est["ysim"] * y_std
     v = est["v0"]
-    ysim[:v] = np.nan
-    resid = Y - ysim
-    spread = np.linalg.norm(Y[v:] - Y[v:].mean(axis=0), axis=0)
-    fit = 100.0 * (1.0 - np.linalg.norm(resid[v:], axis=0) / spread)
+    resid, fit = _validation_fit(Y, ysim, v)
     open_loop = None
     if F is not None:
         ol = modes_from_poles(np.linalg.eigvals(A + B @ F @ C), dt)
@@ -362,6 +359,17 @@ def _batch(R: np.ndarray, Y: np.ndarray, *, dt: float, order: int, M: int, weigh
               {"subspace": est["losses"][0], "refined": est["losses"][1]}},
         warnings=tuple(notes))
 
+
+
+def _validation_fit(Y: np.ndarray, ysim: np.ndarray, v0: int) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals and NRMSE fit per output (MATLAB ``compare``) of the simulation from sample ``v0`` on.
+
+    ``ysim`` is set to NaN before ``v0`` in place (those samples are not part of the validation).
+    """
+    ysim[:v0] = np.nan
+    resid = Y - ysim
+    spread = np.linalg.norm(Y[v0:] - Y[v0:].mean(axis=0), axis=0)
+    return resid, 100.0 * (1.0 - np.linalg.norm(resid[v0:], axis=0) / spread)
 
 def closed_loop_subspace(
     r: ArrayLike, y: ArrayLike, *, dt: float, order: int, hankel_rows: int, forgetting: float = 0.98,
@@ -554,10 +562,7 @@ def closed_loop_subspace(
                          open_high=True)
         v0 = max(settle, int(round(t_start / dt)))
     ysim = _validation_simulation(A, Bs, Cs, T, Rs, Ys, v0, M) * y_std
-    ysim[:v0] = np.nan
-    resid = Y - ysim
-    denom = np.linalg.norm(Y[v0:] - Y[v0:].mean(axis=0), axis=0)
-    fit = 100.0 * (1.0 - np.linalg.norm(resid[v0:], axis=0) / denom)
+    resid, fit = _validation_fit(Y, ysim, v0)
 
     B = Bs / r_std[None, None, :]
     C = Cs * y_std[None, :, None]
