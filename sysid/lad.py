@@ -31,7 +31,7 @@ from scipy.optimize import linprog
 
 from sysid._validation import choice, signal, signal_2d
 
-__all__ = ["LadSolution", "lad"]
+__all__ = ["LadSolution", "lad", "lad_lower_bound"]
 
 # Below this many rows the full dual LP is solved directly (it takes a few ms to ~0.1 s).
 _GLOB_MIN_ROWS = 6000
@@ -252,6 +252,43 @@ def lad(
             inside[np.argsort(np.abs(e))[:M]] = True
             s = np.sign(e)
     return _solution(X, r_full, theta_s / scale, "dual+glob", int(mid.size), rounds)
+
+
+def lad_lower_bound(X: np.ndarray, r: np.ndarray) -> float:
+    """A lower bound on ``min_theta sum |r - X theta|`` by weak duality, without solving an LP.
+
+    Any ``d`` with ``X^T d = 0`` and ``|d_k| <= 1`` is feasible for the dual LP, and then
+    ``sum |r - X theta| >= d^T (r - X theta) = d^T r`` for every theta. The ``d`` used is the sign pattern
+    of the least-squares residual projected onto the null space of ``X^T`` (one thin QR) and scaled to
+    ``max |d_k| = 1``. The bound also holds with ``theta`` constrained (e.g. non-negative: the constrained
+    minimum is higher). On the LP check's rejected order candidates it is 0.76-0.96 of the optimum.
+
+    Parameters
+    ----------
+    X : ndarray, shape (N, k)
+        Regressor matrix.
+    r : ndarray, shape (N,)
+        Right-hand side.
+
+    Returns
+    -------
+    float
+        ``d^T r``, at most the LAD optimum (up to rounding: the projection is applied twice, so
+        ``X^T d`` is zero to machine precision); 0 when the least-squares fit is exact.
+    """
+    X = signal_2d("X", X)
+    r = signal("r", r, n_samples=X.shape[0])
+    scale = np.sqrt(np.mean(X * X, axis=0))
+    scale[scale == 0] = 1.0
+    Q = np.linalg.qr(X / scale)[0]
+    e = r - Q @ (Q.T @ r)
+    d = np.sign(e)
+    for _ in range(2):
+        d -= Q @ (Q.T @ d)
+    top = float(np.abs(d).max(initial=0.0))
+    if top == 0.0:
+        return 0.0
+    return max(float(r @ d) / top, 0.0)
 
 
 def _solution(

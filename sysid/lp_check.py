@@ -49,6 +49,7 @@ from typing import Any
 
 import numpy as np
 from scipy import signal
+from scipy.linalg import expm, schur
 
 from sysid._jsonable import jsonable
 from sysid._validation import boolean, choice, integer, number, signal_2d, varying
@@ -61,7 +62,7 @@ from sysid.integral_filters import (
     filtered_derivatives,
     initial_condition_columns,
 )
-from sysid.lad import lad
+from sysid.lad import lad, lad_lower_bound
 from sysid.modes import Mode, modes_from_poles
 
 __all__ = [
@@ -234,8 +235,9 @@ class LpCheckResult:
 
     The arrays for the service's curves are attributes outside ``to_dict``: ``time``, ``equation_error``
     (of the over-parameterised fit), ``measured_output``, ``simulated_output`` (the refit model's response
-    to the same input by ``scipy.signal.lsim``, offsets put back, plus its estimated free response with
-    ``initial_conditions="estimate"``; the over-parameterised model's when ``refit=False``), and
+    to the same input -- ``scipy.signal.lsim``'s first-order hold, run by ``lfilter`` -- offsets put
+    back, plus its estimated free response with ``initial_conditions="estimate"``; the
+    over-parameterised model's when ``refit=False``), and
     ``coefficient_labels`` / ``coefficients_overparameterised`` / ``coefficients_refit`` (refit values
     at the same labels, 0 where the refit dropped the term).
     """
@@ -328,7 +330,8 @@ def _top_order(rel_desc: np.ndarray, top: int, zero_tol: float, floor: int) -> i
 
 def _detect_order(
     over: Any, fit: Callable[[int, tuple[int, ...]], Any], p: int, q: tuple[int, ...], zero_tol: float,
-    proper: bool,
+    proper: bool, bound: Callable[[int, tuple[int, ...]], float] | None = None,
+    tick: Callable[[int, tuple[int, ...]], None] | None = None,
 ) -> tuple[int, tuple[int, ...], list[dict[str, Any]], dict[tuple[int, tuple[int, ...]], Any]]:
     """Detected order (n, r) by the two zero rules (module docstring, "Zero test").
 
@@ -337,8 +340,11 @@ def _detect_order(
     good) then steps down further, a-side first, then b-side, and again while either moves. With
     ``proper`` (continuous domain) no candidate has ``r > n``: the a-side waits for the b-side, and a
     size-rule start with ``r > n`` is raised to ``n = r`` (an improper model is never detected when a
-    proper one is as good). Returns (n, r), the order tests (one per candidate solved) and the fits
-    solved, by order.
+    proper one is as good). ``bound(n, r)``, when given, is a weak-duality lower bound on the candidate's
+    L1 objective (:func:`sysid.lad.lad_lower_bound`): the rejection test is monotone in the objective, so
+    a candidate whose bound already fails it is rejected without its LP -- the same decision.
+    ``tick(n, r)`` is called as each candidate is judged (progress). Returns
+    (n, r), the order tests (one per candidate judged) and the fits solved, by order.
     """
     n = _top_order(over.rel_a, p, zero_tol, floor=0)
     r = tuple(_top_order(rb[::-1], qi, zero_tol, floor=0) for rb, qi in zip(over.rel_b, q, strict=True))
@@ -349,23 +355,29 @@ def _detect_order(
     s_over = float(over.objective)
     scale = float(over.rows) * float(over.largest_term)
 
-    def as_good(nc: int, rc: tuple[int, ...]) -> bool:
-        if (nc, rc) not in fits:
-            fits[(nc, rc)] = fit(nc, rc)
-        rise = max(float(fits[(nc, rc)].objective) - s_over, 0.0)
+    def judge(objective: float) -> tuple[bool, float, float]:
+        rise = max(objective - s_over, 0.0)
         vs_term = rise / scale if scale > 0 else float("inf")
         vs_obj = rise / s_over if s_over > 0 else (0.0 if rise == 0 else float("inf"))
         ok = vs_term <= INTEGRATION_FLOOR or (vs_obj <= NOISE_SHARE and vs_term <= TERM_SHARE)
-        tests.append(
-            {
-                "n": nc,
-                "r": rc[0] if len(rc) == 1 else list(rc),
-                "objective": float(fits[(nc, rc)].objective),
-                "rise_vs_largest_term": vs_term,
-                "rise_vs_objective": vs_obj,
-                "zero": bool(ok),
-            }
-        )
+        return ok, vs_term, vs_obj
+
+    def as_good(nc: int, rc: tuple[int, ...]) -> bool:
+        if tick is not None:
+            tick(nc, rc)
+        low = None
+        if (nc, rc) not in fits and bound is not None:
+            low = float(bound(nc, rc))
+            # a rounding margin: the bound decides only when it fails the test by more than 1e-9
+            ok, vs_term, vs_obj = judge(low * (1.0 - 1e-9))
+            if not ok:
+                tests.append(_order_test(nc, rc, None, low, vs_term, vs_obj, ok))
+                return False
+        if (nc, rc) not in fits:
+            fits[(nc, rc)] = fit(nc, rc)
+        objective = float(fits[(nc, rc)].objective)
+        ok, vs_term, vs_obj = judge(objective)
+        tests.append(_order_test(nc, rc, objective, low, vs_term, vs_obj, ok))
         return ok
 
     def lower(rc: tuple[int, ...], i: int) -> tuple[int, ...]:
@@ -386,6 +398,24 @@ def _detect_order(
                     break
                 r, moved = lower(r, i), True
     return n, r, tests, fits
+
+
+def _order_test(
+    n: int, r: tuple[int, ...], objective: float | None, lower_bound: float | None, vs_term: float,
+    vs_obj: float, zero: bool,
+) -> dict[str, Any]:
+    """One ``order_tests`` entry. A candidate rejected by its weak-duality bound has ``objective`` None
+    and its rises are lower bounds (from ``objective_lower_bound``); ``settled_by`` says which."""
+    return {
+        "n": n,
+        "r": r[0] if len(r) == 1 else list(r),
+        "objective": objective,
+        "objective_lower_bound": lower_bound,
+        "settled_by": "lp" if objective is not None else "duality_bound",
+        "rise_vs_largest_term": vs_term,
+        "rise_vs_objective": vs_obj,
+        "zero": bool(zero),
+    }
 
 
 def _fit_percent(y: np.ndarray, y_sim: np.ndarray) -> float:
@@ -567,6 +597,45 @@ def _free_response(fit: _CtFit, lam: float, t: np.ndarray) -> np.ndarray:
     return h
 
 
+def _simulate_foh(num: np.ndarray, den: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    """Response from rest of the proper ``num(s) / den(s)`` (descending powers) to the samples ``u``
+    joined linearly: the first-order-hold discretisation that ``scipy.signal.lsim`` integrates, run by
+    ``scipy.signal.lfilter`` instead of lsim's per-sample Python loop.
+
+    The controllable state-space form is discretised exactly for a piecewise-linear input,
+    ``x[k+1] = Ad x[k] + Bd0 u[k] + Bd1 u[k+1]`` (lsim's matrix exponential), and put in complex Schur
+    form ``Ad = Z T Z^H`` (a unitary change of state): the triangular recursion is then one first-order
+    ``lfilter`` per state, from the last up, each driven by the states already computed. The transfer
+    function form of the same discretisation (``cont2discrete(..., method="foh")`` and one ``lfilter``)
+    loses its accuracy with the order -- its coefficients are the power sums of poles clustered near
+    z = 1 (1e-6 relative at n = 4 on the bench record, overflow at n = 8) -- while this matches lsim to
+    ~1e-13 relative.
+    """
+    A, B, C, D = signal.tf2ss(num, den)
+    n = A.shape[0]
+    if n == 0:
+        return float(D[0, 0]) * u
+    M = np.zeros((n + 2, n + 2))
+    M[:n, :n] = A * dt
+    M[:n, n] = B[:, 0] * dt
+    M[n, n + 1] = 1.0
+    E = expm(M)
+    Bd1 = E[:n, n + 1]
+    Bd0 = E[:n, n] - Bd1
+    T, Z = schur(E[:n, :n], output="complex")
+    g0, g1 = Z.conj().T @ Bd0, Z.conj().T @ Bd1
+    W = np.zeros((n, u.size), dtype=complex)
+    drive = np.zeros(u.size, dtype=complex)
+    for i in range(n - 1, -1, -1):
+        # w_i[k+1] = T_ii w_i[k] + drive_i[k], w_i[0] = 0
+        drive[:-1] = g0[i] * u[:-1] + g1[i] * u[1:]
+        for j in range(i + 1, n):
+            drive[:-1] += T[i, j] * W[j, :-1]
+        drive[-1] = 0.0
+        W[i] = signal.lfilter([0.0, 1.0], [1.0, -T[i, i]], drive)
+    return (C @ Z @ W).real[0] + float(D[0, 0]) * u
+
+
 def _simulate_ct(fit: _CtFit, u: np.ndarray, t: np.ndarray, lam: float) -> np.ndarray:
     a = fit.a
     n, u2 = a.size - 1, u.reshape(u.shape[0], -1)
@@ -575,7 +644,7 @@ def _simulate_ct(fit: _CtFit, u: np.ndarray, t: np.ndarray, lam: float) -> np.nd
     with np.errstate(all="ignore"):
         y_sim = np.zeros_like(t)
         for k, b in enumerate(fit.b):
-            y_sim = y_sim + signal.lsim((b[::-1], a), u2[:, k], t)[1]
+            y_sim = y_sim + _simulate_foh(b[::-1], a, u2[:, k], t[1] - t[0])
         if fit.gamma is not None:
             y_sim = y_sim + _free_response(fit, lam, t)
     return np.asarray(y_sim, dtype=float)
@@ -865,23 +934,17 @@ def _fmt(values: Any) -> str:
     return ", ".join(f"{complex(v).real:.4g}{complex(v).imag:+.4g}j" for v in values)
 
 
-def _counted_fits(
-    report: Callable[[float, str], None], most: int
-) -> Callable[[Callable[[int, Any], Any]], Callable[[int, Any], Any]]:
-    """Wraps an order test's ``fit(n, r)`` so that each solve reports progress (0.35..0.8 over ``most``)."""
-    solved = 0
+def _counted(report: Callable[[float, str], None], most: int) -> Callable[[int, tuple[int, ...]], None]:
+    """``tick(n, r)``: reports progress (0.35..0.8 over ``most``) as each order candidate is judged."""
+    judged = 0
 
-    def wrap(fit: Callable[[int, Any], Any]) -> Callable[[int, Any], Any]:
-        def run(nc: int, rc: Any) -> Any:
-            nonlocal solved
-            solved += 1
-            shown = rc[0] if len(rc) == 1 else list(rc)
-            report(0.35 + 0.45 * min(solved / most, 1.0), f"testing order n={nc}, r={shown}")
-            return fit(nc, rc)
+    def tick(nc: int, rc: tuple[int, ...]) -> None:
+        nonlocal judged
+        judged += 1
+        shown = rc[0] if len(rc) == 1 else list(rc)
+        report(0.35 + 0.45 * min(judged / most, 1.0), f"testing order n={nc}, r={shown}")
 
-        return run
-
-    return wrap
+    return tick
 
 
 def lp_check(
@@ -1024,15 +1087,18 @@ def lp_check(
             )
 
     report = progress or (lambda fraction, stage: None)
-    tested = _counted_fits(report, p + sum(qs) + 1 + m)  # p + sum(q) steps down, one failed try per side
+    tick = _counted(report, p + sum(qs) + 1 + m)  # p + sum(q) steps down, one failed try per side
     if domain == "discrete":
         u1 = U[:, 0]
         report(0.2, f"solving the over-parameterised LP (p={p}, q={q})")
         over = _fit_dt(u1, y, p, qs[0], nonnegative)
         m_over = max(p, qs[0])
         n, r, tests, _ = _detect_order(
-            over, tested(lambda nc, rc: _fit_dt(u1, y, nc, rc[0], nonnegative, first_row=m_over)), p, qs,
-            zero_tol, proper=False,
+            over, lambda nc, rc: _fit_dt(u1, y, nc, rc[0], nonnegative, first_row=m_over), p, qs,
+            zero_tol, proper=False, tick=tick,
+            bound=lambda nc, rc: lad_lower_bound(
+                regressor_matrix(u1, y, nc, rc[0] + 1, 0, m_over), y[m_over:]
+            ),
         )
         too_low = bool(n == p or r[0] == qs[0])
         report(0.85, f"refitting at the detected order {_order_text(n, r)}")
@@ -1051,7 +1117,8 @@ def lp_check(
         report(0.2, f"solving the over-parameterised LP (p={p}, q={q})")
         over = _fit_ct(data, p, qs)
         n, r, tests, fits = _detect_order(
-            over, tested(lambda nc, rc: _fit_ct(data, nc, rc, same_rows=True)), p, qs, zero_tol, proper=True
+            over, lambda nc, rc: _fit_ct(data, nc, rc, same_rows=True), p, qs, zero_tol, proper=True,
+            tick=tick, bound=lambda nc, rc: lad_lower_bound(*_ct_design(data, nc, rc, same_rows=True)[:2]),
         )
         too_low = bool(n == p or any(qk > 0 and rk == qk for rk, qk in zip(r, qs, strict=True)))
         report(0.85, f"refitting at the detected order {_order_text(n, r)}")

@@ -684,3 +684,76 @@ def test_two_inputs_known_system():
     t, steps = ref.step_response(np.linspace(0, 30, 1501))
     np.testing.assert_allclose(steps[-1], ref.dc_gain, rtol=1e-3)
     assert json.loads(json.dumps(res.to_dict()))["detected_order"]["r"] == [1, 1]
+
+
+# --------------------------------------------------------------------------------------------------
+# issue 13, speed: rejected candidates settled by a weak-duality bound, the refit simulated by lfilter
+
+
+@pytest.mark.parametrize("nonnegative", [False, True])
+def test_lad_lower_bound_is_below_the_optimum_and_close_to_it(nonnegative):
+    rng = np.random.default_rng(5)
+    for trial in range(6):
+        N, k = 400, 2 + trial
+        X = rng.standard_normal((N, k)) * np.logspace(0, 3, k)  # unequal column scales
+        theta = rng.uniform(0.5, 2.0, k) / np.logspace(0, 3, k)
+        # a model error (a column the fit lacks) plus heavy-tailed noise
+        r = X @ theta + 0.8 * np.sin(np.arange(N) / 7.0) + 0.1 * rng.laplace(size=N)
+        best = lad(X, r, nonnegative=nonnegative, method="primal").objective
+        low = _lp.lad_lower_bound(X, r)
+        assert 0.7 * best <= low <= best * (1 + 1e-12)
+    # an exact fit: the bound (like the optimum) is zero
+    assert _lp.lad_lower_bound(X, X @ theta) == pytest.approx(0.0, abs=1e-9 * np.abs(X @ theta).sum())
+
+
+@pytest.mark.parametrize(("system", "p", "q", "noise"), [("S3", 6, 3, 0.01), ("S2z", 8, 4, 0.0)])
+def test_duality_bound_rejects_exactly_the_candidates_the_lps_reject(system, p, q, noise):
+    # the step-down with the bound and with an LP for every candidate: the same candidates, decisions
+    # and detected order; each bound is below the candidate's LP objective
+    bench = _orders_bench()
+    u, y = bench.record(system, 0, noise)
+    lam = 2 * np.pi * default_bandwidth_hz(y, bench.DT)
+    d = _lp._ct_data(u, y, bench.DT, p, lam, "spline", (bench.b0_of(system),), False, False)
+    over = _lp._fit_ct(d, p, (q,))
+
+    def fit(nc, rc):
+        return _lp._fit_ct(d, nc, rc, same_rows=True)
+
+    def bound(nc, rc):
+        return _lp.lad_lower_bound(*_lp._ct_design(d, nc, rc, same_rows=True)[:2])
+
+    n_lp, r_lp, tests_lp, fits_lp = _lp._detect_order(over, fit, p, (q,), 0.01, proper=True)
+    n_b, r_b, tests_b, fits_b = _lp._detect_order(over, fit, p, (q,), 0.01, proper=True, bound=bound)
+    assert (n_b, r_b) == (n_lp, r_lp) == (bench.SYSTEMS[system][1][0], (bench.SYSTEMS[system][1][1],))
+    assert [(t["n"], t["r"], t["zero"]) for t in tests_b] == [(t["n"], t["r"], t["zero"]) for t in tests_lp]
+    by_bound = [t for t in tests_b if t["settled_by"] == "duality_bound"]
+    assert by_bound and all(not t["zero"] and t["objective"] is None for t in by_bound)
+    for tb, tl in zip(tests_b, tests_lp, strict=True):
+        assert tl["settled_by"] == "lp" and tl["objective_lower_bound"] is None
+        if tb["settled_by"] == "duality_bound":
+            assert 0.5 * tl["objective"] < tb["objective_lower_bound"] <= tl["objective"]
+            assert tb["rise_vs_largest_term"] <= tl["rise_vs_largest_term"]
+        else:
+            assert tb["objective"] == tl["objective"]
+    assert len(fits_b) == len(fits_lp) - len(by_bound)  # one LP fewer per bound-settled candidate
+
+
+def test_foh_simulation_matches_lsim_at_high_order():
+    # the refit's simulation (first-order hold run by lfilter in Schur coordinates) against lsim, up to
+    # order 12 with clustered lightly damped poles (the transfer-function form overflows from order 8)
+    rng = np.random.default_rng(1)
+    dt, N = 0.01, 3000
+    u = signal.lfilter(*signal.butter(4, 0.1), rng.standard_normal(N))
+    t = dt * np.arange(N)
+    clustered = np.concatenate([-0.3 + 1j * np.arange(1, 7), -0.3 - 1j * np.arange(1, 7)])
+    cases = [
+        ([3.0], [2.0]),  # static
+        ([1.0, 2.0], [1.0, 0.5, 4.0]),
+        ([0.5, 1.0, 2.0, 3.0], np.poly(-np.linspace(0.5, 3.0, 8))),  # proper numerator degree 3
+        ([1.0, 2.0, 3.0], np.poly(clustered).real),
+        (np.poly([-1.0, -2.0]), np.poly([-1.5, -3.0])),  # biproper: a direct term
+    ]
+    for num, den in cases:
+        ref = signal.lsim((num, den), u, t)[1]
+        got = _lp._simulate_foh(np.asarray(num, float), np.asarray(den, float), u, dt)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-10 * np.abs(ref).max())
