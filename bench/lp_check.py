@@ -1,4 +1,4 @@
-"""Benchmark of the LP check's L1 solve: shipped dual (HiGHS) vs the primal LP vs cvxpy norm1.
+"""Benchmark of the LP check's L1 solve: shipped dual (HiGHS) vs the primal LP, cvxpy norm1 and QuantReg.
 
 Run with one BLAS thread (the machine is shared):
 
@@ -6,17 +6,18 @@ Run with one BLAS thread (the machine is shared):
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/lp_check.py 1000 10000
 
 Problem: a 4th-order continuous system (two lightly damped modes, two zeros) driven by a band-limited
-random input, 1 % output noise, fitted with p = 6, q = 3 (10 free coefficients). All three solvers get
+random input, 1 % output noise, fitted with p = 6, q = 3 (10 free coefficients). All the solvers get
 the *same* LP matrix (the state-variable-filtered equation that ``sysid.lp_check`` builds), so the
 timings compare solvers, and the optimal objectives are printed to show that they agree. The row
 "lp_check (whole)" is the full library call: filtering, the over-parameterised solve, the order
-detection, the refit and the lsim simulation.
+detection (rejected candidates settled by a weak-duality bound), the refit and its simulation.
 
 Targets (issues 5 and 13): the whole call >= 20x faster than the primal at 1e4 and faster than cvxpy,
 the whole 1e5 call under 1.5 s; a summary line per size prints those ratios (wall and CPU time, medians
 of the same run: the CPU figures are the ones to trust on a loaded machine). The primal is skipped above
-2e4 (its simplex takes ~N iterations: minutes). statsmodels' QuantReg (IRLS, not an exact optimum) is
-timed when installed.
+2e4 (its simplex takes ~N iterations: minutes). Moonshot: the whole call within 2x of statsmodels'
+QuantReg (IRLS to its default tolerance, not an exact optimum), timed when statsmodels is installed
+(``pip install statsmodels``; it is in no extra).
 """
 
 from __future__ import annotations
@@ -116,7 +117,7 @@ def main(sizes: list[int]) -> None:
                 f"{len(res.order_tests)} order tests ({by_bound} by duality bound)",
             )
         )
-        t_prim = c_prim = t_cvx = c_cvx = float("nan")
+        t_prim = c_prim = t_cvx = c_cvx = t_qr = c_qr = float("nan")
         if N <= 20_000:
             t_prim, c_prim, prim = timed(lambda X=X, r=r: lad(X, r, method="primal"), 1, warm_up=False)
             rel = abs(prim.objective - sol.objective) / sol.objective
@@ -159,7 +160,8 @@ def main(sizes: list[int]) -> None:
         print(
             f"{N:>7}  whole call: primal / whole {t_prim / t_whole:.1f}x wall, {c_prim / c_whole:.1f}x cpu "
             f"(target >= 20x at 1e4); cvxpy / whole {t_cvx / t_whole:.1f}x wall, {c_cvx / c_whole:.1f}x cpu "
-            f"(target > 1x); whole {t_whole:.3f} s wall, {c_whole:.3f} s cpu (target < 1.5 s at 1e5)"
+            f"(target > 1x); whole {t_whole:.3f} s wall, {c_whole:.3f} s cpu (target < 1.5 s at 1e5); "
+            f"QuantReg / whole {t_qr / t_whole:.1f}x wall, {c_qr / c_whole:.1f}x cpu (moonshot >= 0.5x)"
         )
         print()
 

@@ -605,11 +605,11 @@ def _simulate_foh(num: np.ndarray, den: np.ndarray, u: np.ndarray, dt: float) ->
     The controllable state-space form is discretised exactly for a piecewise-linear input,
     ``x[k+1] = Ad x[k] + Bd0 u[k] + Bd1 u[k+1]`` (lsim's matrix exponential), and put in complex Schur
     form ``Ad = Z T Z^H`` (a unitary change of state): the triangular recursion is then one first-order
-    ``lfilter`` per state, from the last up, each driven by the states already computed. The transfer
-    function form of the same discretisation (``cont2discrete(..., method="foh")`` and one ``lfilter``)
-    loses its accuracy with the order -- its coefficients are the power sums of poles clustered near
-    z = 1 (1e-6 relative at n = 4 on the bench record, overflow at n = 8) -- while this matches lsim to
-    ~1e-13 relative.
+    ``lfilter`` per state, from the last up, each driven by the states already computed; this matches
+    lsim to ~1e-13 relative up to order 12. ``scipy.signal.cont2discrete(..., method="foh")`` was not
+    used: its discretisation differs from lsim's by 1e-6 to 2e-5 relative already at orders 2-4 (in
+    state-space form too), and its transfer-function form run by one ``lfilter`` diverged at orders 8
+    and 12 (the coefficients of poles clustered near z = 1).
     """
     A, B, C, D = signal.tf2ss(num, den)
     n = A.shape[0]
