@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS := 1
 export OMP_NUM_THREADS := 1
 
-.PHONY: install lint test test-unit test-api run bench openapi demo
+.PHONY: install browser lint test test-unit test-api run bench openapi demo
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -14,7 +14,12 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-install: $(STAMP)
+install: $(STAMP) browser
+
+# Debian's chromium for the browser tests (api_tests/test_pages.py), when missing and apt-get is usable;
+# never fails: otherwise the reason goes to .venv/chromium-install.txt and those tests skip quoting it.
+browser:
+	@scripts/install_chromium.sh $(VENV)/chromium-install.txt
 
 lint: install
 	$(VENV)/bin/ruff check .

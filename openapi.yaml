@@ -1795,6 +1795,88 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+  /v1/webhooks/secret:
+    get:
+      tags:
+      - webhooks
+      summary: The tenant's webhook secret
+      description: The key of the HMAC-SHA256 ``X-Sysid-Signature`` of this tenant's webhook deliveries.
+      operationId: get_secret_v1_webhooks_secret_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/WebhookSecretView'
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '429':
+          description: Too Many Requests
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: Unprocessable content
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '500':
+          description: Internal server error
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
+  /v1/webhooks/secret/rotate:
+    post:
+      tags:
+      - webhooks
+      summary: Replace the tenant's webhook secret
+      description: A new random secret for this tenant; every delivery from now on (retries too) is signed with it.
+      operationId: rotate_secret_v1_webhooks_secret_rotate_post
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/WebhookSecretView'
+        '401':
+          description: Unauthorized
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '429':
+          description: Too Many Requests
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: Unprocessable content
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '500':
+          description: Internal server error
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - HTTPBearer: []
+      - APIKeyHeader: []
 components:
   schemas:
     ArtifactList:
@@ -2052,9 +2134,9 @@ components:
             pattern: ^https?://[^\s]+$
           - type: 'null'
           title: Callback Url
-          description: 'When the job has succeeded or failed, the service POSTs the job document here, signed (X-Sysid-Signature:
-            t=<unix time>,v1=<hex HMAC-SHA256 of ''<t>.<body>''>), retried with backoff; every delivery attempt is recorded
-            in the job''s deliveries.'
+          description: 'When the job has succeeded, failed or been canceled, the service POSTs the job document here, signed
+            with the tenant''s webhook secret (GET /v1/webhooks/secret; X-Sysid-Signature: t=<unix time>,v1=<hex HMAC-SHA256
+            of ''<t>.<body>''>), retried with backoff; every delivery attempt is recorded in the job''s deliveries.'
       additionalProperties: false
       type: object
       required:
@@ -2168,7 +2250,8 @@ components:
             type: array
           - type: 'null'
           title: Deliveries
-          description: 'The webhook''s delivery attempts: attempt, at, status_code, ok, error.'
+          description: 'The webhook''s delivery attempts: delivery (the X-Sysid-Delivery id), event, attempt, at, status_code,
+            ok, error.'
       type: object
       required:
       - id
@@ -2358,6 +2441,35 @@ components:
       description: 'The validation part of a job: a split of the job''s record, or (with ``validation_record_id``) the
 
         horizon of the k-step prediction fit on another record.'
+    WebhookSecretView:
+      properties:
+        tenant:
+          type: string
+          title: Tenant
+          description: The tenant whose deliveries this secret signs.
+        secret:
+          type: string
+          title: Secret
+          description: The HMAC-SHA256 key of the X-Sysid-Signature header.
+        created_at:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Created At
+          description: 'When it was generated (null: configured).'
+        source:
+          type: string
+          enum:
+          - generated
+          - configured
+          title: Source
+          description: generated by the service, or the default tenant's SYSID_WEBHOOK_SECRET.
+      type: object
+      required:
+      - tenant
+      - secret
+      - source
+      title: WebhookSecretView
     FieldError:
       additionalProperties: true
       description: 'One field-level error: where (``loc``), what (``msg``), which rule (``type``).'
@@ -2485,5 +2597,7 @@ tags:
   description: Identification jobs, results and curves.
 - name: kinds
   description: Job kinds and their parameters.
+- name: webhooks
+  description: The tenant's webhook secret.
 - name: health
   description: Liveness and readiness.

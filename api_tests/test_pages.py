@@ -17,9 +17,17 @@ from api_tests.stack import Stack
 from sysid.subspace.examples import two_link_arm
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-pytestmark = pytest.mark.skipif(
-    CHROMIUM is None, reason="no Chromium on this machine (Debian: apt-get install -y chromium)"
-)
+
+
+def _no_chromium_reason() -> str:
+    """Why there is no Chromium: what ``make install`` (scripts/install_chromium.sh) found, if it ran."""
+    why = Path(__file__).resolve().parents[1] / ".venv" / "chromium-install.txt"
+    if why.is_file():
+        return why.read_text(encoding="utf-8").strip()
+    return "no Chromium on this machine (make install installs Debian's chromium where apt-get is usable)"
+
+
+pytestmark = pytest.mark.skipif(CHROMIUM is None, reason=_no_chromium_reason() if CHROMIUM is None else "")
 KEY = "ui-test-key-0123456789"
 FLAGS = [
     "--headless",

@@ -47,6 +47,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             {"name": "records", "description": "Input/output records."},
             {"name": "jobs", "description": "Identification jobs, results and curves."},
             {"name": "kinds", "description": "Job kinds and their parameters."},
+            {"name": "webhooks", "description": "The tenant's webhook secret."},
             {"name": "health", "description": "Liveness and readiness."},
         ],
     )

@@ -47,6 +47,7 @@ from typing import Any
 import redis
 import redis.asyncio as aioredis
 
+from service import webhooks
 from service.jobs import TERMINAL, now_iso
 
 ALL_CHANNEL = "sysid:events:all"
@@ -163,12 +164,14 @@ def report_progress(
 
 
 def finish(conn: redis.Redis, doc: dict[str, Any], *, pipeline: Any = None) -> None:
-    """After a job's outcome is stored: drop its live progress and publish the terminal event.
+    """After a job's outcome is stored: drop its live progress, publish the terminal event and queue the
+    job's webhook delivery if it has a ``callback_url`` (``service/webhooks.py``).
 
     One round trip, or queued on ``pipeline`` if given.
     """
     pipe = pipeline if pipeline is not None else conn.pipeline(transaction=False)
     pipe.delete(progress_key(doc["id"]))
+    webhooks.queue_delivery(pipe, doc)
     publish(conn, JobEvent.from_doc(doc), pipeline=pipe)
     if pipeline is None:
         pipe.execute()

@@ -65,7 +65,7 @@ class Settings(BaseSettings):
     worker_ttl_s: int = Field(60, ge=15, validation_alias="SYSID_WORKER_TTL_S")
     worker_warmup: bool = Field(True, validation_alias="SYSID_WORKER_WARMUP")
 
-    # webhooks (worker/webhooks.py): HMAC-SHA256 key of the signature header; empty = deliveries unsigned
+    # webhooks (worker/webhooks.py): the default tenant's signing key until it rotates; empty = generated
     webhook_secret: str = Field("", validation_alias="SYSID_WEBHOOK_SECRET", repr=False)
 
     # retention (0 = keep until the client deletes it)

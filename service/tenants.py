@@ -9,24 +9,33 @@ keys (logged).
 
 Tenants named in ``SYSID_ADMIN_TENANTS`` (default ``admin``) see every tenant's objects. With no keys at
 all the API is open: every request is the open principal, which sees everything (local use).
+
+Each tenant has its own webhook secret (:class:`WebhookSecrets`): the key of the HMAC-SHA256 signature of
+its jobs' webhook deliveries (worker/webhooks.py). It is generated when first needed, read by the tenant
+with ``GET /v1/webhooks/secret`` and replaced with ``POST /v1/webhooks/secret/rotate``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import io
 import logging
+import os
 import re
+import secrets
 import threading
 import time
+import uuid
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from service.storage import NotFound, Storage
+from service.storage import NotFound, Storage, atomic_write_json, read_json
 
 log = logging.getLogger("sysid.tenants")
 
@@ -179,6 +188,102 @@ class KeyRing:
         """The principal of ``tenant`` (``key``: the key it sent, for its rate limit's id)."""
         key_id = digest(key).hex()[:16] if key is not None else None
         return Principal(tenant, admin=tenant in self.admin_tenants, key_id=key_id)
+
+
+@dataclass(frozen=True)
+class WebhookSecret:
+    """A tenant's webhook secret: the key, since when, and where it comes from.
+
+    ``source`` is ``"generated"`` (made by the service, kept in the data directory) or ``"configured"``
+    (the default tenant's ``SYSID_WEBHOOK_SECRET``, until that tenant rotates it).
+    """
+
+    tenant: str
+    secret: str
+    created_at: str | None
+    source: str
+
+    def to_dict(self) -> dict[str, object]:
+        return {"tenant": self.tenant, "secret": self.secret, "created_at": self.created_at,
+                "source": self.source}
+
+
+class WebhookSecrets:
+    """Per-tenant webhook secrets, kept in ``<data dir>/tenants/<tenant>/webhook_secret.json``.
+
+    The secret of a tenant is, in this order: the one stored for it; for the default tenant (also the
+    open API's jobs, whose tenant is ``None``) the service-wide ``fallback`` (``SYSID_WEBHOOK_SECRET``)
+    when it is set; else a new random one, stored at once (the first process to store it wins, so the
+    API and the workers of one data directory agree). A rotation stores a new one in its place.
+
+    Parameters
+    ----------
+    root : Path
+        The data directory.
+    fallback : str
+        The default tenant's secret while it has none stored ("" = none).
+    """
+
+    FILE = "webhook_secret.json"
+
+    def __init__(self, root: Path, fallback: str = "") -> None:
+        self.root = Path(root)
+        self.fallback = fallback
+
+    @staticmethod
+    def tenant_name(tenant: str | None) -> str:
+        """The tenant whose secret signs a job of ``tenant`` (the open API's jobs: the default tenant)."""
+        name = tenant or DEFAULT_TENANT
+        if not _TENANT_RE.match(name):
+            raise ValueError(f"not a tenant name: {name[:64]!r}")
+        return name
+
+    def _path(self, name: str) -> Path:
+        return self.root / "tenants" / name / self.FILE
+
+    def _stored(self, name: str) -> WebhookSecret | None:
+        try:
+            value = read_json(self._path(name))
+        except (NotFound, ValueError, OSError):
+            return None
+        if not isinstance(value, dict) or not isinstance(value.get("secret"), str) or not value["secret"]:
+            return None
+        return WebhookSecret(name, value["secret"], value.get("created_at"), "generated")
+
+    @staticmethod
+    def _new(name: str) -> WebhookSecret:
+        created = datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+        return WebhookSecret(name, "whsec_" + secrets.token_urlsafe(32), created, "generated")
+
+    def get(self, tenant: str | None) -> WebhookSecret:
+        """The secret that signs ``tenant``'s deliveries (generated and stored if it has none yet)."""
+        name = self.tenant_name(tenant)
+        stored = self._stored(name)
+        if stored is not None:
+            return stored
+        if name == DEFAULT_TENANT and self.fallback:
+            return WebhookSecret(name, self.fallback, None, "configured")
+        new = self._new(name)
+        path = self._path(name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+        atomic_write_json(tmp, {"secret": new.secret, "created_at": new.created_at})
+        try:
+            os.link(tmp, path)  # only if none is there: another process may have stored one meanwhile
+        except FileExistsError:
+            pass
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+        return self._stored(name) or new
+
+    def rotate(self, tenant: str | None) -> WebhookSecret:
+        """Replace ``tenant``'s secret with a new random one (the next delivery is signed with it)."""
+        name = self.tenant_name(tenant)
+        new = self._new(name)
+        atomic_write_json(self._path(name), {"secret": new.secret, "created_at": new.created_at})
+        log.info("webhook secret of tenant %s rotated", name)
+        return new
 
 
 class TenantStorage:

@@ -1,4 +1,6 @@
-"""The worker supervisor: ``python -m worker`` — runs ``SYSID_WORKERS`` RQ worker processes and the reaper.
+"""The worker supervisor: ``python -m worker`` — runs ``SYSID_WORKERS`` RQ worker processes, the reaper
+and the webhook dispatcher (worker/webhooks.py, on threads of this process: no job slot waits for a
+receiver).
 
 A worker that exits (lost broker, crash, ``kill -9``) is restarted with a short back-off, so workers come
 back by themselves once the broker is reachable again. SIGTERM/SIGINT: warm shutdown of the workers
@@ -15,10 +17,14 @@ import signal
 import subprocess
 import sys
 import time
+from typing import TYPE_CHECKING
 
 import worker  # noqa: F401
 from service.run import die_with_parent
 from service.settings import Settings, get_settings
+
+if TYPE_CHECKING:
+    from worker.webhooks import Dispatcher
 
 log = logging.getLogger("sysid.supervisor")
 
@@ -66,19 +72,37 @@ class Supervisor:
         from worker.reaper import Reaper
 
         reaper = None
+        dispatcher: Dispatcher | None = None
         next_sweep = 0.0
         while not self.stopping:
             self._check_children()
             if time.monotonic() >= next_sweep:
                 next_sweep = time.monotonic() + self.settings.reaper_interval_s
+                dispatcher = dispatcher or self._start_dispatcher()
                 try:
                     reaper = reaper or Reaper(self.settings)
                     reaper.sweep()
                 except Exception as exc:  # broker down etc.: try again next interval
                     log.warning("reaper sweep failed: %s: %s", type(exc).__name__, exc)
             time.sleep(0.25)
+        if dispatcher is not None:
+            dispatcher.stop()
         self.shutdown()
         return 0
+
+    def _start_dispatcher(self) -> Dispatcher | None:
+        """The webhook dispatcher, started (``None`` if the data directory cannot be opened yet)."""
+        from service import queue as q
+        from worker.webhooks import Dispatcher
+
+        try:
+            dispatcher = Dispatcher(self.settings, q.connection(self.settings))
+        except Exception as exc:  # noqa: BLE001 - tried again at the next turn of the loop
+            log.warning("webhook dispatcher not started (tried again at the next sweep): %s: %s",
+                        type(exc).__name__, exc)
+            return None
+        dispatcher.start()
+        return dispatcher
 
     def _on_signal(self, signum: int, frame: object) -> None:
         self.stopping = True

@@ -41,7 +41,6 @@ from service.jobs import (
 from service.kinds import JobCanceled, JobContext, get_kind
 from service.settings import get_settings
 from service.storage import JobOutputs, NotFound, Storage
-from worker import webhooks
 from worker.executor import ExecutorLostError
 from worker.executor import active as active_executor
 
@@ -361,8 +360,7 @@ def _finish(
         doc = st.update_job(job_id, change, outputs=outputs)
     except NotFound:
         return
-    if doc["status"] == status and doc.get("callback_url") and status in ("succeeded", "failed"):
-        webhooks.deliver_later(st, doc, get_settings().webhook_secret)
+    # the terminal event also queues the webhook delivery (notify.finish; worker/webhooks.py sends it)
     with contextlib.suppress(redis.RedisError, OSError, RuntimeError):  # the reaper also deactivates it
         conn = q.connection()
         with conn.pipeline(transaction=False) as pipe:

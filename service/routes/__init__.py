@@ -13,6 +13,7 @@ ROUTERS: list[str] = [
     "service.routes.models",
     "service.routes.kinds",
     "service.routes.signals",
+    "service.routes.webhooks",
 ]
 
 
