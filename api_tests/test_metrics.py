@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import httpx
+import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from api_tests.helpers import submit, wait_for
@@ -44,10 +45,11 @@ def test_metrics_move_with_requests_and_jobs(api: httpx.Client, good_record: dic
     done = {"kind": "order_sweep", "status": "succeeded"}
     assert value(after, "sysid_jobs", **done) == value(before, "sysid_jobs", **done) + 1
     n = value(after, "sysid_job_duration_seconds_count", kind="order_sweep")
+    assert n == value(before, "sysid_job_duration_seconds_count", kind="order_sweep") + 1
     assert (
-        n == value(after, "sysid_jobs", **done)
-        and value(after, "sysid_job_duration_seconds_sum", kind="order_sweep") > 0
-    )
+        value(after, "sysid_job_duration_seconds_sum", kind="order_sweep")
+        - value(before, "sysid_job_duration_seconds_sum", kind="order_sweep")
+    ) == pytest.approx(job["elapsed_s"])
     assert value(after, "sysid_job_duration_seconds_bucket", kind="order_sweep", le="+Inf") == n
     assert value(after, "sysid_broker_up") == 1 and value(after, "sysid_workers") >= 1
     assert value(after, "sysid_queue_depth") >= 0

@@ -10,6 +10,11 @@ another schema version, and ``python -m service.index <data dir>`` rebuilds it b
 SQLite in WAL mode lets the API and the workers (separate processes on one host) write it concurrently.
 A failed index write never fails the data write: it is logged and the index is marked stale, so the next
 start rebuilds it.
+
+Triggers keep the figures ``GET /metrics`` shows current as rows change (a scrape reads a few small
+tables, never the job rows): jobs by kind and status, bytes stored, and a histogram of the succeeded jobs'
+run times (by kind; it counts every job that succeeded since the index was built, the succeeded jobs stored
+then included).
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ from typing import Any
 
 log = logging.getLogger("sysid.index")
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 FILE_NAME = "index.sqlite3"
 ACTIVE = ("queued", "running")
 JOB_FILTERS = ("status", "kind", "record_id")
@@ -49,7 +54,64 @@ CREATE TABLE IF NOT EXISTS records (
 );
 CREATE INDEX IF NOT EXISTS records_by_time ON records (created_ts DESC, id DESC);
 CREATE INDEX IF NOT EXISTS records_by_tenant ON records (tenant, created_ts DESC, id DESC);
+""" + """
+CREATE TABLE IF NOT EXISTS job_counts (
+    kind TEXT NOT NULL, status TEXT NOT NULL, n INTEGER NOT NULL, PRIMARY KEY (kind, status)
+);
+CREATE TABLE IF NOT EXISTS stored_bytes (what TEXT PRIMARY KEY, n INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS duration_buckets (le REAL PRIMARY KEY);
+CREATE TABLE IF NOT EXISTS job_durations (
+    kind TEXT NOT NULL, le REAL NOT NULL, n INTEGER NOT NULL, PRIMARY KEY (kind, le)
+);
+CREATE TABLE IF NOT EXISTS job_duration_sums (
+    kind TEXT PRIMARY KEY, n INTEGER NOT NULL, total REAL NOT NULL
+);
+
+CREATE TRIGGER IF NOT EXISTS jobs_counted AFTER INSERT ON jobs BEGIN
+    INSERT INTO job_counts VALUES (COALESCE(NEW.kind, ''), NEW.status, 1)
+        ON CONFLICT (kind, status) DO UPDATE SET n = n + 1;
+    INSERT INTO stored_bytes VALUES ('jobs', NEW.bytes) ON CONFLICT (what) DO UPDATE SET n = n + excluded.n;
+END;
+CREATE TRIGGER IF NOT EXISTS jobs_uncounted AFTER DELETE ON jobs BEGIN
+    UPDATE job_counts SET n = n - 1 WHERE kind = COALESCE(OLD.kind, '') AND status = OLD.status;
+    UPDATE stored_bytes SET n = n - OLD.bytes WHERE what = 'jobs';
+END;
+CREATE TRIGGER IF NOT EXISTS jobs_recounted AFTER UPDATE OF status ON jobs
+WHEN NEW.status IS NOT OLD.status BEGIN
+    UPDATE job_counts SET n = n - 1 WHERE kind = COALESCE(OLD.kind, '') AND status = OLD.status;
+    INSERT INTO job_counts VALUES (COALESCE(NEW.kind, ''), NEW.status, 1)
+        ON CONFLICT (kind, status) DO UPDATE SET n = n + 1;
+END;
+CREATE TRIGGER IF NOT EXISTS jobs_resized AFTER UPDATE OF bytes ON jobs WHEN NEW.bytes IS NOT OLD.bytes BEGIN
+    INSERT INTO stored_bytes VALUES ('jobs', NEW.bytes - OLD.bytes)
+        ON CONFLICT (what) DO UPDATE SET n = n + excluded.n;
+END;
+CREATE TRIGGER IF NOT EXISTS jobs_timed_on_update AFTER UPDATE OF status ON jobs
+WHEN NEW.status = 'succeeded' AND OLD.status IS NOT 'succeeded'
+    AND json_type(NEW.doc, '$.elapsed_s') IN ('real', 'integer') BEGIN
+    INSERT INTO job_durations SELECT COALESCE(NEW.kind, ''), le, 1 FROM duration_buckets
+        WHERE json_extract(NEW.doc, '$.elapsed_s') <= le ON CONFLICT (kind, le) DO UPDATE SET n = n + 1;
+    INSERT INTO job_duration_sums VALUES (COALESCE(NEW.kind, ''), 1, json_extract(NEW.doc, '$.elapsed_s'))
+        ON CONFLICT (kind) DO UPDATE SET n = n + 1, total = total + excluded.total;
+END;
+CREATE TRIGGER IF NOT EXISTS jobs_timed_on_insert AFTER INSERT ON jobs
+WHEN NEW.status = 'succeeded' AND json_type(NEW.doc, '$.elapsed_s') IN ('real', 'integer') BEGIN
+    INSERT INTO job_durations SELECT COALESCE(NEW.kind, ''), le, 1 FROM duration_buckets
+        WHERE json_extract(NEW.doc, '$.elapsed_s') <= le ON CONFLICT (kind, le) DO UPDATE SET n = n + 1;
+    INSERT INTO job_duration_sums VALUES (COALESCE(NEW.kind, ''), 1, json_extract(NEW.doc, '$.elapsed_s'))
+        ON CONFLICT (kind) DO UPDATE SET n = n + 1, total = total + excluded.total;
+END;
+CREATE TRIGGER IF NOT EXISTS records_counted AFTER INSERT ON records BEGIN
+    INSERT INTO stored_bytes VALUES ('records', NEW.bytes)
+        ON CONFLICT (what) DO UPDATE SET n = n + excluded.n;
+END;
+CREATE TRIGGER IF NOT EXISTS records_uncounted AFTER DELETE ON records BEGIN
+    UPDATE stored_bytes SET n = n - OLD.bytes WHERE what = 'records';
+END;
 """
+# the upper bounds (s) of the job-duration histogram's buckets (GET /metrics adds +Inf)
+DURATION_BUCKETS = (0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 900.0)
+_COUNTERS = ("job_counts", "stored_bytes", "job_durations", "job_duration_sums")
 
 Key = tuple[float, str]  # (created_ts, id): the listing order, newest first
 _Q9 = ", ".join("?" * 9)
@@ -124,7 +186,10 @@ class ListingIndex:
         conn = sqlite3.connect(self.path, timeout=10.0, isolation_level=None, check_same_thread=False)
         conn.execute("PRAGMA journal_mode=WAL")
         conn.execute("PRAGMA synchronous=NORMAL")
+        conn.execute("PRAGMA recursive_triggers=ON")  # a row REPLACEd is uncounted before it is counted
         conn.executescript(_SCHEMA)
+        conn.executemany("INSERT OR IGNORE INTO duration_buckets VALUES (?)",
+                         [(b,) for b in DURATION_BUCKETS])
         return conn
 
     def close(self) -> None:
@@ -177,6 +242,8 @@ class ListingIndex:
                 db.execute("BEGIN IMMEDIATE")
                 db.execute("DELETE FROM jobs")
                 db.execute("DELETE FROM records")
+                for table in _COUNTERS:  # the rows inserted next count themselves (triggers)
+                    db.execute(f"DELETE FROM {table}")
                 db.executemany(f"INSERT OR REPLACE INTO jobs VALUES ({_Q9})", _rows(job_row, jobs))
                 db.executemany("INSERT OR REPLACE INTO records VALUES (?, ?, ?, ?, ?)",
                                _rows(record_row, records))
@@ -273,6 +340,29 @@ class ListingIndex:
                 params,
             ).fetchone()
         return {"records": int(n_rec), "stored_bytes": int(rec_bytes + job_bytes), "active_jobs": int(active)}
+
+    def metrics(self) -> dict[str, Any]:
+        """The figures the triggers keep (a few small tables; nothing here reads the job rows).
+
+        Returns
+        -------
+        dict
+            ``jobs``: {(kind, status): count} (counts > 0), ``stored_bytes``: {"records"|"jobs": bytes},
+            ``durations``: {kind: ({le: count of succeeded jobs that ran <= le s}, count, total s)}.
+        """
+        with self._db() as db:
+            rows = db.execute("SELECT kind, status, n FROM job_counts WHERE n > 0")
+            jobs = {(k, st): int(n) for k, st, n in rows}
+            stored = {w: int(n) for w, n in db.execute("SELECT what, n FROM stored_bytes")}
+            sums = db.execute("SELECT kind, n, total FROM job_duration_sums").fetchall()
+            buckets = db.execute("SELECT kind, le, n FROM job_durations").fetchall()
+        durations: dict[str, tuple[dict[float, int], int, float]] = {}
+        for kind, n, total in sums:
+            durations[kind] = ({b: 0 for b in DURATION_BUCKETS}, int(n), float(total))
+        for kind, le, n in buckets:
+            if kind in durations:
+                durations[kind][0][float(le)] = int(n)
+        return {"jobs": jobs, "stored_bytes": stored, "durations": durations}
 
     def queued_total(self) -> int:
         """Jobs of every tenant waiting or running (the service-wide queue length)."""

@@ -3,22 +3,20 @@
 - ``sysid_http_requests_total{method, route, status}`` and ``sysid_http_request_duration_seconds{method,
   route}``: counted by a middleware under the route's template (``/v1/jobs/{job_id}``), never the raw path
   (no ids as labels); event streams are counted but not timed (their duration is the client's).
-- At each scrape, from the data directory and the broker: ``sysid_jobs{kind, status}`` (the stored jobs),
-  ``sysid_job_duration_seconds{kind}`` (a histogram of the succeeded jobs' run times), ``sysid_queue_depth``
-  (jobs waiting in the RQ queue), ``sysid_workers`` (RQ workers registered alive), ``sysid_stored_bytes{
-  what}`` (records, jobs) and ``sysid_broker_up``.
+- At each scrape, from the counters the listing index keeps as jobs and records change (service/index.py:
+  a few small tables, so a scrape costs the same at 10 or 10^6 jobs): ``sysid_jobs{kind, status}`` (the
+  stored jobs), ``sysid_job_duration_seconds{kind}`` (a histogram of the run times of the jobs that
+  succeeded since the index was built), ``sysid_stored_bytes{what}`` (records' samples, jobs' outputs);
+  from the broker: ``sysid_queue_depth`` (jobs waiting in the RQ queue), ``sysid_workers`` (RQ workers
+  registered alive) and ``sysid_broker_up``.
 
 Every app has its own registry (``app.state.metrics``), so two apps in one process do not mix counts.
 """
 
 from __future__ import annotations
 
-import os
 import time
-from collections import Counter
 from collections.abc import Iterator
-from pathlib import Path
-from typing import Any
 
 from fastapi import FastAPI, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram, generate_latest
@@ -27,57 +25,43 @@ from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily, Met
 from prometheus_client.registry import Collector
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.index import DURATION_BUCKETS
 from service.settings import Settings
 from service.storage import Storage
 
-DURATION_BUCKETS = (0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 900.0)
 STREAMING_ROUTES = frozenset({"/v1/jobs/{job_id}/events", "/v1/events"})
 
 
-def _tree_bytes(root: Path) -> int:
-    total = 0
-    for dirpath, _dirs, files in os.walk(root):
-        for f in files:
-            try:
-                total += os.stat(os.path.join(dirpath, f)).st_size
-            except OSError:  # removed meanwhile
-                continue
-    return total
-
-
 class StoreCollector(Collector):
-    """What the data directory and the broker hold, read at each scrape."""
+    """What the data directory and the broker hold, read at each scrape (the index's counters)."""
 
     def __init__(self, storage: Storage, settings: Settings) -> None:
         self.storage = storage
         self.settings = settings
 
     def collect(self) -> Iterator[Metric]:
-        docs = self.storage.list_jobs()
+        figures = self.storage.index.metrics()
         jobs = GaugeMetricFamily("sysid_jobs", "Stored jobs by kind and status.", labels=["kind", "status"])
-        for (kind, status), n in sorted(Counter((d["kind"], d["status"]) for d in docs).items()):
+        for (kind, status), n in sorted(figures["jobs"].items()):
             jobs.add_metric([kind, status], n)
         yield jobs
-        yield self._durations(docs)
-        stored = GaugeMetricFamily("sysid_stored_bytes", "Bytes in the data directory.", labels=["what"])
+        yield self._durations(figures["durations"])
+        stored = GaugeMetricFamily("sysid_stored_bytes", "Bytes stored: records' samples, jobs' outputs.",
+                                   labels=["what"])
         for what in ("records", "jobs"):
-            stored.add_metric([what], _tree_bytes(self.storage.root / what))
+            stored.add_metric([what], figures["stored_bytes"].get(what, 0))
         yield stored
         yield from self._broker()
 
     @staticmethod
-    def _durations(docs: list[dict[str, Any]]) -> Metric:
+    def _durations(durations: dict[str, tuple[dict[float, int], int, float]]) -> Metric:
         h = HistogramMetricFamily(
             "sysid_job_duration_seconds", "Run time of the succeeded jobs by kind.", labels=["kind"]
         )
-        by_kind: dict[str, list[float]] = {}
-        for d in docs:
-            if d["status"] == "succeeded" and isinstance(d.get("elapsed_s"), (int, float)):
-                by_kind.setdefault(d["kind"], []).append(float(d["elapsed_s"]))
-        for kind, values in sorted(by_kind.items()):
-            buckets = [(str(b), sum(v <= b for v in values)) for b in DURATION_BUCKETS]
-            buckets.append(("+Inf", len(values)))
-            h.add_metric([kind], buckets, sum(values))
+        for kind, (buckets, count, total) in sorted(durations.items()):
+            points: list[tuple[str, float]] = [(str(b), buckets.get(b, 0)) for b in DURATION_BUCKETS]
+            points.append(("+Inf", count))
+            h.add_metric([kind], points, total)
         return h
 
     def _broker(self) -> Iterator[Metric]:

@@ -99,3 +99,74 @@ def test_a_deep_page_seeks_the_index_instead_of_scanning(tmp_path):
         details = " ".join(str(row[-1]) for row in plan)
         assert "SEARCH" in details and "(created_ts,id)<" in details.replace(" ", ""), details
         assert "TEMP B-TREE" not in details  # no sort of the matching rows either
+
+
+def test_the_metrics_counters_follow_every_change_and_a_rebuild(tmp_path):
+    """The counters the triggers keep equal a full count of the rows after any sequence of writes."""
+    import random
+
+    st = Storage(tmp_path)
+    rng = random.Random(4)
+    ids = _jobs(st, 60)
+    succeeded_elapsed: dict[str, list[float]] = {}
+
+    def set_status(job_id: str, status: str) -> None:
+        def change(d):
+            d.update(status=status, elapsed_s=rng.uniform(0, 3) if status == "succeeded" else None)
+            return d
+
+        before = st.load_job(job_id)["status"]
+        doc = st.update_job(job_id, change)
+        if status == "succeeded" and before != "succeeded":
+            succeeded_elapsed.setdefault(doc["kind"], []).append(doc["elapsed_s"])
+
+    for _ in range(300):
+        job_id = rng.choice(ids)
+        if rng.random() < 0.05 and job_id in ids:
+            st.delete_job(job_id)
+            ids.remove(job_id)
+            continue
+        set_status(job_id, rng.choice(["queued", "running", "succeeded", "failed", "canceled"]))
+
+    def truth() -> dict:
+        with st.index._db() as db:
+            rows = db.execute("SELECT kind, status, COUNT(*) FROM jobs GROUP BY 1, 2").fetchall()
+            job_bytes = db.execute("SELECT COALESCE(SUM(bytes), 0) FROM jobs").fetchone()[0]
+        return {(k, s): n for k, s, n in rows}, job_bytes
+
+    counts, job_bytes = truth()
+    m = st.index.metrics()
+    assert m["jobs"] == counts and m["stored_bytes"].get("jobs", 0) == job_bytes
+    for kind, values in succeeded_elapsed.items():  # every job that became succeeded, deleted ones too
+        buckets, n, total = m["durations"][kind]
+        assert n == len(values) and abs(total - sum(values)) < 1e-9
+        assert buckets[1.0] == sum(v <= 1.0 for v in values)
+    st.rebuild_index()  # after a rebuild: the stored rows again, and the stored succeeded jobs' durations
+    m = st.index.metrics()
+    assert m["jobs"] == counts
+    stored = [d for d in st.list_jobs() if d["status"] == "succeeded"]
+    assert sum(v[1] for v in m["durations"].values()) == len(stored)
+
+
+def test_a_metrics_scrape_reads_no_job_rows(tmp_path, monkeypatch):
+    """``GET /metrics`` answers from the counters: listing the jobs or paging the index would raise."""
+    client = _client(tmp_path)
+    st = client.app.state.storage
+    ids = _jobs(st, 40)
+    for job_id in ids[:10]:
+        st.update_job(job_id, lambda d: {**d, "status": "succeeded", "elapsed_s": 0.2})
+
+    def refuse(*a, **k):
+        raise AssertionError("a scrape read the job rows")
+
+    monkeypatch.setattr(Storage, "list_jobs", refuse)
+    monkeypatch.setattr(type(st.index), "page", refuse)
+    text = client.get("/metrics").text
+    kinds = {"order_sweep": 0, "sleep": 0}
+    for job_id in ids[:10]:
+        kinds["order_sweep" if int(job_id[-5:]) % 2 else "sleep"] += 1
+    for kind, n in kinds.items():
+        assert f'sysid_jobs{{kind="{kind}",status="succeeded"}} {float(n)}' in text
+        assert f'sysid_jobs{{kind="{kind}",status="queued"}} {float(20 - n)}' in text
+        assert f'sysid_job_duration_seconds_bucket{{kind="{kind}",le="0.25"}} {float(n)}' in text
+        assert f'sysid_job_duration_seconds_bucket{{kind="{kind}",le="0.1"}} 0.0' in text
