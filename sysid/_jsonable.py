@@ -16,6 +16,14 @@ def jsonable(value: Any) -> Any:
     """
     if value is None or isinstance(value, (bool, str)):
         return value
+    if isinstance(value, float):  # the common leaf first (numpy's float64 is a float too)
+        f = float(value)
+        return f if math.isfinite(f) else None
+    if isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
+        # a real array: tolist() gives the Python numbers; only non-finite values need the walk
+        if value.dtype.kind != "f" or np.isfinite(value).all():
+            return value.tolist()
+        return jsonable(value.tolist())
     if hasattr(value, "to_dict") and callable(value.to_dict):
         return jsonable(value.to_dict())
     if isinstance(value, dict):

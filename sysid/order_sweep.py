@@ -95,6 +95,7 @@ import scipy.linalg
 import scipy.signal
 import scipy.stats
 from numpy.typing import ArrayLike
+from scipy.linalg import lapack
 
 from sysid._jsonable import jsonable
 from sysid._validation import choice, integer, number, signal, signal_2d, siso_record, varying
@@ -132,6 +133,7 @@ _MAX_ABS_VALUE = 1e150  # larger samples would overflow their squared sums
 # relative loss (x output RMS^2) below which a fit is exact to rounding: (1e-12 x the output RMS)^2
 LOSS_ROUNDING_FLOOR = 1e-24
 _QR_WORK_LIMIT = 2e7  # M (2 n_max + 1)^2 up to which "exact" uses Householder QR of the regressor
+_QR_BLOCK = 8  # columns per compact-WY block of that QR (geqrt; 8 was the fastest at 41 columns)
 _GRAM_ILL_CONDITIONED = 1e-4  # smallest relative Cholesky pivot below which "exact" redoes the factor by QR
 _QR_FALLBACK_LIMIT = 2e9  # ... if the QR costs at most this much (M (2 n_max + 1)^2; ~10 s on one core)
 _RANK_TOL = {"qr": 1e-10, "gram": 1e-7}  # relative pivot below which a regressor column is dependent
@@ -230,7 +232,7 @@ class OrderSweepResult:
 
     def to_dict(self) -> dict:
         """The JSON result document (no per-sample or frequency-response arrays: those are curves)."""
-        return jsonable(
+        doc = jsonable(
             {
                 "orders": self.orders,
                 "loss": self.loss,
@@ -251,10 +253,11 @@ class OrderSweepResult:
                 "estimator": self.estimator,
                 "noise_order": self.noise_order,
                 "delay_estimate": self.delay_estimate,
-                "models": [m.to_dict() for m in self.models],
-                "model": self.model.to_dict(),
             }
         )
+        doc["models"] = [m.to_dict() for m in self.models]  # JSON values already: not walked again
+        doc["model"] = self.model.to_dict()
+        return doc
 
     def curves(self) -> dict:
         """Curves in the service's shape: ``order_criteria`` plus the selected model's (``ArxFit.curves``)."""
@@ -521,16 +524,48 @@ def _exact_gram(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple) -> np.n
 
 
 def _regressor(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, t0: int) -> np.ndarray:
-    """``[Phi_{n_max}, y]`` on rows ``t0..N-1`` (interleaved columns), for the QR path and the tests."""
+    """``[Phi_{n_max}, y]`` on rows ``t0..N-1`` (interleaved columns), for the QR path and the tests.
+
+    Returned in Fortran order (what the Householder QR works on). Row ``t`` is
+    ``[x(t-1), .., x(t-n_max), y(t)]`` with ``x = [y, v_1, .., v_k]`` (see :func:`_channels`); the first
+    ``(1+k) n_max`` entries of every row are one contiguous window of the channels interleaved sample by
+    sample in reverse time, so the matrix is one strided copy, not a column per lag.
+    """
     U, delays = _as_inputs(U, delays)
-    N = y.size
-    cols = []
-    for k in range(1, n_max + 1):
-        cols.append(y[t0 - k : N - k])
-        for u, d in zip(U, delays, strict=True):
-            cols.append(u[t0 - d - k + 1 : N - d - k + 1])
-    cols.append(y[t0:])
-    return np.column_stack(cols)
+    X, s_off = _channels(y, U, delays, pad_last=True)
+    mc, L = X.shape
+    s0 = t0 - s_off  # channel sample of the first row
+    M, p = L - s0, mc * n_max
+    W = np.ascontiguousarray(X[:, ::-1].T).ravel()  # W[mc (L-1-s) + c] = X[c, s]
+    # row i (sample s = s0 + i) starts at x(s-1), i.e. W[mc (L - s)], and runs on through x(s-n_max)
+    rows = np.lib.stride_tricks.as_strided(W[mc * (L - s0) :], shape=(M, p),
+                                           strides=(-mc * W.itemsize, W.itemsize), writeable=False)
+    Z = np.empty((M, p + 1), order="F")
+    Z[:, :p] = rows
+    Z[:, p] = X[0, s0:]
+    return Z
+
+
+def _householder_r(Z: np.ndarray) -> np.ndarray:
+    """The ``(c, c)`` upper-triangular factor of a Householder QR of the ``M x c`` matrix ``Z`` (M >= c).
+
+    LAPACK's ``geqrt`` (compact-WY blocks of ``_QR_BLOCK`` columns): the same reflections as ``geqrf``
+    (``scipy.linalg.qr``), about twice as fast on a tall matrix of a few dozen columns. ``Z`` is
+    overwritten when it is a Fortran-ordered float array.
+    """
+    c = Z.shape[1]
+    qr, _, info = lapack.dgeqrt(min(_QR_BLOCK, c), Z, overwrite_a=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"geqrt failed (info {info})")
+    return np.triu(qr[:c])
+
+
+def _solve_upper(R: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``R^-1 b`` for an upper-triangular ``R`` (LAPACK ``trtrs``, as ``scipy.linalg.solve_triangular``)."""
+    x, info = lapack.dtrtrs(R, b)
+    if info > 0:
+        raise np.linalg.LinAlgError(f"singular triangular factor (pivot {info})")
+    return x
 
 
 def _r_factor_from_gram(Ga: np.ndarray) -> np.ndarray:
@@ -571,10 +606,8 @@ def _exact_fits(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, solver:
             # regressor columns) it would lose the digits that QR keeps, so pay for the QR.
             solver = "qr"
     if solver == "qr":
-        Z = _regressor(y, U, n_max, delays, t0)
-        col_norm = np.linalg.norm(Z, axis=0)
-        R = scipy.linalg.qr(np.asfortranarray(Z), mode="r", overwrite_a=True, check_finite=False)[0]
-        R = R[: p + 1]
+        R = _householder_r(_regressor(y, U, n_max, delays, t0))
+        col_norm = np.sqrt(np.einsum("ij,ij->j", R, R))  # Q is orthogonal: the columns' norms of Phi
         solver_name = "qr"
     elif solver != "gram":
         raise ValueError(f"unknown solver {solver!r}")
@@ -590,7 +623,7 @@ def _exact_fits(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, solver:
     for n in range(1, n_max + 1):
         k = mc * n
         if k <= first_bad:
-            th = scipy.linalg.solve_triangular(R[:k, :k], z[:k], check_finite=False)
+            th = _solve_upper(R[:k, :k], z[:k])
             sse = tail[k]
         else:
             deficient.append(n)

@@ -5,12 +5,15 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import struct
+import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.lib import format as npy_format
 from pydantic import BaseModel, ConfigDict
 
 COMPUTE_START, COMPUTE_SHARE = 0.05, 0.75  # a kind's 0..1 is the job's 0.05..0.8 (worker/tasks.py)
@@ -65,6 +68,32 @@ class RecordInfo:
     validation: Mapping[str, Any] | None = None
 
 
+def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """What ``np.savez`` writes for ``arrays`` (an uncompressed zip of ``<name>.npy`` files, read back by
+    ``np.load``), without ``zipfile``'s per-entry cost: a job stores a few dozen small arrays."""
+    parts, central, offset = [], [], 0
+    for key, a in arrays.items():
+        npy = io.BytesIO()
+        npy_format.write_array_header_1_0(npy, npy_format.header_data_from_array_1_0(a))
+        npy.write(np.ascontiguousarray(a).tobytes())
+        data = npy.getvalue()
+        name = f"{key}.npy".encode()
+        crc, size = zlib.crc32(data), len(data)
+        # local header: version 2.0, no flags, stored, 1980-01-01 00:00, crc, sizes, name length, no extra
+        local = struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, 0, 0, 0x21, crc, size, size, len(name), 0)
+        central.append(struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, 0, 0, 0x21, crc, size, size,
+                                   len(name), 0, 0, 0, 0, 0, offset) + name)
+        parts += [local, name, data]
+        offset += len(local) + len(name) + size
+    if offset >= 0xFFFFFFFF:  # beyond the plain zip format's 4 GiB: zipfile writes the zip64 records
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        return buf.getvalue()
+    directory = b"".join(central)
+    end = struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, len(central), len(central), len(directory), offset, 0)
+    return b"".join([*parts, directory, end])
+
+
 @dataclass(frozen=True)
 class Curve:
     """One named curve of a job: ``x`` and one or more series of the same length."""
@@ -86,8 +115,7 @@ class Curve:
             "units": self.units,
             "description": self.description,
         }
-        buf = io.BytesIO()
-        arrays = {"x": np.asarray(self.x, dtype=np.float64)}
+        arrays = {"meta": np.array(json.dumps(meta)), "x": np.asarray(self.x, dtype=np.float64)}
         for i, label in enumerate(labels):
             s = np.asarray(self.series[label], dtype=np.float64)
             if s.shape != arrays["x"].shape:
@@ -95,8 +123,7 @@ class Curve:
                     f"curve {self.name!r}: series {label!r} has shape {s.shape}, x has {arrays['x'].shape}"
                 )
             arrays[f"s{i}"] = s
-        np.savez(buf, meta=np.array(json.dumps(meta)), **arrays)
-        return buf.getvalue()
+        return _npz_bytes(arrays)
 
     @classmethod
     def load(cls, path: Path) -> Curve:

@@ -12,7 +12,7 @@ import scipy.signal
 import scipy.stats
 
 import sysid
-from sysid.order_sweep import _exact_fits, required_samples
+from sysid.order_sweep import _exact_fits, _regressor, required_samples
 
 FLUTTER_DAT = Path(__file__).resolve().parents[3] / "shared" / "data" / "daisy" / "flutter.dat"
 
@@ -115,6 +115,25 @@ def test_exact_gram_route_recovers_noise_free_parameters(name):
     th = fits.theta[n0 - 1]
     np.testing.assert_allclose(-th[0::2], a[1:], atol=1e-8)
     np.testing.assert_allclose(th[1::2], b, atol=1e-8)
+
+
+@pytest.mark.parametrize("delays", [(0,), (1,), (3,), (1, 1), (0, 2), (2, 0, 1)])
+def test_qr_regressor_is_the_interleaved_regressor_row_by_row(delays):
+    # the QR route copies [Phi y] from one strided window of the interleaved channels; row t must be
+    # [y(t-1), u_1(t-d_1), .., u_k(t-d_k), y(t-2), ...] and the last column y(t), built here sample by sample
+    rng = np.random.default_rng(len(delays))
+    N, n = 60, 4
+    y, U = rng.standard_normal(N), rng.standard_normal((len(delays), N))
+    t0 = n + max(max(d - 1 for d in delays), 0)
+    Z = _regressor(y, U, n, delays, t0)
+    ref = []
+    for t in range(t0, N):
+        row = []
+        for k in range(1, n + 1):
+            row += [y[t - k], *(U[i, t - d - k + 1] for i, d in enumerate(delays))]
+        ref.append(row + [y[t]])
+    assert Z.flags.f_contiguous
+    np.testing.assert_array_equal(Z, np.array(ref))
 
 
 @pytest.mark.parametrize("delay", [0, 1, 3])
@@ -507,3 +526,21 @@ def test_progress_reports_named_stages_with_rising_fractions():
         fractions = [f for f, _ in seen]
         assert fractions == sorted(fractions) and len(set(fractions)) == len(seen) >= 3
         assert [s.split(" ")[0] for _, s in seen] == ["fitting", "selecting", "diagnostics"]
+
+
+def test_result_document_values_are_plain_json():
+    # arrays become lists of Python numbers (non-finite -> None) whichever path jsonable takes
+    from sysid._jsonable import jsonable
+
+    a = np.array([[1.5, np.nan], [np.inf, -2.0]])
+    assert jsonable(a) == [[1.5, None], [None, -2.0]]
+    assert jsonable(np.arange(3)) == [0, 1, 2] and all(type(v) is int for v in jsonable(np.arange(3)))
+    assert jsonable(np.array([True, False])) == [True, False]
+    assert jsonable(np.float64("nan")) is None and type(jsonable(np.float64(2.5))) is float
+    assert jsonable(np.array([1 + 2j])) == [{"real": 1.0, "imag": 2.0}]
+    u, y = noisy_record("order2_fmls", 2000, 5)
+    doc = sysid.order_sweep(u, y, max_order=5).to_dict()
+    text = json.dumps(doc, allow_nan=False)  # no numpy type, no NaN left
+    assert json.loads(text) == doc
+    assert doc["criteria"]["ftest_p"][-1] is None and len(doc["models"]) == 5
+    assert list(doc)[-2:] == ["models", "model"]
