@@ -539,8 +539,10 @@ def test_batch_mode_recovers_the_lti_closed_loop(weighting):
     res = closed_loop_subspace(r, y[:, :2], dt=dt, order=4, hankel_rows=10, mode="batch", weighting=weighting,
                                validation_start=3000 * dt)
     assert res.A.shape == (4, 4) and res.params["mode"] == "batch" and res.estimation_stop == 3000
+    # noise-free, so exact up to rounding; CVA's inverse square roots of the nearly singular noise-free
+    # covariances amplify it to ~2e-6 on some BLAS kernels (1e-5 still rules out any modelling error)
     np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(res.A)),
-                               np.sort_complex(np.linalg.eigvals(Acl)), atol=1e-6)
+                               np.sort_complex(np.linalg.eigvals(Acl)), atol=1e-5)
     C2 = np.eye(4)[:2]
     for i in range(4):  # Markov parameters: similarity-invariant check of B and C
         h_true = C2 @ np.linalg.matrix_power(Acl, i) @ B1
@@ -550,7 +552,8 @@ def test_batch_mode_recovers_the_lti_closed_loop(weighting):
     fd, _, z = pole_modes(np.linalg.eigvals(Acl), dt)
     up = np.linalg.eigvals(Acl).imag > 0
     got = sorted((m["mean_frequency_hz"], m["mean_damping_ratio"]) for m in res.modes)
-    np.testing.assert_allclose(got, sorted(zip(fd[up], z[up], strict=True)), rtol=1e-4)
+    # the slow pair sits 0.006 inside the unit circle: a 2e-6 eigenvalue error is 3e-4 of its damping
+    np.testing.assert_allclose(got, sorted(zip(fd[up], z[up], strict=True)), rtol=1e-3)
     assert all(m["supported"] for m in res.modes) and sum(m["share"] for m in res.modes) > 0.5
     json.dumps(res.to_dict(include_arrays=True), allow_nan=False)
 
