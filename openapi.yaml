@@ -1367,9 +1367,11 @@ paths:
       summary: Every job's status and progress changes as server-sent events
       description: 'Event ``job`` (data: ``{job_id, status, attempt, progress, at}``) for every change of every job
 
-        (of ``kind``, on ``record_id``); the id is the change''s time. With ``Last-Event-ID``, every job
+        (of ``kind``, on ``record_id``); the id is the event''s id in the broker''s event log. With
 
-        updated after that time is sent first (its current state).'
+        ``Last-Event-ID``, every event missed since that id is sent first, in order, progress included (if
+
+        the log no longer holds it: the current state of every job updated since).'
       operationId: all_events_v1_events_get
       security:
       - HTTPBearer: []
@@ -1416,9 +1418,9 @@ paths:
           - type: string
             maxLength: 200
           - type: 'null'
-          description: 'Resume: jobs updated after this event''s time are sent first.'
+          description: 'Resume: the id of the last event received; the events missed since are sent first.'
           title: Last-Event-Id
-        description: 'Resume: jobs updated after this event''s time are sent first.'
+        description: 'Resume: the id of the last event received; the events missed since are sent first.'
       responses:
         '200':
           description: Successful Response

@@ -69,10 +69,37 @@ def test_all_jobs_stream_and_its_resume(stack: Stack, api: httpx.Client, good_re
     mine = [e.json() for e in seen if e.json()["job_id"] == job_ids[0]]
     assert [d["status"] for d in mine][-1] == "succeeded" and "running" in [d["status"] for d in mine]
     assert all(e.json()["job_id"] != other["id"] for e in seen)
-    # resume from the first event: the job's current (terminal) state is replayed first
+    # resume from the first event: every event after it is replayed, in order, with the same ids and data
     wait_for(api, other["id"])
     replay = read_events(stack, "/v1/events", {"Last-Event-ID": seen[0].id}, {"kind": "sleep", "duration": 1})
-    assert [(e.json()["job_id"], e.json()["status"]) for e in replay] == [(job_ids[0], "succeeded")]
+    assert [(e.id, e.json()) for e in replay[: len(seen) - 1]] == [(e.id, e.json()) for e in seen[1:]]
+    assert all(e.json()["job_id"] != other["id"] for e in replay)
+    # an id that is a time (a stream served without a broker): the current state of the jobs updated since
+    params = {"kind": "sleep", "duration": 1}
+    by_time = read_events(stack, "/v1/events", {"Last-Event-ID": mine[0]["at"]}, params)
+    assert [(e.json()["job_id"], e.json()["status"]) for e in by_time] == [(job_ids[0], "succeeded")]
+
+
+def test_all_jobs_resume_replays_the_progress_missed(stack: Stack, api: httpx.Client, good_record: dict):
+    job_id = submit(api, good_record["id"], kind="sleep", params={"seconds": 2.0, "steps": 10})["id"]
+    first = None
+    with (
+        httpx.Client(base_url=stack.url, timeout=60) as c,
+        c.stream("GET", "/v1/events", params={"kind": "sleep", "duration": 30}) as r,
+    ):
+        for e in parse_lines(r.iter_lines()):
+            d = e.json()
+            if d["job_id"] == job_id and d["status"] == "running" and d["progress"]["fraction"] > 0:
+                first = e
+                break  # the client goes away mid-run
+    assert first is not None
+    assert wait_for(api, job_id)["status"] == "succeeded"
+    replay = read_events(stack, "/v1/events", {"Last-Event-ID": first.id}, {"kind": "sleep", "duration": 1})
+    mine = [e.json() for e in replay if e.json()["job_id"] == job_id]
+    fractions = [d["progress"]["fraction"] for d in mine if d["status"] == "running"]
+    assert mine[-1]["status"] == "succeeded" and len(fractions) >= 3, mine  # the missed progress, too
+    assert fractions == sorted(fractions) and fractions[0] > first.json()["progress"]["fraction"]
+    assert len({e.id for e in replay}) == len(replay)
 
 
 class CountingTransport(httpx.HTTPTransport):

@@ -11,6 +11,12 @@ Channels (an event goes to all that apply)::
     sysid:events:tenant:<tenant>     every event of one tenant's jobs (a tenant's SSE stream)
     sysid:events:all                 every event (an admin's or the open API's stream)
 
+Every event is also appended to the event log ``sysid:events:log``, a Redis stream of the latest
+``EVENT_LOG_LEN`` events (about; trimmed as it grows), in the same atomic step as its publication: the
+event carries its log id (``JobEvent.log_id``, ``<ms>-<seq>``), so a client of ``GET /v1/events`` that
+reconnects with the last id it saw is replayed every event it missed (:func:`events_after`), progress
+included.
+
 Live progress is kept in the broker, not in the job document: ``sysid:progress:<job_id>`` holds the latest
 ``{"attempt", "fraction", "stage", "updated_at"}`` of the running attempt (expires after a day); the
 outcome written with the job document carries the final progress.
@@ -51,6 +57,8 @@ from service import webhooks
 from service.jobs import TERMINAL, now_iso
 
 ALL_CHANNEL = "sysid:events:all"
+EVENT_LOG = "sysid:events:log"
+EVENT_LOG_LEN = 10_000  # events kept for resumes (a few minutes of a busy service)
 PROGRESS_TTL_S = 86400
 POLL_FALLBACK_S = 0.25  # when the broker cannot be subscribed to, waiting polls the document this often
 
@@ -80,6 +88,7 @@ class JobEvent:
     progress : ``{"fraction": 0..1, "stage": str}``.
     tenant : the job's tenant (``None`` in open mode).
     at : ISO 8601 time of the change.
+    log_id : its id in the event log (``<ms>-<seq>``), set once it is published (``None`` before).
     """
 
     job_id: str
@@ -88,13 +97,17 @@ class JobEvent:
     progress: dict[str, Any] = field(default_factory=dict)
     tenant: str | None = None
     at: str = field(default_factory=now_iso)
+    log_id: str | None = None
 
     @property
     def terminal(self) -> bool:
         return self.status in TERMINAL
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """The event's fields (``log_id`` left out: it is the event's id, not its data)."""
+        d = asdict(self)
+        d.pop("log_id")
+        return d
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), separators=(",", ":"))
@@ -109,6 +122,7 @@ class JobEvent:
             progress=d.get("progress") or {},
             tenant=d.get("tenant"),
             at=d.get("at") or now_iso(),
+            log_id=d.get("log_id"),
         )
 
     @classmethod
@@ -131,12 +145,25 @@ class JobEvent:
 
 
 # ----------------------------------------------------------------------------- publishing (sync)
+# KEYS: the event log, then the channels; ARGV: the event's JSON object, the log length.
+# Appends the event to the log and publishes it, with its log id as "log_id", on every channel.
+_PUBLISH = """
+local id = redis.call('XADD', KEYS[1], 'MAXLEN', '~', ARGV[2], '*', 'e', ARGV[1])
+local data = '{"log_id":"' .. id .. '",' .. string.sub(ARGV[1], 2)
+for i = 2, #KEYS do redis.call('PUBLISH', KEYS[i], data) end
+return id
+"""
+_scripts: weakref.WeakKeyDictionary[Any, Any] = weakref.WeakKeyDictionary()
+
+
 def publish(conn: redis.Redis, event: JobEvent, *, pipeline: Any = None) -> None:
-    """Publish ``event`` on its channels (one round trip; or queued on ``pipeline`` if given)."""
+    """Append ``event`` to the event log and publish it on its channels, in one atomic step (one round
+    trip; or queued on ``pipeline`` if given)."""
+    script = _scripts.get(conn)
+    if script is None:
+        script = _scripts[conn] = conn.register_script(_PUBLISH)
     pipe = pipeline if pipeline is not None else conn.pipeline(transaction=False)
-    data = event.to_json()
-    for ch in event.channels():
-        pipe.publish(ch, data)
+    script(keys=[EVENT_LOG, *event.channels()], args=[event.to_json(), EVENT_LOG_LEN], client=pipe)
     if pipeline is None:
         pipe.execute()
 
@@ -201,6 +228,59 @@ def with_live_progress(doc: dict[str, Any], live: dict[str, Any] | None) -> dict
     if live.get("updated_at") and live["updated_at"] > (doc.get("updated_at") or ""):
         out["updated_at"] = live["updated_at"]
     return out
+
+
+# ----------------------------------------------------------------------------- the event log
+def log_key(log_id: str) -> tuple[int, int] | None:
+    """``"<ms>-<seq>"`` as a comparable pair, ``None`` if ``log_id`` is not an event-log id."""
+    ms, sep, seq = log_id.partition("-")
+    if not sep or not ms.isdigit() or not seq.isdigit() or len(log_id) > 40:
+        return None
+    return int(ms), int(seq)
+
+
+def _entries(raw: list[Any]) -> list[JobEvent]:
+    out = []
+    for entry_id, fields in raw:
+        data = fields.get(b"e") or fields.get("e")
+        try:
+            event = JobEvent.from_json(data)
+        except (ValueError, KeyError, TypeError):
+            continue
+        lid = entry_id.decode() if isinstance(entry_id, bytes) else str(entry_id)
+        out.append(JobEvent(**{**asdict(event), "log_id": lid}))
+    return out
+
+
+async def events_after(
+    client: aioredis.Redis, log_id: str, count: int = 1000
+) -> tuple[list[JobEvent], bool]:
+    """Up to ``count`` logged events after ``log_id``, oldest first, and whether the log still held
+    everything after it (``False``: it was trimmed past ``log_id``, events may be missing).
+
+    Raises ``ValueError`` if ``log_id`` is not an event-log id.
+    """
+    key = log_key(log_id)
+    if key is None:
+        raise ValueError(f"not an event-log id: {log_id[:40]!r}")
+    raw = await client.xrange(EVENT_LOG, min=f"({log_id}", max="+", count=count)
+    events = _entries(raw)
+    first = await client.xrange(EVENT_LOG, min="-", max="+", count=1)
+    complete = key == (0, 0)  # no log at all (a broker that lost its data): only "0-0" misses nothing
+    if first:
+        first_key = log_key(first[0][0].decode() if isinstance(first[0][0], bytes) else str(first[0][0]))
+        info = await client.xinfo_stream(EVENT_LOG)
+        trimmed = int(info.get("entries-added", info.get("length", 0))) > int(info.get("length", 0))
+        complete = not (trimmed and first_key is not None and first_key > key)
+    return events, complete
+
+
+async def last_log_id(client: aioredis.Redis) -> str:
+    """The id of the latest logged event (``"0-0"`` if there is none)."""
+    last = await client.xrevrange(EVENT_LOG, max="+", min="-", count=1)
+    if not last:
+        return "0-0"
+    return last[0][0].decode() if isinstance(last[0][0], bytes) else str(last[0][0])
 
 
 # ----------------------------------------------------------------------------- subscribing (async)

@@ -7,7 +7,10 @@ streams poll the documents every 0.5 s.
 Resume (``Last-Event-ID``): a job stream's event id is the job's state (``attempt:status:fraction:stage``),
 so a client that reconnects with the id it saw last gets the current state only if it changed since, and
 a finished job whose terminal state it already has ends the stream at once. The all-jobs stream's ids
-are the events' times: a reconnect first replays the current state of every job updated after that time.
+are the events' ids in the broker's event log (``<ms>-<seq>``, ``service.notify``): a reconnect is first
+replayed every event it missed, in order, progress included. Only if the log no longer holds that id
+(it keeps about ``notify.EVENT_LOG_LEN`` events), or the id is a time (a stream served without a broker
+gives the events' times), it is sent the current state of every job updated since instead.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import asyncio
 import contextlib
 import hashlib
 from collections.abc import AsyncIterator
+from datetime import UTC, datetime
 from typing import Annotated, Any
 
 import redis
@@ -137,20 +141,32 @@ async def all_events(
     ] = 3600,
     last_event_id: Annotated[
         str | None,
-        Header(max_length=200, description="Resume: jobs updated after this event's time are sent first."),
+        Header(max_length=200, description="Resume: the id of the last event received; the events "
+               "missed since are sent first."),
     ] = None,
 ) -> AsyncIterator[ServerSentEvent]:
     """Event ``job`` (data: ``{job_id, status, attempt, progress, at}``) for every change of every job
-    (of ``kind``, on ``record_id``); the id is the change's time. With ``Last-Event-ID``, every job
-    updated after that time is sent first (its current state)."""
+    (of ``kind``, on ``record_id``); the id is the event's id in the broker's event log. With
+    ``Last-Event-ID``, every event missed since that id is sent first, in order, progress included (if
+    the log no longer holds it: the current state of every job updated since)."""
     client = notify.async_client(settings.redis_url) if settings.redis_url else None
     loop = asyncio.get_running_loop()
     end = loop.time() + duration
+    visible: dict[str, bool] = {}
 
     def wanted(d: dict[str, Any]) -> bool:
         return (kind is None or d.get("kind") == kind) and (
             record_id is None or d.get("record_id") == record_id
         )
+
+    async def shown(job_id: str) -> bool:
+        """Whether this request's storage shows the job (its tenant's) and it is of the kind and record."""
+        if job_id not in visible:
+            try:
+                visible[job_id] = wanted(await run_in_threadpool(storage.load_job, job_id))
+            except NotFound:
+                visible[job_id] = False
+        return visible[job_id]
 
     async def changed_since(since: str) -> list[dict[str, Any]]:
         docs = await run_in_threadpool(storage.list_jobs)
@@ -158,31 +174,69 @@ async def all_events(
             (d for d in docs if d.get("updated_at", "") > since and wanted(d)), key=lambda d: d["updated_at"]
         )
 
-    def event_of(e: notify.JobEvent) -> ServerSentEvent:
-        return ServerSentEvent(event="job", id=e.at, data=e.to_dict())
-
     async with _subscribed(client, everything=True) as sub:
-        since = last_event_id or now_iso()
-        if last_event_id:
-            for d in await changed_since(since):
-                yield event_of(notify.JobEvent.from_doc(d))
-                since = d["updated_at"]
-        visible: dict[str, bool] = {}
-        while loop.time() < end and not await request.is_disconnected():
-            if sub is None:  # no broker: the documents changed since the last look
-                for d in await changed_since(since or ""):
-                    yield event_of(notify.JobEvent.from_doc(d))
+        if sub is None:  # no broker: the documents changed since the last look, ids are their times
+            since = last_event_id or now_iso()
+            while loop.time() < end and not await request.is_disconnected():
+                for d in await changed_since(since):
+                    data = notify.JobEvent.from_doc(d).to_dict()
+                    yield ServerSentEvent(event="job", id=d["updated_at"], data=data)
                     since = d["updated_at"]
                 await asyncio.sleep(POLL_S)
-                continue
-            event = await _next(sub, min(5.0, max(end - loop.time(), 0.0)))
-            if event is None:
-                continue
-            # only jobs this request's storage shows (its tenant's), of the kind and record asked for
-            if event.job_id not in visible:
+            return
+        # subscribed first, so that nothing logged after the replay's last read is missed
+        cursor = await notify.last_log_id(client)
+        last_key = notify.log_key(cursor)
+        if last_event_id:
+            resume_key = notify.log_key(last_event_id)
+            complete = False
+            if resume_key is not None:
+                with contextlib.suppress(redis.RedisError, OSError):
+                    _, complete = await notify.events_after(client, last_event_id, count=1)
+            if complete:
+                last_key = resume_key
+                catch_up = True
+            else:  # the log does not reach back that far: the current state of the jobs updated since
+                for d in await changed_since(_since_time(last_event_id)):
+                    yield ServerSentEvent(event="job", id=cursor, data=notify.JobEvent.from_doc(d).to_dict())
+                catch_up = False
+        else:
+            catch_up = False
+        while loop.time() < end and not await request.is_disconnected():
+            if catch_up:  # read the log after the last event sent (a resume, or a lost subscription)
+                after = "{}-{}".format(*last_key) if last_key else "0-0"
                 try:
-                    visible[event.job_id] = wanted(await run_in_threadpool(storage.load_job, event.job_id))
-                except NotFound:
-                    visible[event.job_id] = False
-            if visible[event.job_id]:
-                yield event_of(event)
+                    missed, _ = await notify.events_after(client, after)
+                except (redis.RedisError, OSError):
+                    await asyncio.sleep(POLL_S)
+                    continue
+                for event in missed:
+                    if await shown(event.job_id):
+                        yield ServerSentEvent(event="job", id=event.log_id, data=event.to_dict())
+                    last_key = notify.log_key(event.log_id or "")
+                catch_up = len(missed) >= 1000
+                continue
+            try:
+                event = await sub.next_event(min(5.0, max(end - loop.time(), 0.0)))
+            except notify.BrokerLost:
+                await asyncio.sleep(POLL_S)
+                catch_up = True
+                continue
+            if event is None or event.log_id is None:
+                continue
+            key = notify.log_key(event.log_id)
+            if key is None or (last_key is not None and key <= last_key):
+                continue  # sent already (by the replay)
+            last_key = key
+            if await shown(event.job_id):
+                yield ServerSentEvent(event="job", id=event.log_id, data=event.to_dict())
+
+
+def _since_time(last_event_id: str) -> str:
+    """The time (ISO 8601, as documents store it) from which a resume that the log cannot serve replays
+    the jobs' current states: a log id's milliseconds, or the id itself (a time)."""
+    key = notify.log_key(last_event_id)
+    if key is None:
+        return last_event_id
+    at = datetime.fromtimestamp(key[0] / 1000, UTC)
+    return at.isoformat(timespec="milliseconds").replace("+00:00", "Z")

@@ -123,3 +123,30 @@ def test_wait_for_job_times_out_with_the_current_document_and_polls_without_a_br
 
     doc, took = asyncio.run(with_broker())
     assert doc["status"] == "queued" and 0.35 < took < 1.5
+
+
+def test_the_event_log_replays_what_came_after_an_id_and_says_when_it_was_trimmed(broker):
+    conn = redis.Redis.from_url(broker)
+    conn.delete(notify.EVENT_LOG)
+
+    async def scenario():
+        client = notify.async_client(broker)
+        async with notify.subscription(client, jobs=["job_l"]) as sub:
+            for i in range(5):
+                notify.report_progress(conn, "job_l", 1, i / 10, f"step {i}")
+            live = [e async for e in sub.events(timeout=0.5)]
+        after, complete = await notify.events_after(client, live[1].log_id)
+        last = await notify.last_log_id(client)
+        conn.xtrim(notify.EVENT_LOG, maxlen=2, approximate=False)  # as the log does past EVENT_LOG_LEN events
+        trimmed_after, trimmed_complete = await notify.events_after(client, live[0].log_id)
+        kept_after, kept_complete = await notify.events_after(client, live[3].log_id)
+        return live, after, complete, last, trimmed_complete, kept_after, kept_complete
+
+    live, after, complete, last, trimmed_complete, kept_after, kept_complete = asyncio.run(scenario())
+    keys = [notify.log_key(e.log_id) for e in live]
+    assert len(live) == 5 and keys == sorted(keys) and len(set(keys)) == 5  # published with their log ids
+    assert [(e.log_id, e.progress) for e in after] == [(e.log_id, e.progress) for e in live[2:]] and complete
+    assert last == live[-1].log_id
+    assert not trimmed_complete  # events after that id were dropped from the log
+    assert [e.log_id for e in kept_after] == [live[4].log_id] and kept_complete
+    assert notify.log_key("2026-01-01T00:00:00.000Z") is None and notify.log_key("12-3") == (12, 3)
