@@ -1916,6 +1916,15 @@ components:
           type: array
           minItems: 1
           title: Jobs
+        callback_url:
+          anyOf:
+          - type: string
+            maxLength: 2000
+            pattern: ^https?://[^\s]+$
+          - type: 'null'
+          title: Callback Url
+          description: 'The webhook of every job of the batch that has no callback_url of its own: each job is posted there
+            when it finishes (as a job''s callback_url).'
       additionalProperties: false
       type: object
       required:

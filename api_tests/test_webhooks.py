@@ -235,3 +235,19 @@ def test_a_retry_survives_a_restart_of_the_worker_supervisor(hook_stack: Stack):
         after = wait_deliveries(api, job_id, 3, timeout=90)
     assert [(d["attempt"], d["ok"]) for d in after["deliveries"]] == [(1, False), (2, False), (3, True)]
     assert receiver.posts[-1][2] > restarted  # the last try came from the new supervisor
+
+
+def test_a_batch_callback_url_goes_to_each_job_without_its_own(hook_stack: Stack):
+    with Receiver() as batch_hook, Receiver() as own_hook, as_tenant(hook_stack) as api:
+        rid = upload_json(api, arx_record(n=400, seed=9))["id"]
+        spec = {"kind": "sleep", "record_id": rid, "outputs": ["y"], "params": {"seconds": 0.05, "steps": 1}}
+        with Client(hook_stack.url, api_key=KEYS["default"]) as c:
+            jobs = c.submit_batch([spec, spec, {**spec, "callback_url": own_hook.url}],
+                                  callback_url=batch_hook.url)
+        assert [j["callback_url"] for j in jobs] == [batch_hook.url, batch_hook.url, own_hook.url]
+        for j in jobs:
+            wait_deliveries(api, j["id"], 1)
+        assert_problem(api.post("/v1/jobs/batch", json={"jobs": [spec], "callback_url": "ftp://x"}), 422,
+                       "callback_url")
+    assert sorted(d["id"] for d in batch_hook.bodies()) == sorted(j["id"] for j in jobs[:2])
+    assert [d["id"] for d in own_hook.bodies()] == [jobs[2]["id"]]

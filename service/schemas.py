@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
 
@@ -108,6 +108,22 @@ class JobSpec(BaseModel):
 class BatchSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
     jobs: list[JobSpec] = Field(min_length=1)
+    callback_url: str | None = Field(
+        None,
+        max_length=2000,
+        pattern=r"^https?://[^\s]+$",
+        description="The webhook of every job of the batch that has no callback_url of its own: each job "
+        "is posted there when it finishes (as a job's callback_url).",
+    )
+
+    @model_validator(mode="after")
+    def _callback_of_the_batch(self) -> BatchSpec:
+        """The batch's ``callback_url`` goes to each job without one."""
+        if self.callback_url is not None:
+            for job in self.jobs:
+                if job.callback_url is None:
+                    job.callback_url = self.callback_url
+        return self
 
 
 class Progress(BaseModel):

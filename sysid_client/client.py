@@ -242,9 +242,14 @@ class Client:
         key = idempotency_key or f"client-{uuid.uuid4().hex}"
         return self._json("POST", "/v1/jobs", json=spec, headers={"Idempotency-Key": key}, retry=True)
 
-    def submit_batch(self, specs: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-        """Submit several job specs (dicts with ``kind``, ``record_id``, ``inputs``, ...) all or nothing."""
-        body = {"jobs": [dict(s) for s in specs]}
+    def submit_batch(
+        self, specs: Sequence[Mapping[str, Any]], *, callback_url: str | None = None
+    ) -> list[dict[str, Any]]:
+        """Submit several job specs (dicts with ``kind``, ``record_id``, ``inputs``, ...) all or nothing;
+        ``callback_url``: the webhook of every job without one of its own."""
+        body: dict[str, Any] = {"jobs": [dict(s) for s in specs]}
+        if callback_url is not None:
+            body["callback_url"] = callback_url
         # retried only where nothing was stored: no connection, or 503 (the broker refused, all undone)
         attempt = 0
         while True:
