@@ -757,3 +757,28 @@ def test_foh_simulation_matches_lsim_at_high_order():
         ref = signal.lsim((num, den), u, t)[1]
         got = _lp._simulate_foh(np.asarray(num, float), np.asarray(den, float), u, dt)
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-10 * np.abs(ref).max())
+
+
+def test_duality_bound_keeps_the_discrete_step_down():
+    from sysid.arx import regressor_matrix
+
+    rng = np.random.default_rng(4)
+    u = rng.standard_normal(1500)
+    y = signal.lfilter([0.0, 1.0, 0.5], [1.0, -1.5, 0.7], u) + 0.02 * rng.standard_normal(1500)
+    p, q = 5, 4
+    over = _lp._fit_dt(u, y, p, q, False)
+
+    def fit(nc, rc):
+        return _lp._fit_dt(u, y, nc, rc[0], False, first_row=p)
+
+    def bound(nc, rc):
+        return _lp.lad_lower_bound(regressor_matrix(u, y, nc, rc[0] + 1, 0, p), y[p:])
+
+    got_lp = _lp._detect_order(over, fit, p, (q,), 0.01, proper=False)
+    got_b = _lp._detect_order(over, fit, p, (q,), 0.01, proper=False, bound=bound)
+    assert got_b[:2] == got_lp[:2] == (2, (2,))  # b = [0, 1, 0.5]: b_0 .. b_2
+    assert [(t["n"], t["r"], t["zero"]) for t in got_b[2]] == [(t["n"], t["r"], t["zero"]) for t in got_lp[2]]
+    assert any(t["settled_by"] == "duality_bound" for t in got_b[2])
+    res = lp_check(u, y, dt=0.01, p=p, q=q, domain="discrete")
+    assert res.detected_order == {"n": 2, "r": 2}
+    np.testing.assert_allclose(res.refit.a, [1.0, -1.5, 0.7], atol=0.01)
