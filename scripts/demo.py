@@ -96,7 +96,7 @@ def main() -> int:
             arm = two_link_arm(0, snr=50, n_samples=3000)
             channels = {f"r{i}": arm.r[:, i] for i in range(2)} | {f"y{i}": arm.y[:, i] for i in range(4)}
             loop = c.upload(channels, dt=arm.dt, name="two-link-arm (simulated closed loop)")
-        cart_u, cart_y = "/cartpole/state/cart_acceleration", "/cartpole/state/cart_velocity"
+        cart_u, cart_y = "/cartpole/state/cart_acceleration", "/cartpole/state/pole_angle"  # cart drives pole
         runs = [
             ("order_sweep", dryer, ["-u", "u", "-y", "y", "-p", "max_order=10"]),
             ("lp_check", dryer, ["-u", "u", "-y", "y", "-p", "p=4", "-p", "q=3", "-p", 'domain="discrete"']),
