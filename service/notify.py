@@ -153,17 +153,18 @@ local data = '{"log_id":"' .. id .. '",' .. string.sub(ARGV[1], 2)
 for i = 2, #KEYS do redis.call('PUBLISH', KEYS[i], data) end
 return id
 """
-_scripts: weakref.WeakKeyDictionary[Any, Any] = weakref.WeakKeyDictionary()
 
 
 def publish(conn: redis.Redis, event: JobEvent, *, pipeline: Any = None) -> None:
     """Append ``event`` to the event log and publish it on its channels, in one atomic step (one round
-    trip; or queued on ``pipeline`` if given)."""
-    script = _scripts.get(conn)
-    if script is None:
-        script = _scripts[conn] = conn.register_script(_PUBLISH)
+    trip; or queued on ``pipeline`` if given).
+
+    ``EVAL`` with the script's text, not ``EVALSHA``: no script-cache check before each pipeline (redis-py
+    adds a round trip for that) and nothing to reload after a broker restart; the broker compiles it once.
+    """
+    keys = [EVENT_LOG, *event.channels()]
     pipe = pipeline if pipeline is not None else conn.pipeline(transaction=False)
-    script(keys=[EVENT_LOG, *event.channels()], args=[event.to_json(), EVENT_LOG_LEN], client=pipe)
+    pipe.eval(_PUBLISH, len(keys), *keys, event.to_json(), EVENT_LOG_LEN)
     if pipeline is None:
         pipe.execute()
 
