@@ -11,6 +11,8 @@ in each format, raw (twice; the faster is shown). For each it prints:
 - the service's own parse and checks on the same bytes in this process (``parse_record``: no HTTP, no
   storage), so the parser's cost can be told from the transfer's and the store's;
 - upload/base and parse/base (target: <= 1.5 against pandas.read_csv and json.loads; CSV upload < 3 s);
+- the API process's CPU seconds (all threads, from /proc) in that upload, next to the baseline's CPU
+  seconds: on a loaded machine the wall times stretch, the CPU times much less;
 - the API's peak RSS during the first upload minus its idle RSS (VmHWM of a fresh uvicorn process per
   format, warmed up by a small upload of that format, reset through /proc/<pid>/clear_refs), and that
   peak as a multiple of D, the decoded samples' bytes (samples x 4 x 8).
@@ -23,6 +25,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import os
 import sys
 import tempfile
 import time
@@ -168,12 +171,23 @@ FORMATS: dict[str, tuple[str, Callable[[dict[str, np.ndarray]], bytes], Baseline
 
 
 def best_of(f: Callable[[], object], repeat: int = 2) -> float:
-    times = []
+    return timed(f, repeat)[0]
+
+
+def timed(f: Callable[[], object], repeat: int = 2) -> tuple[float, float]:
+    """(best wall seconds, CPU seconds of this process in that run) of ``repeat`` calls of ``f``."""
+    best = (float("inf"), 0.0)
     for _ in range(repeat):
-        t = time.perf_counter()
+        c, t = time.process_time(), time.perf_counter()
         f()
-        times.append(time.perf_counter() - t)
-    return min(times)
+        best = min(best, (time.perf_counter() - t, time.process_time() - c))
+    return best
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` (all its threads) so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def rss_kib(pid: int, field: str) -> int:
@@ -195,8 +209,9 @@ def service_parse(name: str, body: bytes) -> float:
     return best_of(lambda: parse_record(BY_NAME[name], data, IngestOptions()))
 
 
-def measure_upload(env: dict[str, str], ctype: str, small: bytes, body: bytes) -> tuple[float, int]:
-    """(best upload seconds of 2, peak RSS above the idle RSS in KiB) on a fresh API process.
+def measure_upload(env: dict[str, str], ctype: str, small: bytes, body: bytes) -> tuple[float, float, int]:
+    """(best upload seconds of 2, the API's CPU seconds in that upload, peak RSS above the idle RSS in
+    KiB) on a fresh API process.
 
     A small upload of the same format first imports the format's libraries, so the peak is the upload's.
     """
@@ -211,14 +226,15 @@ def measure_upload(env: dict[str, str], ctype: str, small: bytes, body: bytes) -
             reset_peak(api.pid)
             times, peak = [], 0
             for _ in range(2):
-                t = time.perf_counter()
+                t, c0 = time.perf_counter(), cpu_s(api.pid)
                 r = c.post("/v1/records", content=body, headers={"content-type": ctype})
-                times.append(time.perf_counter() - t)
+                times.append((time.perf_counter() - t, cpu_s(api.pid) - c0))
                 if r.status_code != 201:
                     raise RuntimeError(f"upload: {r.status_code} {r.text[:300]}")
                 if not peak:
                     peak = rss_kib(api.pid, "VmHWM") - before
-        return min(times), peak
+        best = min(times)
+        return best[0], best[1], peak
     finally:
         stop(api)
 
@@ -239,19 +255,21 @@ def main() -> int:
             print(f"{args.samples} samples x 4 columns; D = decoded samples = {decoded / 2**20:.0f} MiB")
             print(
                 f"{'format':7} {'bytes':>6} {'upload s':>8} {'parse s':>7} {'baseline':>20} {'base s':>6} "
-                f"{'upload/base':>11} {'parse/base':>10} {'peak MiB':>8} {'peak/D':>6}"
+                f"{'upload/base':>11} {'parse/base':>10} {'api cpu s':>9} {'base cpu s':>10} "
+                f"{'cpu/base':>8} {'peak MiB':>8} {'peak/D':>6}"
             )
             for name in args.formats.split(","):
                 ctype, build, baselines = FORMATS[name]
                 body = build(cols)
-                base = {k: best_of(lambda f=f, b=body: f(b)) for k, f in baselines.items()}
+                base = {k: timed(lambda f=f, b=body: f(b)) for k, f in baselines.items()}
                 parse = service_parse(name, body)
-                upload, peak = measure_upload(env, ctype, build(small_cols), body)
+                upload, api_cpu, peak = measure_upload(env, ctype, build(small_cols), body)
                 mib, per_d = peak / 1024, peak * 1024 / decoded
-                for k, v in base.items():
+                for k, (v, v_cpu) in base.items():
                     print(
                         f"{name:7} {len(body) / 1e6:5.0f}M {upload:8.2f} {parse:7.2f} {k:>20} {v:6.2f} "
-                        f"{upload / v:11.2f} {parse / v:10.2f} {mib:8.0f} {per_d:6.2f}",
+                        f"{upload / v:11.2f} {parse / v:10.2f} {api_cpu:9.2f} {v_cpu:10.2f} "
+                        f"{api_cpu / max(v_cpu, 1e-9):8.2f} {mib:8.0f} {per_d:6.2f}",
                         flush=True,
                     )
                     name = ""

@@ -81,6 +81,22 @@ def atomic_write_json(path: Path, value: Any, *, fsync: bool = True) -> None:
     atomic_write_bytes(path, json.dumps(value, allow_nan=False, separators=(",", ":")).encode(), fsync=fsync)
 
 
+def write_npz(f: Any, arrays: Mapping[str, np.ndarray]) -> None:
+    """Write ``arrays`` as float64 to the binary file ``f`` as ``np.savez`` does (an uncompressed zip of
+    ``.npy`` members that ``np.load`` reads), from each array's own memory.
+
+    ``np.savez`` writes through ``tobytes()`` copies of 16 MiB blocks (plus the iterator's buffer): for a
+    large record that is a transient copy as big as a channel; here each member is written from the
+    array's buffer.
+    """
+    with zipfile.ZipFile(f, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for key, a in arrays.items():
+            a = np.ascontiguousarray(a, dtype=np.float64)
+            with zf.open(key + ".npy", mode="w", force_zip64=True) as member:
+                np.lib.format.write_array_header_1_0(member, np.lib.format.header_data_from_array_1_0(a))
+                member.write(memoryview(a).cast("B"))
+
+
 def read_json(path: Path) -> Any:
     """Read a JSON file; ``NotFound`` if it does not exist."""
     try:
@@ -150,9 +166,7 @@ class Storage:
         tmp = self._tmpdir()
         try:
             with open(tmp / "data.npz", "wb") as f:
-                np.savez(
-                    f, **{f"c{i}": np.ascontiguousarray(a, dtype=np.float64) for i, a in enumerate(arrays)}
-                )
+                write_npz(f, {f"c{i}": a for i, a in enumerate(arrays)})
                 f.flush()
                 os.fsync(f.fileno())
             atomic_write_json(tmp / "summary.json", summary)

@@ -170,9 +170,8 @@ def finalize(raw: RawRecord, *, resample: str | None = None, limits: Limits | No
             raise IngestError(
                 f"channel {name!r} is not numeric", errors=[_err(["channels", name], "not numeric")]
             )
-        bad = ~np.isfinite(v)
-        if bad.any():
-            i = int(np.argmax(bad))
+        if not np.isfinite(v).all():
+            i = int(np.argmax(~np.isfinite(v)))
             raise IngestError(
                 f"channel {name!r} has a non-finite value ({v[i]}) at sample {i}"
                 f"{_row_hint(raw, i)}; NaN, Inf and numbers beyond the float64 range (about 1.8e308) "
@@ -222,10 +221,13 @@ def finalize(raw: RawRecord, *, resample: str | None = None, limits: Limits | No
             f"(t={float(t[i + 1])!r}) does not come after sample {i} (t={float(t[i])!r})",
             errors=[_err([raw.time_source, i + 1], "timestamps must increase")],
         )
-    step = float(np.median(d))
-    dev = np.abs(d - step)
+    # one array of the record's length for the steps (the median partitions it, then it holds |d - step|)
+    step = float(np.median(d, overwrite_input=True))
+    dev = np.subtract(t[1:], t[:-1], out=d)
+    dev -= step
+    np.abs(dev, out=dev)
     worst = int(np.argmax(dev))
-    gap = float(d[worst])
+    gap = float(t[worst + 1] - t[worst])
     uniform = dev[worst] <= limits.time_tolerance * step
     if uniform:
         dt = float(f"{(t[-1] - t[0]) / (n - 1):.12g}")  # 12 digits: 0.01, not 0.009999999999999998

@@ -15,11 +15,14 @@ import codecs
 import csv
 import io
 import re
+import tempfile
 from dataclasses import dataclass
+from typing import Any, BinaryIO
 
 import numpy as np
 
 from service.ingest import IngestError, RawRecord, open_bytes
+from service.ingest.stream import BodyFeed, TeeReader
 
 TIME_NAMES = ("time", "t")
 RATE_NAMES = ("fs", "f_s", "samplerate", "sample_rate", "sampling_rate")  # dt = 1 / value
@@ -28,7 +31,9 @@ _COMMENTS = ("#", "%")
 _SNIFF_BYTES = 64 * 1024
 _SNIFF_LINES = 50
 _BLOCK_ROWS = 1 << 17
+_ARROW_THREADS = True
 _LINE_END = re.compile(r"\r\n|\r|\n")
+_LINE_END_BYTES = re.compile(rb"\r\n|\r|\n")
 _DECIMAL_COMMA = re.compile(r"^\s*[-+]?(\d+,\d*|,\d+)([eE][-+]?\d+)?\s*$")
 
 
@@ -230,6 +235,150 @@ def _split_names(value: str | None) -> list[str] | None:
     return [n.strip() for n in next(csv.reader([value]))]
 
 
+class _Source:
+    """A table's bytes: ``head`` (the first ``_SNIFF_BYTES``), a stream from an offset in it, the whole."""
+
+    def __init__(self, body: bytes | bytearray) -> None:
+        self._body = body
+        self.size_hint: int | None = len(body)
+
+    def head(self) -> bytes | bytearray | memoryview:
+        return memoryview(self._body)[:_SNIFF_BYTES]
+
+    def complete(self) -> bool:
+        """Whether ``head`` is the whole body."""
+        return len(self._body) <= _SNIFF_BYTES
+
+    def stream_from(self, offset: int) -> Any:
+        import pyarrow as pa
+
+        return pa.BufferReader(pa.py_buffer(memoryview(self._body)[offset:]))
+
+    def whole(self) -> bytes | bytearray:
+        return self._body
+
+
+class _StreamedSource(_Source):
+    """A body read as it arrives (``TeeReader`` over a ``BodyFeed``); its bytes are spooled to a file."""
+
+    def __init__(self, tee: TeeReader, spool: BinaryIO, size_hint: int | None) -> None:
+        self._tee = tee
+        self._spool = spool
+        self.size_hint = size_hint
+        self._head = tee.read(_SNIFF_BYTES)
+        self._whole: bytearray | None = None
+
+    def head(self) -> bytes:
+        return self._head
+
+    def complete(self) -> bool:
+        return len(self._head) < _SNIFF_BYTES
+
+    def stream_from(self, offset: int) -> Any:
+        return io.BufferedReader(_Chain(memoryview(self._head)[offset:], self._tee), 1 << 20)
+
+    def whole(self) -> bytearray:
+        if self._whole is None:
+            self._tee.drain()
+            self._spool.seek(0, io.SEEK_END)
+            out = bytearray(self._spool.tell())
+            self._spool.seek(0)
+            self._spool.readinto(out)
+            self._whole = out
+        return self._whole
+
+
+class _Chain(io.RawIOBase):
+    """``first`` and then ``rest`` as one stream (the rest of the body after the sniffed head)."""
+
+    def __init__(self, first: memoryview, rest: TeeReader) -> None:
+        super().__init__()
+        self._first = first
+        self._rest = rest
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer: Any) -> int:
+        view = memoryview(buffer).cast("B")
+        if len(self._first):
+            k = min(len(view), len(self._first))
+            view[:k] = self._first[:k]
+            self._first = self._first[k:]
+            return k
+        return self._rest.readinto(view)
+
+
+def _data_offset(head: bytes | bytearray | memoryview, skip: int) -> int | None:
+    """The byte offset in ``head`` of the line after the first ``skip`` lines (None: not within it)."""
+    offset = 3 if bytes(head[:3]) == codecs.BOM_UTF8 else 0
+    if skip == 0:
+        return offset
+    for k, m in enumerate(_LINE_END_BYTES.finditer(head), start=1):
+        if k == skip:
+            end = m.end()
+            if m.group() == b"\r" and end == len(head):
+                return None  # a CR at the end of the head may be half of a CRLF
+            return end
+    return None
+
+
+def _arrow_numbers(source: _Source, head_text: str, layout: Layout) -> np.ndarray | None:
+    """All data cells as ``_read_numbers`` gives them, read by pyarrow's CSV reader; None if it cannot.
+
+    The fast path for a table with a one-character delimiter: pyarrow's streaming reader (block by block,
+    so a streamed body is parsed while it arrives) into one array sized from the body's length and the
+    head's line lengths (grown if short). It does no comment lines, whitespace runs or NaN literals and
+    refuses rows of another width: for any of these (an ``ArrowInvalid``, or a NaN that is not an empty
+    cell) the caller takes the general path, which gives the same numbers and the precise messages.
+    """
+    import pyarrow as pa
+    import pyarrow.csv as pc
+
+    if layout.delimiter is None or layout.n_columns == 0:
+        return None
+    head = source.head()
+    offset = _data_offset(head, layout.skip)
+    if offset is None:
+        return None
+    data_lines = _LINE_END.split(head_text)[layout.skip : -1]
+    per_row = max(1.0, sum(len(x) + 1 for x in data_lines) / max(1, len(data_lines)))
+    total = (source.size_hint or len(head)) - offset
+    capacity = int(total / per_row * 1.02) + 1024
+    names = [str(i) for i in range(layout.n_columns)]
+    try:
+        reader = pc.open_csv(
+            source.stream_from(offset),
+            read_options=pc.ReadOptions(column_names=names, use_threads=_ARROW_THREADS, block_size=1 << 20),
+            parse_options=pc.ParseOptions(
+                delimiter=layout.delimiter, quote_char='"', ignore_empty_lines=True
+            ),
+            convert_options=pc.ConvertOptions(
+                column_types=dict.fromkeys(names, pa.float64()),
+                null_values=[""],
+                strings_can_be_null=False,
+                decimal_point=layout.decimal,
+            ),
+        )
+        out = np.empty((layout.n_columns, capacity))
+        rows = 0
+        for batch in reader:
+            k = batch.num_rows
+            if rows + k > out.shape[1]:
+                grown = np.empty((layout.n_columns, max(rows + k, int(out.shape[1] * 1.25))))
+                grown[:, :rows] = out[:, :rows]
+                out = grown
+            for j, column in enumerate(batch.columns):
+                target = out[j, rows : rows + k]
+                target[...] = column.to_numpy(zero_copy_only=False)
+                if np.count_nonzero(np.isnan(target)) != column.null_count:
+                    return None  # a NaN literal: the general path says what it is
+            rows += k
+    except pa.ArrowInvalid:
+        return None
+    return out[:, :rows]
+
+
 def parse_csv(
     body: bytes,
     *,
@@ -264,37 +413,77 @@ def parse_csv(
     -------
     RawRecord
     """
+    return _parse_table(
+        _Source(body),
+        dt=dt,
+        t0=t0,
+        time_column=time_column,
+        name=name,
+        encoding=encoding,
+        names=names,
+        columns=columns,
+    )
+
+
+def parse_csv_stream(feed: BodyFeed, spool_dir: str | None = None, **options: Any) -> RawRecord:
+    """Parse a table while its body arrives through ``feed`` (the options of ``parse_csv``).
+
+    A UTF-8 table with a one-character delimiter is parsed block by block as the bytes come in, and the
+    body is never held whole in memory (only spooled to a temporary file in ``spool_dir``, read back if
+    the general path must run: other dialects, other encodings, error messages that name a line).
+    """
+    with tempfile.TemporaryFile(dir=spool_dir) as spool:
+        return _parse_table(_StreamedSource(TeeReader(feed, spool), spool, feed.size), **options)
+
+
+def _parse_table(
+    source: _Source,
+    *,
+    dt: float | None = None,
+    t0: float | None = None,
+    time_column: str | None = None,
+    name: str | None = None,
+    encoding: str | None = None,
+    names: str | None = None,
+    columns: str | None = None,
+) -> RawRecord:
     codec = codec_for(encoding)
     text: str | None = None
     try:
         if codec == "utf-8-sig":
-            sample = codecs.getincrementaldecoder("utf-8-sig")().decode(body[:_SNIFF_BYTES])
-            if len(body) <= _SNIFF_BYTES:
-                body.decode("utf-8-sig")
+            head = source.head()
+            sample = codecs.getincrementaldecoder("utf-8-sig")().decode(head)
+            if source.complete():
+                bytes(head).decode("utf-8-sig")
         else:
-            text = body.decode(codec)
+            text = source.whole().decode(codec)
             sample = text[:_SNIFF_BYTES]
     except UnicodeDecodeError as exc:
         what = "UTF-8" if codec == "utf-8-sig" else encoding
         hint = "" if encoding else "; declare another one, e.g. content-type: text/csv; charset=latin-1"
         raise IngestError(f"the CSV body is not {what} text: {exc}{hint}") from None
-    if len(body) > _SNIFF_BYTES:
+    if not source.complete() or (text is not None and len(text) > _SNIFF_BYTES):
         sample += "\n"  # a partial last line is dropped by sniff; keep the complete ones
         sample = sample[: sample.rfind("\n", 0, len(sample) - 1) + 1] or sample
     layout = sniff(sample.lstrip("\ufeff"))
     header = layout.header
     raw_names = header + [""] * (layout.n_columns - len(header)) if header else None
-    try:
-        data = _read_numbers(body, codec, text, layout)
-    except UnicodeDecodeError as exc:
-        raise IngestError(
-            f"the CSV body is not UTF-8 text: {exc}; declare another one, e.g. content-type: text/csv; "
-            "charset=latin-1"
-        ) from None
-    except (ValueError, IndexError):  # a cell that is not a number, or a row with too many cells
-        full = text if text is not None else body.decode("utf-8-sig", errors="replace")
-        shown = raw_names or [f"c{i}" for i in range(layout.n_columns)]
-        raise _locate_bad_cell(_LINE_END.split(full), layout, shown) from None
+    data = _arrow_numbers(source, sample, layout) if text is None else None
+
+    def full_text() -> str:
+        return text if text is not None else source.whole().decode("utf-8-sig", errors="replace")
+
+    if data is None:
+        try:
+            data = _read_numbers(source.whole(), codec, text, layout)
+        except UnicodeDecodeError as exc:
+            raise IngestError(
+                f"the CSV body is not UTF-8 text: {exc}; declare another one, e.g. content-type: text/csv; "
+                "charset=latin-1"
+            ) from None
+        except (ValueError, IndexError):  # a cell that is not a number, or a row with too many cells
+            shown = raw_names or [f"c{i}" for i in range(layout.n_columns)]
+            raise _locate_bad_cell(_LINE_END.split(full_text()), layout, shown) from None
     if data.shape[1] == 0:
         raise IngestError("the table is empty: a header but no data rows")
     if layout.short_row is not None:
@@ -355,7 +544,7 @@ def parse_csv(
         if selected is not None and col not in selected:
             continue
         if empty.any():
-            raise _empty_cell(body, text, layout, col, int(np.argmax(empty)))
+            raise _empty_cell(full_text(), layout, col, int(np.argmax(empty)))
         channels[col] = np.ascontiguousarray(values)
     time = None
     if time_name is not None:
@@ -377,9 +566,8 @@ def parse_csv(
     )
 
 
-def _empty_cell(body: bytes, text: str | None, layout: Layout, col: str, row: int) -> IngestError:
+def _empty_cell(full: str, layout: Layout, col: str, row: int) -> IngestError:
     """The error for an empty cell of column ``col`` in data row ``row`` (0-based): short row or gap."""
-    full = text if text is not None else body.decode("utf-8-sig", errors="replace")
     seen = -1
     for lineno, line in enumerate(_LINE_END.split(full)[layout.skip :], start=layout.skip + 1):
         content = line.split(layout.comment, 1)[0] if layout.comment else line

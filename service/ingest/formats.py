@@ -6,6 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from service.ingest import IngestError, Limits, RawRecord, Record, finalize
+from service.ingest.stream import BodyFeed
 
 
 @dataclass(frozen=True)
@@ -178,6 +179,57 @@ def known_types() -> str:
     types = ", ".join(f.content_types[0] for f in FORMATS)
     exts = " ".join(e for f in FORMATS for e in f.extensions)
     return f"{types} (file extensions {exts})"
+
+
+class UnknownFormatError(Exception):
+    """The upload is in none of the record formats (answered 415)."""
+
+
+def parse_stream(
+    ctype: str,
+    feed: BodyFeed,
+    options: IngestOptions,
+    limits: Limits | None = None,
+    spool_dir: str | None = None,
+) -> Record:
+    """``parse_record`` on a body that is still arriving through ``feed`` (run in a thread).
+
+    The format is found from the content type and the first bytes. Tables are parsed while the body
+    arrives (``parse_csv_stream``); the other formats read it whole first.
+
+    Raises
+    ------
+    UnknownFormatError
+        No record format matches (415).
+    IngestError
+        The body is not a valid record.
+    """
+    try:
+        head = feed.peek_head(4096)
+        fmt = detect_format(ctype, head, None)
+        if fmt is None:
+            raise UnknownFormatError(ctype)
+        if fmt.name != "csv":
+            return parse_record(fmt, feed.read_all(), options, limits)
+        limits = limits or Limits()
+        from service.ingest.csv_format import parse_csv_stream
+
+        raw = parse_csv_stream(
+            feed,
+            spool_dir,
+            dt=options.dt,
+            t0=options.t0,
+            time_column=options.time_column,
+            name=options.name,
+            encoding=options.charset,
+            names=options.names,
+            columns=options.columns,
+        )
+        if options.resample not in (None, "linear"):
+            raise IngestError(f"resample={options.resample!r}: the only method is 'linear'")
+        return finalize(raw, resample=options.resample, limits=limits)
+    finally:
+        feed.reader_done()
 
 
 def parse_record(

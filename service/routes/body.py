@@ -17,6 +17,7 @@ from fastapi.routing import APIRoute
 from starlette.types import Message
 
 from service.auth import check_headers, is_open
+from service.ingest.stream import BodyFeed
 from service.problems import TYPE_BASE, ProblemError
 
 
@@ -85,6 +86,23 @@ async def read_body_into(request: Request, limit: int, setting: str) -> bytearra
         size = end
     del buf[size:]
     return buf
+
+
+async def stream_body_to(request: Request, feed: BodyFeed, limit: int, setting: str) -> int:
+    """Read the body into ``feed`` as it arrives (413 beyond ``limit``, as ``read_body``); its size.
+
+    The caller calls ``feed.finish()`` after, or ``feed.abort()`` if this raises.
+    """
+    declared = request.headers.get("content-length")
+    if declared and declared.isdigit() and int(declared) > limit:
+        raise _too_large(f"the body is {declared} bytes; the limit is {limit} ({setting})", limit)
+    size = 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise _too_large(f"the body exceeds the limit of {limit} bytes ({setting})", limit)
+        await feed.put(chunk)
+    return size
 
 
 def replayed(request: Request, body: bytes) -> Request:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Request, Response
@@ -13,11 +15,20 @@ from fastapi.responses import JSONResponse, StreamingResponse
 from service import pagination
 from service.csv_export import csv_chunks, csv_header
 from service.dependencies import SettingsDep, StorageDep
-from service.ingest import IngestError, Limits
-from service.ingest.formats import IngestOptions, RecordFormat, detect_format, known_types, parse_record
+from service.ingest import IngestError, Limits, Record
+from service.ingest.formats import (
+    IngestOptions,
+    RecordFormat,
+    UnknownFormatError,
+    detect_format,
+    known_types,
+    parse_record,
+    parse_stream,
+)
+from service.ingest.stream import BodyFeed
 from service.problems import TYPE_BASE, ProblemError
 from service.records import public_summary, record_time, save_new_record
-from service.routes.body import JSONBodyRoute, read_body_into, replayed, upload_slot
+from service.routes.body import JSONBodyRoute, read_body_into, replayed, stream_body_to, upload_slot
 from service.schemas import RecordPage, RecordSummary
 from service.storage import NotFound
 
@@ -107,14 +118,45 @@ async def _read_upload(request: Request, limit: int) -> _Upload:
                 else f"the 'file' part has no content type and its filename {filename!r} has no record "
                 "format's extension, so it"
             )
-        raise ProblemError(
-            415,
-            "Unsupported media type",
-            f"{what} is not a record format; send one of {known_types()}, or multipart/form-data with "
-            "a 'file' part of one of these",
-            type_=TYPE_BASE + "unsupported-media-type",
-        )
+        raise _unsupported(what)
     return _Upload(fmt, body, charset, filename)
+
+
+def _unsupported(what: str) -> ProblemError:
+    return ProblemError(
+        415,
+        "Unsupported media type",
+        f"{what} is not a record format; send one of {known_types()}, or multipart/form-data with "
+        "a 'file' part of one of these",
+        type_=TYPE_BASE + "unsupported-media-type",
+    )
+
+
+async def _stream_upload(request: Request, ctype: str, options: IngestOptions, limits: Limits) -> Record:
+    """Parse a raw upload in a thread while its body arrives (413 past ``SYSID_MAX_UPLOAD_BYTES``).
+
+    The parser reads what the event loop receives through a ``BodyFeed`` (tables are parsed as the bytes
+    come in); a body the parser refuses early is still read to its end, so the client gets the answer.
+    """
+    settings = request.app.state.settings
+    declared = request.headers.get("content-length")
+    feed = BodyFeed(int(declared) if declared and declared.isdigit() else None)
+    spool_dir = str(request.app.state.storage.root / "tmp")
+    work = asyncio.get_running_loop().run_in_executor(
+        None, parse_stream, ctype, feed, options, limits, spool_dir
+    )
+    try:
+        await stream_body_to(request, feed, settings.max_upload_bytes, "SYSID_MAX_UPLOAD_BYTES")
+    except BaseException:
+        feed.abort()
+        with contextlib.suppress(Exception):
+            await work
+        raise
+    feed.finish()
+    try:
+        return await work
+    except UnknownFormatError:
+        raise _unsupported(f"content type {ctype or '(none)'!r}") from None
 
 
 def _stem(filename: str | None) -> str | None:
@@ -189,14 +231,15 @@ async def upload_record(
 ) -> JSONResponse:
     """Upload a record in one of the formats of the README's table, raw or as a multipart ``file`` part."""
     async with upload_slot(request.app, settings.max_concurrent_uploads):
-        up = await _read_upload(request, settings.max_upload_bytes)
+        full_ctype = request.headers.get("content-type", "")
+        ctype = full_ctype.split(";")[0].strip().lower()
         options = IngestOptions(
             dt=dt,
             t0=t0,
-            name=name or _stem(up.filename),
+            name=name,
             resample=resample,
             time_column=time_column,
-            charset=up.charset,
+            charset=_charset(full_ctype),
             names=names,
             columns=columns,
             topics=topics,
@@ -212,7 +255,13 @@ async def upload_record(
             settings.max_metadata_depth,
         )
         try:
-            rec = await run_in_threadpool(parse_record, up.format, up.data, options, limits)
+            if ctype == "multipart/form-data":
+                up = await _read_upload(request, settings.max_upload_bytes)
+                options = replace(options, name=name or _stem(up.filename), charset=up.charset)
+                rec = await run_in_threadpool(parse_record, up.format, up.data, options, limits)
+                del up
+            else:
+                rec = await _stream_upload(request, ctype, options, limits)
         except IngestError as exc:
             raise ProblemError(
                 exc.status,
@@ -221,7 +270,6 @@ async def upload_record(
                 type_=TYPE_BASE + "invalid-record",
                 errors=exc.errors or None,
             ) from None
-        del up
         summary = await run_in_threadpool(save_new_record, storage, rec)
     return JSONResponse(
         public_summary(summary), status_code=201, headers={"Location": f"/v1/records/{summary['id']}"}
