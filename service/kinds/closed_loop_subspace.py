@@ -17,16 +17,20 @@ whole record). Result: ``BatchSubspaceResult.to_dict()`` (``A``, ``B``, ``C``, `
 of the output and the mode check, ``dropped_modes``, ``singular_values``). Curves ``simulated_output``,
 ``residuals``, ``singular_values``. Artifact ``state_space.npz``: ``A``, ``B``, ``C`` (float64).
 
-Progress stages: ``tracking`` (recursive) or ``batch projection`` / ``mode check``, then ``modes and
-validation``; fractions of the computation, increasing (``JobContext.progress`` places them before the
-worker's own ``building curves``), so progress never goes back.
+``forgetting="auto"``: a stationarity test chooses between the two (the result is then either); its
+figures are in ``info.stationarity``.
+
+Progress stages: ``tracking`` (recursive), ``batch projection`` / ``mode check`` (batch) or
+``stationarity test`` / ``estimation`` (forgetting ``auto``), then ``modes and validation``; fractions
+of the computation, increasing (``JobContext.progress`` places them before the worker's own ``building
+curves``), so progress never goes back.
 """
 
 from __future__ import annotations
 
 import io
 import math
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -39,7 +43,12 @@ class ClosedLoopSubspaceParams(KindParams):
 
     order: int = Field(..., ge=1, le=64, description="State dimension n (twice the number of modes).")
     hankel_rows: int = Field(..., ge=2, le=500, description="Block rows M of the Hankel columns.")
-    forgetting: float = Field(0.98, gt=0, le=1, description="Forgetting factor beta of the tracker.")
+    forgetting: Annotated[float, Field(gt=0, le=1)] | Literal["auto"] = Field(
+        0.98, description="Forgetting factor beta of the tracker, or 'auto': a stationarity test on the "
+                          "estimation samples (batch modes of up to 4 windows against the whole part's) "
+                          "gives a stationary record the batch estimate (as mode 'batch', with weighting, "
+                          "mode_check, refine) and a time-varying one the tracker with 0.98; the test is "
+                          "in info.stationarity.")
     tracker: Literal["api", "past", "fapi", "trend"] = Field(
         "api", description="Subspace tracker (trend: PAST with a drifting basis, less lag; sysid docs)."
     )
@@ -142,11 +151,13 @@ def check(record: RecordInfo, inputs: list[str], outputs: list[str], references:
             f"forget_at has {max(params.forget_at):g} s, after the end of record {record.id} "
             f"({duration:g} s)",
             [{"loc": ["params", "forget_at"], "msg": "after the end of the record", "type": "value_error"}])
-    lam = params.forgetting if params.projection_forgetting is None else params.projection_forgetting
-    memory = max(1 / (1 - params.forgetting) if params.forgetting < 1 else record.n_samples / 10,
+    # forgetting 'auto' tracks only a record long enough to cut into windows, with AUTO_FORGETTING
+    beta = 0.98 if params.forgetting == "auto" else params.forgetting
+    lam = beta if params.projection_forgetting is None else params.projection_forgetting
+    memory = max(1 / (1 - beta) if beta < 1 else record.n_samples / 10,
                  1 / (1 - lam) if lam < 1 else record.n_samples / 10)
     need = int(M - 1 + math.ceil(3 * memory)) + 2 * M
-    if record.n_samples < need:
+    if record.n_samples < need and params.forgetting != "auto":
         raise SubmissionError(
             f"record {record.id} has {record.n_samples} samples; hankel_rows={M} and forgetting="
             f"{params.forgetting} need at least {need}",
@@ -180,14 +191,21 @@ def compute(ctx: JobContext) -> Any:
             nonlocal stage
             ctx.progress(COMPUTE_END * done, stage)
             stage = "mode check" if p.mode_check else "modes and validation"
+        first = "batch projection"
+    elif p.forgetting == "auto":  # the stationarity test decides between the batch estimate and tracking
+        first = "stationarity test"
+
+        def step(done: float) -> None:
+            ctx.progress(COMPUTE_END * done, "estimation")
     else:
         for name in ("weighting", "mode_check", "refine"):
             kwargs.pop(name)
+        first = "tracking"
 
         def step(done: float) -> None:  # between chunks of the per-sample loop; also notices a cancel
             ctx.progress(COMPUTE_END * done, "tracking")
 
-    ctx.progress(0.0, "batch projection" if p.mode == "batch" else "tracking")
+    ctx.progress(0.0, first)
     result = closed_loop_subspace(ctx.r, ctx.y, dt=ctx.dt, u=u, progress=step, **kwargs)
     ctx.progress(1.0, "modes and validation")
     return result

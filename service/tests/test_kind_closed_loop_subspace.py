@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -102,19 +103,22 @@ def test_without_inputs_no_open_loop_curves():
 
 
 def test_compute_reports_progress_while_tracking(monkeypatch):
-    import sysid.subspace
-
-    monkeypatch.setattr(sysid.subspace, "PROGRESS_CHUNK", 4000)
-    _, ctx = _ctx(ClosedLoopSubspaceParams(order=4, hankel_rows=10), with_u=False, n=12_000)
+    # no clock involved: the per-sample loop reports after each chunk of samples, so the sequence of
+    # (fraction, stage) is exact; chunks of 4000 samples on 12 000 (the loop starts at sample M - 1)
+    subspace = sys.modules["sysid.subspace"]
+    monkeypatch.setattr(subspace, "PROGRESS_CHUNK", 4000)
+    N, M = 12_000, 10
+    _, ctx = _ctx(ClosedLoopSubspaceParams(order=4, hankel_rows=M), with_u=False, n=N)
     seen: list[tuple[float, str]] = []
     KIND.compute(dataclasses.replace(ctx, report=lambda fraction, stage: seen.append((fraction, stage))))
-    tracking = [f for f, stage in seen if stage == "tracking"]
-    job = [COMPUTE_START + COMPUTE_SHARE * f for f in (0.0, 0.9, 1.0)]  # the job's fractions
-    assert len(tracking) == 4 and tracking[0] == pytest.approx(job[0])
-    assert tracking[-1] == pytest.approx(job[1])
-    # never backwards, and below the worker's own "building curves" (0.8) that follows
-    assert np.all(np.diff([f for f, _ in seen]) > 0) and seen[-1][1] == "modes and validation"
-    assert seen[-1][0] == pytest.approx(job[2]) and seen[-1][0] <= 0.8
+    stops = [min(N, start + 4000) for start in range(M - 1, N, 4000)]  # 4009, 8009, 12000
+    computed = [0.0] + [0.9 * stop / N for stop in stops] + [1.0]  # the kind's fractions (COMPUTE_END 0.9)
+    expected = [(COMPUTE_START + COMPUTE_SHARE * f, "tracking") for f in computed[:-1]]
+    expected.append((COMPUTE_START + COMPUTE_SHARE, "modes and validation"))
+    assert [stage for _, stage in seen] == [stage for _, stage in expected], seen
+    np.testing.assert_allclose([f for f, _ in seen], [f for f, _ in expected], rtol=1e-12)
+    # never backwards, and at most the worker's own "building curves" (0.8) that follows
+    assert np.all(np.diff([f for f, _ in seen]) > 0) and seen[-1][0] <= 0.8
 
 
 def _silverbox_ctx(params, n=12_000):
@@ -197,3 +201,28 @@ def test_stored_realisation_is_compact_and_runs():
             expect = result.basis_change[k] @ expect
         np.testing.assert_allclose(Tk[2], expect, rtol=1e-10, atol=1e-12)
     assert store_step(188_000, None) == 4 and store_step(50_000, None) == 1 and store_step(10, 3) == 3
+
+
+def test_forgetting_auto_on_silverbox_is_the_batch_estimate():
+    # a time-invariant record: the stationarity test (4 windows of 3000 samples, modes within 1 %) picks
+    # the batch estimate; stages "stationarity test" then "estimation", never backwards
+    ctx = _silverbox_ctx(ClosedLoopSubspaceParams(order=4, hankel_rows=20, forgetting="auto",
+                                                  validation_start=10_000 * 2**14 / 1e7))
+    if ctx is None:
+        pytest.skip("Silverbox data not available")
+    seen: list[tuple[float, str]] = []
+    result = KIND.compute(dataclasses.replace(ctx, report=lambda f, stage: seen.append((f, stage))))
+    stages = [s for _, s in seen]
+    assert stages[0] == "stationarity test" and set(stages[1:-1]) == {"estimation"}, stages
+    assert stages[-1] == "modes and validation" and np.all(np.diff([f for f, _ in seen]) > 0)
+    doc = KIND.document(result)
+    json.dumps(jsonable(doc), allow_nan=False)
+    st = doc["info"]["stationarity"]
+    assert st["stationary"] is True and st["windows"] == 4 and st["max_move"] < 0.02
+    assert doc["mode"] == "batch" and doc["resolved_params"]["forgetting"] == "auto"
+    assert doc["fit_percent"][0] > 80.0 and len(doc["modes"]) == 1
+    assert {c.name for c in KIND.curves(result, ctx)} == {"simulated_output", "residuals", "singular_values"}
+    with pytest.raises(ValidationError):
+        ClosedLoopSubspaceParams(order=4, hankel_rows=20, forgetting="fast")
+    with pytest.raises(ValidationError):
+        ClosedLoopSubspaceParams(order=4, hankel_rows=20, forgetting=1.5)

@@ -17,6 +17,7 @@ and its pseudo-modal frequencies and damping ratios:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from collections.abc import Callable
@@ -29,15 +30,18 @@ from sysid._jsonable import jsonable
 from sysid._validation import choice, integer, number, signal_2d, varying
 from sysid.modes import modes_from_poles
 from sysid.subspace._kernel import initial_state, run_loop, simulate
-from sysid.subspace.batch import WEIGHTINGS, BatchSubspaceResult, batch_subspace
+from sysid.subspace.batch import WEIGHTINGS, BatchSubspaceResult, batch_subspace, stationarity
 from sysid.subspace.realisation import matrix_root, track_modes
 from sysid.subspace.trackers import TRACKERS
 
-__all__ = ["FORGET_DISCOUNT", "BatchSubspaceResult", "SubspaceResult", "closed_loop_subspace"]
+__all__ = ["AUTO_FORGETTING", "FORGET_DISCOUNT", "BatchSubspaceResult", "SubspaceResult",
+           "closed_loop_subspace"]
 
 # weight left to the past at a known change point (``forget_at``): 1e-2 measured best on the spring-mass
 # (0.05: slow mode 7.7 %, 0.01: 7.1 %, 0.001: the recursions lose their conditioning, > 100 %)
 FORGET_DISCOUNT = 1e-2
+# forgetting="auto" on a record that fails the stationarity test: the paper's memory (about 50 samples)
+AUTO_FORGETTING = 0.98
 # the per-sample loop runs in chunks of at least this many samples (at most 20 chunks), reporting progress
 PROGRESS_CHUNK = 5_000
 
@@ -361,6 +365,25 @@ def _batch(R: np.ndarray, Y: np.ndarray, *, dt: float, order: int, M: int, weigh
 
 
 
+def _auto_memory(R: np.ndarray, Y: np.ndarray, *, dt: float, order: int, M: int,
+                 validation_start: float | None) -> dict:
+    """``forgetting="auto"``: :func:`~sysid.subspace.batch.stationarity` on the estimation samples, with
+    the memory it leads to (``choice``)."""
+    N = R.shape[0]
+    stop = N
+    if validation_start is not None:
+        stop = int(round(number("validation_start", validation_start, minimum=0, maximum=N * dt,
+                                open_high=True) / dt))
+    varying("r", R[:max(stop, 2)])
+    varying("y", Y[:max(stop, 2)])
+    Rs, Ys = R[:stop] / R[:stop].std(axis=0), Y[:stop] / Y[:stop].std(axis=0)
+    test = stationarity(Rs, Ys, dt=dt, order=order, hankel_rows=M)
+    test["choice"] = ("recursive" if test["stationary"] is False else "batch")
+    if test["stationary"] is False:
+        test["forgetting"] = AUTO_FORGETTING
+    return test
+
+
 def _validation_fit(Y: np.ndarray, ysim: np.ndarray, v0: int) -> tuple[np.ndarray, np.ndarray]:
     """Residuals and NRMSE fit per output (MATLAB ``compare``) of the simulation from sample ``v0`` on.
 
@@ -372,7 +395,7 @@ def _validation_fit(Y: np.ndarray, ysim: np.ndarray, v0: int) -> tuple[np.ndarra
     return resid, 100.0 * (1.0 - np.linalg.norm(resid[v0:], axis=0) / spread)
 
 def closed_loop_subspace(
-    r: ArrayLike, y: ArrayLike, *, dt: float, order: int, hankel_rows: int, forgetting: float = 0.98,
+    r: ArrayLike, y: ArrayLike, *, dt: float, order: int, hankel_rows: int, forgetting: float | str = 0.98,
     tracker: str = "api", u: ArrayLike | None = None, feedback: ArrayLike | None = None,
     projection_forgetting: float | None = None, b_route: str = "auto",
     validation_start: float | None = None, shift: int = 1, jump_detection: float | None = None,
@@ -394,9 +417,15 @@ def closed_loop_subspace(
         State dimension ``n`` (twice the number of oscillatory modes).
     hankel_rows : int
         Block rows ``M`` of the Hankel columns; ``outputs * hankel_rows`` must exceed ``order``.
-    forgetting : float
+    forgetting : float or "auto"
         Forgetting factor ``beta`` of the subspace tracker, in (0, 1]; memory ``~1 / (1 - beta)``
-        samples. With API/PAST/FAPI the estimates of a drifting system trail the truth by about
+        samples. ``"auto"``: the memory is chosen by a stationarity test on the estimation samples (those
+        before ``validation_start``, or all; :func:`~sysid.subspace.batch.stationarity`: the batch modes of
+        up to 4 windows against the whole part's, within 5 % in the s-plane): a stationary record (or one
+        too short to cut into windows) gets the batch estimate (as ``mode="batch"``, with ``weighting``,
+        ``mode_check`` and ``refine``; a :class:`BatchSubspaceResult`), a time-varying one the recursive
+        tracker with ``AUTO_FORGETTING`` (0.98). The test is in ``info["stationarity"]``.
+        With API/PAST/FAPI the estimates of a drifting system trail the truth by about
         ``beta / (1 - beta) + (M - 1) / 2 + 2 + (r M + 1) / 2 + 13`` samples (window centre, average of
         the shift invariance over the Hankel column, finite-memory projection, mixture of rotating
         subspaces: measured on the two-link arm, ~95 samples at beta = 0.98, M = 20; see
@@ -492,6 +521,27 @@ def closed_loop_subspace(
     if m * (M - shift) < order:
         raise ValueError(f"outputs * (hankel_rows - shift) = {m * (M - shift)} must be at least order = "
                          f"{order}: lower shift or raise hankel_rows")
+    choice("mode", mode, ("recursive", "batch"))
+    choice("weighting", weighting, WEIGHTINGS)
+    auto = None
+    if isinstance(forgetting, str):
+        if forgetting != "auto":
+            raise ValueError(f"forgetting must be a number in (0, 1] or 'auto'; got {forgetting!r}")
+        if mode == "batch":  # the tracking parameters do not apply
+            forgetting = AUTO_FORGETTING
+        else:
+            auto = _auto_memory(R, Y, dt=dt, order=order, M=M, validation_start=validation_start)
+        if auto is not None and auto["stationary"] is not False:
+            res = _batch(R, Y, dt=dt, order=order, M=M, weighting=weighting, mode_check=bool(mode_check),
+                         refine=bool(refine), validation_start=validation_start, u=u, feedback=feedback,
+                         progress=progress)
+            notes = () if auto["stationary"] is not None else (
+                f"forgetting='auto': the estimation part is too short to cut into two windows of "
+                f"{2 * (2 * M + 2 * (nr + m) * M)} samples for the stationarity test; treated as "
+                f"time-invariant (mode='batch')",)
+            return dataclasses.replace(res, params=res.params | {"forgetting": "auto"},
+                                       info=res.info | {"stationarity": auto}, warnings=res.warnings + notes)
+        forgetting = AUTO_FORGETTING
     forgetting = number("forgetting", forgetting, minimum=0, maximum=1, open_low=True)
     lam = forgetting if projection_forgetting is None else number(
         "projection_forgetting", projection_forgetting, minimum=0, maximum=1, open_low=True)
@@ -499,8 +549,6 @@ def closed_loop_subspace(
                                                       open_low=True)
     bf = min(0.9, 1 - 4 * (1 - forgetting)) if fast_forgetting is None else number(
         "fast_forgetting", fast_forgetting, minimum=0, maximum=1, open_low=True)
-    choice("mode", mode, ("recursive", "batch"))
-    choice("weighting", weighting, WEIGHTINGS)
     if mode == "batch":
         return _batch(R, Y, dt=dt, order=order, M=M, weighting=weighting, mode_check=bool(mode_check),
                       refine=bool(refine),
@@ -581,14 +629,15 @@ def closed_loop_subspace(
               "validation_start": v0 * dt, "shift": shift,
               "jump_detection": jump_detection, "fast_forgetting": bf if jump_detection is not None else None,
               "horizon": horizon,
-              "forget_at": forget_times}
+              "forget_at": forget_times} | ({} if auto is None else {"forgetting_choice": "auto"})
     summary = _summary(fd, fn, zeta, settle)
     return SubspaceResult(
         dt=dt, params=params, time=np.arange(N) * dt, frequency_hz=fd,
         natural_frequency_hz=fn, damping_ratio=zeta, A=A, B=B, C=C, basis_change=T, settled_index=settle,
         modes=summary, fit_percent=fit, simulated_output=ysim, measured_output=Y,
         residuals=resid, feedback=F, open_loop=open_loop, feedback_estimated=F_est,
-        info={"n_references": nr, "n_outputs": m, "n_samples": N},
+        info={"n_references": nr, "n_outputs": m, "n_samples": N}
+        | ({} if auto is None else {"stationarity": auto}),
         warnings=_diagnose(summary, fit, int(np.sum(np.abs(poles[v0:]).max(axis=1) > 1.0)), N - v0, M, dt,
                            settle, N),
     )

@@ -40,7 +40,7 @@ from sysid.subspace.preprocess import hankel_columns
 
 __all__ = ["WEIGHTINGS", "BatchFit", "BatchSubspaceResult", "batch_fit", "batch_subspace",
            "fit_input_response", "keep_modes", "mode_shares", "mode_support", "refine_output_error",
-           "simulate_lti"]
+           "simulate_lti", "stationarity"]
 
 WEIGHTINGS = ("cva", "n4sid")
 
@@ -271,6 +271,76 @@ REFINE_HOLDOUT = 0.2
 
 def _s_plane(lam: complex, dt: float) -> complex:
     return complex(continuous_poles(np.array([lam]), dt)[0])
+
+
+# stationarity test (forgetting="auto"): at most STATIONARITY_WINDOWS windows of at least twice the
+# samples a batch estimate needs; stationary when every mode of the whole part (share >= MODE_MIN_SHARE)
+# has a mode within STATIONARITY_MOVE (relative s-plane distance) in every window. Measured (docs):
+# time-invariant records <= 0.018, the paper's time-varying simulations >= 0.19 at 4 windows
+STATIONARITY_WINDOWS = 4
+STATIONARITY_MOVE = 0.05
+
+
+def _window_modes(Rs: np.ndarray, Ys: np.ndarray, order: int, hankel_rows: int, dt: float) -> list[dict]:
+    Rc = np.ascontiguousarray(Rs - Rs.mean(axis=0))
+    Yc = np.ascontiguousarray(Ys - Ys.mean(axis=0))
+    fit = batch_fit(Rc, Yc, order, hankel_rows, "cva")
+    B, _, _ = fit_input_response(fit.A, fit.C, Rc, Yc, 0, len(Rc))
+    return mode_shares(fit.A, B, fit.C, Rc, 0, len(Rc), dt)
+
+
+def stationarity(Rs: np.ndarray, Ys: np.ndarray, *, dt: float, order: int, hankel_rows: int) -> dict:
+    """Whether a record's dynamics are time-invariant: the batch modes of consecutive windows against
+    those of the whole record (what ``forgetting="auto"`` decides on).
+
+    The record is cut into ``K = min(STATIONARITY_WINDOWS, N // (2 need))`` windows, ``need = 2 M +
+    2 (references + outputs) M`` the samples of one batch estimate; each window and the whole record get
+    a CVA batch estimate of the same order and Hankel rows. Every complex mode of the whole record's
+    estimate that carries at least ``MODE_MIN_SHARE`` of its simulated output is looked for in every
+    window (nearest mode, relative s-plane distance ``|s_w - s| / |s|``). The record is stationary when
+    the largest distance is at most ``STATIONARITY_MOVE``; with fewer than 2 windows it cannot be tested.
+
+    Parameters
+    ----------
+    Rs, Ys : ndarray, shapes (N, r), (N, m)
+        Reference and output (scaled or not: each window is centred; the modes do not depend on scale).
+    dt : float
+        Sample time, s.
+    order, hankel_rows : int
+        ``n`` and ``M`` of the estimates.
+
+    Returns
+    -------
+    dict
+        ``stationary`` (True, False, or None when not testable), ``windows`` (K), ``window_samples``,
+        ``max_move`` (the largest distance; None when nothing was compared or a window has no complex
+        mode), ``tolerance``, and
+        ``modes``: per compared mode its ``frequency_hz``, ``damping_ratio`` (whole record) and ``move``
+        (largest distance over the windows).
+    """
+    N, r = Rs.shape
+    m = Ys.shape[1]
+    need = 2 * hankel_rows + 2 * (r + m) * hankel_rows
+    K = min(STATIONARITY_WINDOWS, N // (2 * need))
+    out: dict = {"stationary": None, "windows": int(K), "window_samples": int(N // K) if K else 0,
+                 "max_move": None, "tolerance": STATIONARITY_MOVE, "modes": []}
+    if K < 2:
+        return out
+    whole = [md for md in _window_modes(Rs, Ys, order, hankel_rows, dt) if md["share"] >= MODE_MIN_SHARE]
+    L = N // K
+    moves = np.zeros(len(whole))
+    for w in range(K):
+        cand = [_s_plane(md["pole"], dt)
+                for md in _window_modes(Rs[w * L:(w + 1) * L], Ys[w * L:(w + 1) * L], order, hankel_rows, dt)]
+        for i, md in enumerate(whole):
+            s = _s_plane(md["pole"], dt)
+            moves[i] = max(moves[i], min((abs(c - s) / abs(s) for c in cand), default=np.inf))
+    out["modes"] = [{"frequency_hz": md["frequency_hz"], "damping_ratio": md["damping_ratio"],
+                     "move": float(v) if np.isfinite(v) else None}  # None: no complex mode in a window
+                    for md, v in zip(whole, moves, strict=True)]
+    out["max_move"] = (float(moves.max()) if np.isfinite(moves.max()) else None) if len(whole) else None
+    out["stationary"] = bool(not len(whole) or moves.max() <= STATIONARITY_MOVE)
+    return out
 
 
 def mode_support(modes: list[dict], other: np.ndarray, dt: float) -> list[dict]:

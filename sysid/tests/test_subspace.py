@@ -618,3 +618,58 @@ def test_batch_refinement_lowers_the_output_error_on_robot_arm():
     assert np.all(np.abs(np.linalg.eigvals(res.A)) < 1)
     z = sorted((m["mean_frequency_hz"], m["mean_damping_ratio"]) for m in res.modes)
     assert z[0][0] == pytest.approx(0.0582, abs=5e-4) and 0.004 < z[0][1] < 0.008
+
+
+# ---- forgetting="auto": a stationarity test chooses the batch estimate or the tracker ----
+
+def test_forgetting_auto_picks_the_batch_estimate_on_robot_arm():
+    # the estimation part (600 samples) in two windows of 300: modes within 0.2 % of the whole part's
+    ra = _robot_arm()
+    kw = {"dt": 1.0, "order": 6, "hankel_rows": 20, "validation_start": 600.0}
+    res = closed_loop_subspace(ra[:, 0], ra[:, 1], forgetting="auto", **kw)
+    batch = closed_loop_subspace(ra[:, 0], ra[:, 1], mode="batch", **kw)
+    st = res.info["stationarity"]
+    assert st["stationary"] is True and st["choice"] == "batch" and st["windows"] == 2
+    assert st["max_move"] < 0.01 and len(st["modes"]) == 2
+    assert res.params["mode"] == "batch" and res.params["forgetting"] == "auto"
+    np.testing.assert_allclose(res.A, batch.A)
+    np.testing.assert_allclose(res.fit_percent, batch.fit_percent)
+    assert res.fit_percent[0] >= 90.0
+    json.dumps(res.to_dict(), allow_nan=False)
+
+
+def test_forgetting_auto_tracks_the_time_varying_arm():
+    # the paper's arm (w_d1 0.72 -> 0.90 -> 0.42 -> 0.90 Hz): its quarters' first mode lies 30 % from the
+    # whole record's; the tracker runs with AUTO_FORGETTING and meets the paper's Table 2 at SNR 30
+    from sysid.subspace import AUTO_FORGETTING
+
+    rec = ex.two_link_arm(0, snr=30)
+    res = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=20, forgetting="auto")
+    st = res.info["stationarity"]
+    assert st["stationary"] is False and st["choice"] == "recursive" and st["windows"] == 4
+    assert st["max_move"] > 0.15 and st["forgetting"] == AUTO_FORGETTING == 0.98
+    assert res.params["forgetting"] == 0.98 and res.params["forgetting_choice"] == "auto"
+    assert res.A.ndim == 3
+    errs = rec.modal_mape(res.frequency_hz, res.damping_ratio)
+    assert np.all(errs <= np.array(TABLE2[30])), errs
+
+
+def test_forgetting_auto_on_the_spring_mass_is_recursive():
+    rec = ex.spring_mass(0, snr=50)
+    st = closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=60,
+                              forgetting="auto").info["stationarity"]
+    assert st["stationary"] is False and st["max_move"] > 0.1, st
+
+
+def test_forgetting_auto_lti_and_short_records():
+    dt, r, y, _, Acl, _, _, _ = _lti_arm(N=4000, snr=30)
+    res = closed_loop_subspace(r, y[:, :2], dt=dt, order=4, hankel_rows=10, forgetting="auto")
+    assert res.info["stationarity"]["stationary"] is True and res.info["stationarity"]["max_move"] < 0.01
+    np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(res.A)),
+                               np.sort_complex(np.linalg.eigvals(Acl)), atol=2e-3)
+    # too short for two windows of twice a batch estimate's samples (2 x 100): batch, and said so
+    res = closed_loop_subspace(r[:300], y[:300, :2], dt=dt, order=4, hankel_rows=10, forgetting="auto")
+    assert res.info["stationarity"]["stationary"] is None and res.A.ndim == 2
+    assert any("too short to cut into two windows" in w for w in res.warnings)
+    with pytest.raises(ValueError, match="forgetting must be a number"):
+        closed_loop_subspace(r, y, dt=dt, order=4, hankel_rows=10, forgetting="fast")
