@@ -20,21 +20,73 @@ HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
 _SMALL = 64
 
 
+_MI_MATRIX, _MI_COMPRESSED = 14, 15
+
+
+def _too_large(what: str, total: int | str, limits: Limits) -> IngestError:
+    return IngestError(
+        f"{what} hold {total} bytes; the limit of decompressed bytes is {limits.max_decompressed_bytes} "
+        "(SYSID_MAX_DECOMPRESSED_BYTES)",
+        status=413,
+        title="Record too large",
+    )
+
+
+def _v5_unpacked_bytes(body: bytes, limits: Limits) -> int:
+    """The bytes the top-level variables of a v5 MAT file take unpacked, before any is loaded.
+
+    A compressed variable (``miCOMPRESSED``) is inflated in 1 MiB steps and only counted, so the count
+    of a decompression bomb stops at the limit (413) with nothing kept; ``scipy.io.whosmat`` cannot be
+    trusted for this, as it reads a variable's header only (a struct or cell of 1 x 1 may hold any
+    amount). A malformed layout is left to scipy's reader to report.
+    """
+    import struct
+    import zlib
+
+    view = memoryview(body)
+    order = ">" if bytes(view[126:128]) == b"MI" else "<"
+    budget = limits.max_decompressed_bytes
+    pos, total = 128, 0
+    while pos + 8 <= len(view):
+        mdtype, nbytes = struct.unpack_from(order + "II", view, pos)
+        if mdtype >> 16:  # a small data element: not a variable
+            pos += 8
+            continue
+        data = view[pos + 8 : pos + 8 + nbytes]
+        pos += 8 + nbytes
+        if mdtype != _MI_COMPRESSED:
+            total += len(data)
+        else:
+            inflate = zlib.decompressobj()
+            try:
+                for i in range(0, len(data), 1 << 16):
+                    piece = data[i : i + (1 << 16)]
+                    while piece:
+                        total += len(inflate.decompress(piece, 1 << 20))
+                        piece = inflate.unconsumed_tail
+                        if total > budget:
+                            raise _too_large("the MAT file's variables", f"more than {budget}", limits)
+                    if inflate.eof:
+                        break
+            except zlib.error:
+                return total  # scipy's reader says what is wrong with the stream
+        if total > budget:
+            raise _too_large("the MAT file's variables", f"more than {budget}", limits)
+    return total
+
+
 def _variables_v5(body: bytes, limits: Limits) -> dict[str, Any]:
     import scipy.io
 
+    if bytes(body[:10]) == b"MATLAB 5.0":
+        _v5_unpacked_bytes(body, limits)
     try:
         sizes = scipy.io.whosmat(open_bytes(body))
     except Exception as exc:  # noqa: BLE001 - any reader failure is an unreadable file
         raise IngestError(f"the MAT file could not be read: {type(exc).__name__}: {exc}") from None
     total = sum(int(np.prod(shape)) * 8 for _, shape, _ in sizes)
     if total > limits.max_decompressed_bytes:
-        raise IngestError(
-            f"the MAT file's variables hold {total} bytes; the limit of decompressed bytes is "
-            f"{limits.max_decompressed_bytes} (SYSID_MAX_DECOMPRESSED_BYTES)",
-            status=413,
-            title="Record too large",
-        )
+        raise _too_large("the MAT file's variables", total, limits)
     try:
         out = scipy.io.loadmat(open_bytes(body), simplify_cells=True)
     except Exception as exc:  # noqa: BLE001

@@ -7,10 +7,46 @@ MCAP topics (the fastest group's median step, or ``dt``). ``columns`` keeps only
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from service.ingest import IngestError, Limits, RawRecord, open_bytes
 from service.ingest.grid import on_common_grid
+
+
+def _too_large(detail: str) -> IngestError:
+    return IngestError(detail, status=413, title="Record too large")
+
+
+def _check_declared_sizes(mdf: Any, limits: Limits) -> None:
+    """413 if the file's channel groups declare more than the limits, before any sample is read.
+
+    Per channel group: the records it declares (``cycles_nr``) against ``SYSID_MAX_SAMPLES``, and the
+    bytes its records and its data blocks take unpacked (the larger of ``cycles_nr`` x record size and
+    the original sizes that compressed ``DZ`` blocks declare) against ``SYSID_MAX_DECOMPRESSED_BYTES``.
+    """
+    total = 0
+    for i, group in enumerate(getattr(mdf, "groups", [])):
+        cg = group.channel_group
+        cycles = int(getattr(cg, "cycles_nr", 0) or 0)
+        record = int(getattr(cg, "samples_byte_nr", 0) or 0)
+        record += int(getattr(cg, "invalidation_bytes_nr", 0) or 0)
+        if cycles > limits.max_samples:
+            raise _too_large(
+                f"MDF channel group {i} declares {cycles} samples; the limit is {limits.max_samples} "
+                "(SYSID_MAX_SAMPLES)"
+            )
+        infos = list(group.data_blocks or [])
+        for per_channel in getattr(group, "signal_data", None) or []:  # variable-length signal data
+            infos.extend(per_channel if isinstance(per_channel, list) else [])
+        blocks = sum(int(getattr(b, "original_size", 0) or 0) for b in infos)
+        total += max(cycles * record, blocks)
+        if total > limits.max_decompressed_bytes:
+            raise _too_large(
+                f"the MDF channel groups declare more than {limits.max_decompressed_bytes} bytes of "
+                "records (unpacked); the limit is SYSID_MAX_DECOMPRESSED_BYTES"
+            )
 
 
 def parse_mdf(
@@ -51,6 +87,11 @@ def parse_mdf(
         mdf = MDF(open_bytes(body))
     except Exception as exc:  # noqa: BLE001 - any reader failure is an unreadable file
         raise IngestError(f"the MDF file could not be read: {type(exc).__name__}: {exc}") from None
+    try:
+        _check_declared_sizes(mdf, limits)
+    except BaseException:
+        mdf.close()
+        raise
     groups: dict[bytes, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
     units: dict[str, str] = {}
     budget = limits.max_decompressed_bytes
