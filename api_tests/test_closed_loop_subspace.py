@@ -178,6 +178,16 @@ def test_batch_mode_on_real_records_through_the_api(api: httpx.Client) -> None:
         r = api.post("/v1/jobs", json=spec)
         assert r.status_code == 202, r.text
         jobs[name] = r.json()["id"]
+        if name == "robot_arm":  # forgetting 'auto' without a mode: the stationarity test picks batch
+            spec["params"] = params | {"forgetting": "auto"}
+            r = api.post("/v1/jobs", json=spec)
+            assert r.status_code == 202, r.text
+            auto_id = r.json()["id"]
+    job = wait_for(api, auto_id, timeout=180)
+    assert job["status"] == "succeeded", job.get("error")
+    doc = api.get(f"/v1/jobs/{auto_id}/result").json()
+    assert doc["mode"] == "batch" and doc["info"]["stationarity"]["stationary"] is True
+    assert doc["info"]["stationarity"]["windows"] == 2 and doc["fit_percent"][0] >= 90.0
     for name, job_id in jobs.items():
         job = wait_for(api, job_id, timeout=180)
         assert job["status"] == "succeeded", (name, job.get("error"))

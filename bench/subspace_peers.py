@@ -8,8 +8,9 @@ first ``max(2 M, 4 n)`` validation samples (what ``closed_loop_subspace`` does);
 Run ours (the project's venv):      OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/subspace_peers.py
 Run the peers (a venv with numpy, scipy, pandas, sippy-unipi, nfoursid, mcap; not runtime dependencies):
                                     OPENBLAS_NUM_THREADS=1 <venv>/bin/python bench/subspace_peers.py --peers
-Both print one table per data set; `--json PATH` also writes the figures. Data: ../shared/data (or
-$SYSID_DATA).
+Both print one table per data set; `--json PATH` also writes the figures. `--mode1` (ours): how well
+robot_arm's data pin down the damping of its first mode (by segment, and the fit against a set damping).
+Data: ../shared/data (or $SYSID_DATA).
 """
 
 from __future__ import annotations
@@ -154,7 +155,49 @@ def ours(d: dict) -> dict[str, dict]:
     return res
 
 
+def mode1_study() -> None:
+    """robot_arm, n = 6, M = 20: how well the data pin down mode 1 (0.058 Hz).
+
+    (1) its damping from the batch estimate and from ``refine=True`` on segments of the record (each
+    segment estimates alone); (2) on the issue's split (0:600 / 600:1024), the subspace estimate with
+    mode 1's damping set to a value (frequency kept, ``B``, initial state, offsets refitted by least
+    squares): the simulation error on the estimation samples and the validation fit.
+    """
+    from sysid.subspace import closed_loop_subspace
+    from sysid.subspace.batch import _modal_a, _modal_form, batch_fit, fit_input_response, simulate_lti
+
+    ra = np.loadtxt(DATA / "daisy" / "robot_arm.dat")
+    print("robot_arm mode 1 (0.058 Hz) damping by segment (n = 6, M = 20):")
+    for a, b in [(0, 600), (600, 1024), (0, 1024), (0, 512), (512, 1024), (200, 800)]:
+        row = []
+        for refine in (False, True):
+            res = closed_loop_subspace(ra[a:b, 0], ra[a:b, 1], dt=1.0, order=6, hankel_rows=BLOCK_ROWS,
+                                       mode="batch", refine=refine)
+            m1 = min(res.modes, key=lambda md: abs(md["mean_frequency_hz"] - 0.0582))
+            row.append(f"{m1['mean_damping_ratio']:.4f}")
+        print(f"  {a:>4}:{b:<5} batch {row[0]}  refine=True {row[1]}")
+    r, y = ra[:, :1] / ra[:600, :1].std(), ra[:, 1:] / ra[:600, 1:].std()
+    Rc = np.ascontiguousarray(r - r[:600].mean(0))
+    Yc = np.ascontiguousarray(y - y[:600].mean(0))
+    fit = batch_fit(Rc[:600], Yc[:600], 6, BLOCK_ROWS, "cva")
+    theta, C, sizes = _modal_form(fit.A, fit.C)
+    starts = np.cumsum([0] + sizes[:-1])
+    k = min((theta[i + 1], i) for i, sz in zip(starts, sizes, strict=True) if sz == 2)[1]  # slowest pair
+    print("mode 1's damping set (0:600 / 600:1024): estimation rms error, validation fit %")
+    for z in (0.002, 0.003, 0.004, 0.005, 0.006, 0.008, 0.010, 0.012, 0.015, 0.018):
+        th = theta.copy()
+        th[k] = np.exp(-z * theta[k + 1] / np.sqrt(1 - z * z))
+        A = _modal_a(th, sizes)
+        B, x0, off = fit_input_response(A, C, Rc, Yc, 0, 600)
+        e = simulate_lti(A, B, C, Rc, x0, 0, 600)[:600] + off - Yc[:600]
+        vf = validation_fit(A, B, C, np.zeros((1, 1)), Rc[600:], Yc[600:], BLOCK_ROWS)
+        print(f"  damping {z:.3f}: estimation rms {np.sqrt(np.mean(e ** 2)):.4f}  validation fit {vf[0]:.2f}")
+
+
 def main() -> None:
+    if "--mode1" in sys.argv:
+        mode1_study()
+        return
     run_peers = "--peers" in sys.argv
     figures = {}
     for name, d in datasets().items():

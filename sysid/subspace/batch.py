@@ -315,8 +315,10 @@ def stationarity(Rs: np.ndarray, Ys: np.ndarray, *, dt: float, order: int, hanke
         ``stationary`` (True, False, or None when not testable), ``windows`` (K), ``window_samples``,
         ``max_move`` (the largest distance; None when nothing was compared or a window has no complex
         mode), ``tolerance``, and
-        ``modes``: per compared mode its ``frequency_hz``, ``damping_ratio`` (whole record) and ``move``
-        (largest distance over the windows).
+        ``modes``: per compared mode its ``frequency_hz``, ``damping_ratio`` (whole record), ``move``
+        (largest distance over the windows) and the nearest window modes' ``window_frequency_hz`` and
+        ``window_damping_ratio`` (how far the data pin the mode down: on robot_arm the first mode's
+        damping is 0.0028 on the whole estimation part and 0.0033 / 0.0012 on its halves).
     """
     N, r = Rs.shape
     m = Ys.shape[1]
@@ -329,15 +331,21 @@ def stationarity(Rs: np.ndarray, Ys: np.ndarray, *, dt: float, order: int, hanke
     whole = [md for md in _window_modes(Rs, Ys, order, hankel_rows, dt) if md["share"] >= MODE_MIN_SHARE]
     L = N // K
     moves = np.zeros(len(whole))
+    nearest: list[list[tuple[float, float] | None]] = [[] for _ in whole]
     for w in range(K):
         cand = [_s_plane(md["pole"], dt)
                 for md in _window_modes(Rs[w * L:(w + 1) * L], Ys[w * L:(w + 1) * L], order, hankel_rows, dt)]
         for i, md in enumerate(whole):
             s = _s_plane(md["pole"], dt)
-            moves[i] = max(moves[i], min((abs(c - s) / abs(s) for c in cand), default=np.inf))
+            dist = [abs(c - s) / abs(s) for c in cand]
+            moves[i] = max(moves[i], min(dist, default=np.inf))
+            c = cand[int(np.argmin(dist))] if cand else None
+            nearest[i].append(None if c is None else (abs(c.imag) / (2 * np.pi), -c.real / abs(c)))
     out["modes"] = [{"frequency_hz": md["frequency_hz"], "damping_ratio": md["damping_ratio"],
-                     "move": float(v) if np.isfinite(v) else None}  # None: no complex mode in a window
-                    for md, v in zip(whole, moves, strict=True)]
+                     "move": float(v) if np.isfinite(v) else None,  # None: no complex mode in a window
+                     "window_frequency_hz": [None if c is None else float(c[0]) for c in near],
+                     "window_damping_ratio": [None if c is None else float(c[1]) for c in near]}
+                    for md, v, near in zip(whole, moves, nearest, strict=True)]
     out["max_move"] = (float(moves.max()) if np.isfinite(moves.max()) else None) if len(whole) else None
     out["stationary"] = bool(not len(whole) or moves.max() <= STATIONARITY_MOVE)
     return out

@@ -631,6 +631,10 @@ def test_forgetting_auto_picks_the_batch_estimate_on_robot_arm():
     st = res.info["stationarity"]
     assert st["stationary"] is True and st["choice"] == "batch" and st["windows"] == 2
     assert st["max_move"] < 0.01 and len(st["modes"]) == 2
+    # the halves pin the frequencies to 0.02 % but mode 1's damping only to a factor ~3 (0.0033 / 0.0012)
+    m1 = min(st["modes"], key=lambda md: md["frequency_hz"])
+    assert np.ptp(m1["window_frequency_hz"]) < 1e-3 * m1["frequency_hz"]
+    assert max(m1["window_damping_ratio"]) > 2 * min(m1["window_damping_ratio"])
     assert res.params["mode"] == "batch" and res.params["forgetting"] == "auto"
     np.testing.assert_allclose(res.A, batch.A)
     np.testing.assert_allclose(res.fit_percent, batch.fit_percent)
