@@ -9,13 +9,25 @@ Prints, per N (max_order = 20): the time of the sweep itself (parameters and los
 each method, the whole ``sysid.order_sweep`` call (criteria, selection and the selected model's residuals,
 tests, simulation and frequency responses), and the ratios against the naive sweep measured in the same
 run. The naive sweep at N = 1e6 takes ~15 s: it runs once.
+
+``--job`` instead times the in-process ``order_sweep`` job of ``bench/service.py`` (its 10^4-sample ARX
+record, max order 20) exactly as the worker runs it, part by part, in CPU ms (median of ``--repeat``)::
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/order_sweep.py --job [--repeat 60]
+
+the library call, the kind's ``compute`` (the sweep and the diagnostics the document shows), the result
+document, its ``json.dumps``, the curves and their ``.npz`` bytes; target: the whole job <= 8 ms.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import json
 import os
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import scipy.signal
@@ -64,12 +76,59 @@ def best_of(repeat: int, fn, *args, **kwargs) -> float:
     return best
 
 
+def job_parts(repeat: int) -> None:
+    """CPU ms of each part of the in-process job of ``bench/service.py`` (same record, params, code path)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the package, not bench/service.py
+    from service.kinds import JobContext, get_kind
+
+    spec = importlib.util.spec_from_file_location("bench_service", Path(__file__).with_name("service.py"))
+    bench_service = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_service)
+    u, y = bench_service.arx(10_000)
+    params_dict = bench_service.PARAMS
+    kind = get_kind("order_sweep")
+    params = kind.params_model(**params_dict)
+    names = ["sysid.order_sweep (library call)", "job: compute (sweep + diagnostics)", "job: result document",
+             "job: json.dumps of the document", "job: curves", "job: curves' .npz bytes"]
+
+    def parts() -> list[float]:
+        ctx = JobContext("job_b", "rec_b", 0.01, 0.0, {"u": u, "y": y}, ["u"], ["y"], [], params)
+        t = [time.process_time()]
+        order_sweep(u, y, dt=0.01, **params_dict)
+        t.append(time.process_time())
+        result = kind.compute(ctx)
+        t.append(time.process_time())
+        doc = kind.document(result)
+        t.append(time.process_time())
+        json.dumps(doc, default=float)
+        t.append(time.process_time())
+        curves = kind.curves(result, ctx)
+        t.append(time.process_time())
+        for c in curves:
+            c.to_npz_bytes()
+        t.append(time.process_time())
+        return list(np.diff(t) * 1e3)
+
+    parts()  # warm up
+    runs = np.array([parts() for _ in range(repeat)])
+    n_max = params_dict["max_order"]
+    print(f"in-process order_sweep job, 10^4 samples, max_order {n_max}: CPU ms, median of {repeat}")
+    for name, col in zip(names, runs.T, strict=True):
+        print(f"  {name:38s} {np.median(col):7.2f}")
+    whole = np.median(runs[:, 1:].sum(axis=1))
+    print(f"  {'whole job (compute .. npz bytes)':38s} {whole:7.2f}   target <= 8 ms: {whole <= 8.0}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[10_000, 1_000_000])
     ap.add_argument("--max-order", type=int, default=20)
     ap.add_argument("--repeat", type=int, default=3, help="best of REPEAT for the fast methods")
+    ap.add_argument("--job", action="store_true", help="the in-process service job, part by part")
     args = ap.parse_args()
+    if args.job:
+        job_parts(max(args.repeat, 30))
+        return
     print(f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', '(unset)')}, "
           f"max_order={args.max_order}, numpy {np.__version__}, scipy {scipy.__version__}")
     for N in args.sizes:

@@ -19,6 +19,13 @@ def jsonable(value: Any) -> Any:
     if isinstance(value, float):  # the common leaf first (numpy's float64 is a float too)
         f = float(value)
         return f if math.isfinite(f) else None
+    kind = type(value)
+    if kind is int:
+        return value
+    if kind is dict:  # plain containers before the to_dict lookup
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if kind is list or kind is tuple:
+        return [jsonable(v) for v in value]
     if isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
         # a real array: tolist() gives the Python numbers; only non-finite values need the walk
         if value.dtype.kind != "f" or np.isfinite(value).all():

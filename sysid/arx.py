@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.signal
-import scipy.stats
+import scipy.special
 
 from sysid._jsonable import jsonable
 from sysid._validation import integer, number
@@ -111,6 +111,21 @@ class ArxModel:
         object.__setattr__(self, "dt", float(self.dt))
         object.__setattr__(self, "u_offset", u_off)
         object.__setattr__(self, "y_offset", float(self.y_offset))
+
+    @classmethod
+    def _checked(cls, order: int, a: np.ndarray, b: np.ndarray, delay: int, loss: float, dt: float,
+                 u_offset: float, y_offset: float) -> ArxModel:
+        """A single-input ``ArxModel`` from arguments already in the form ``__post_init__`` gives them
+        (fresh 1-D float arrays, ``a[0] == 1``, an int ``delay >= 0``, ``dt > 0``), without checking them
+        again: the order sweep builds one model per order."""
+        self = object.__new__(cls)
+        a.flags.writeable = False
+        b.flags.writeable = False
+        fields = (("order", int(order)), ("a", a), ("b", b), ("delay", delay), ("loss", float(loss)),
+                  ("dt", float(dt)), ("u_offset", u_offset), ("y_offset", float(y_offset)), ("_cache", {}))
+        for name, value in fields:
+            object.__setattr__(self, name, value)
+        return self
 
     # ----------------------------------------------------------------------------------------------
     # structure
@@ -381,7 +396,7 @@ class ArxModel:
         """
         f = np.atleast_1d(np.asarray(freq_hz, dtype=float))
         w = 2.0 * np.pi * f * self.dt
-        hs = [scipy.signal.freqz(r, self.a, worN=w)[1] for r in np.atleast_2d(self.b_delayed)]
+        hs = [_freqz(r, self.a, w) for r in np.atleast_2d(self.b_delayed)]
         h = np.column_stack(hs).astype(complex)
         return h[:, 0] if self.b.ndim == 1 else h
 
@@ -434,19 +449,18 @@ class ArxModel:
 
     def to_dict(self) -> dict:
         """JSON-ready model: coefficients, delay, offsets, loss, dt (NaN -> None) (:meth:`from_dict`)."""
-        return jsonable(
-            {
-                "order": self.order,
-                "a": self.a,
-                "b": self.b,
-                "delay": list(self.delay) if isinstance(self.delay, tuple) else self.delay,
-                "loss": self.loss,
-                "dt": self.dt,
-                "n_inputs": self.n_inputs,
-                "u_offset": self.u_offset,
-                "y_offset": self.y_offset,
-            }
-        )
+        # each leaf converted once (the sweep's document holds one of these per order)
+        return {
+            "order": int(self.order),
+            "a": jsonable(self.a),
+            "b": jsonable(self.b),
+            "delay": [int(d) for d in self.delay] if isinstance(self.delay, tuple) else int(self.delay),
+            "loss": jsonable(self.loss),
+            "dt": jsonable(self.dt),
+            "n_inputs": self.n_inputs,
+            "u_offset": jsonable(self.u_offset),
+            "y_offset": jsonable(self.y_offset),
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> ArxModel:
@@ -472,6 +486,23 @@ class ArxModel:
             u_offset=d.get("u_offset", 0.0),
             y_offset=float(d.get("y_offset", 0.0)),
         )
+
+
+def _horner(x: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``sum_k c[k] x^k`` by Horner's rule from the highest coefficient (``scipy.signal``'s polyval)."""
+    y = np.full(x.shape, c[-1], dtype=complex)
+    for ck in c[-2::-1]:
+        y = ck + y * x
+    return y
+
+
+def _freqz(b: np.ndarray, a: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``scipy.signal.freqz(b, a, worN=w)[1]`` for real coefficients and an array of ``w`` (rad/sample):
+    the same operations in the same order, without the function's argument handling (it ran twice per
+    job)."""
+    w = 2 * np.pi * w / (2 * np.pi)  # freqz's w = 2 pi w / fs with its default fs = 2 pi
+    zm1 = np.exp(-1j * w)
+    return _horner(zm1, b) / _horner(zm1, a)
 
 
 def _fir(taps: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -508,9 +539,14 @@ class FrequencyResponse:
     def to_dict(self) -> dict:
         """Scalars only (the arrays are served as a curve): grid size, segment length, peaks."""
         f = self.frequency_hz
-        mm = np.abs(self.model).reshape(f.size, -1).max(axis=1)
+        mm = np.abs(self.model).reshape(f.size, -1)
         me = np.abs(self.empirical).reshape(f.size, -1)
-        me = np.where(np.all(np.isnan(me), axis=1), np.nan, np.nanmax(np.nan_to_num(me, nan=-1.0), axis=1))
+        if me.shape[1] == 1:  # one input: the peaks of the column itself (NaN where it is NaN)
+            mm, me = mm[:, 0], me[:, 0]
+        else:
+            mm = mm.max(axis=1)
+            me = np.where(np.all(np.isnan(me), axis=1), np.nan,
+                          np.nanmax(np.nan_to_num(me, nan=-1.0), axis=1))
         return jsonable(
             {
                 "n_points": int(f.size),
@@ -635,7 +671,7 @@ class ArxFit(ArxModel):
             k0 = r.ys.size - e.size
             L = int(max(1, min(r.lags, e.size - 2)))
             t = residual_tests_inputs(e, r.us[:, k0:], L, alpha=r.alpha)
-            z = float(scipy.stats.norm.ppf(1.0 - r.alpha / 2.0))
+            z = float(scipy.special.ndtri(1.0 - r.alpha / 2.0))  # scipy.stats.norm.ppf
             return {"acf": t["acf"], "whiteness": t["whiteness"], "cc": t["cross_correlation"],
                     "ccf": t["ccf"], "lags": np.arange(L + 1), "confidence": z / np.sqrt(max(e.size, 1))}
 
@@ -746,8 +782,9 @@ class ArxFit(ArxModel):
                 with np.errstate(divide="ignore", invalid="ignore"):
                     g = np.real(np.conj(H[:, i : i + 1]) / mag[:, i : i + 1] * J)
                     h = np.imag(J / H[:, i : i + 1])
-                s_mag[:, i] = np.sqrt(np.clip(np.einsum("fi,ij,fj->f", g, P, g), 0, None))
-                s_ph[:, i] = np.sqrt(np.clip(np.einsum("fi,ij,fj->f", h, P, h), 0, None))
+                # g^T P g per frequency: one matrix product (a three-operand einsum took ms at order 20)
+                s_mag[:, i] = np.sqrt(np.clip(np.einsum("fi,fi->f", g @ P, g), 0, None))
+                s_ph[:, i] = np.sqrt(np.clip(np.einsum("fi,fi->f", h @ P, h), 0, None))
         one = self.b.ndim == 1
         pick = (lambda x: x[:, 0]) if one else (lambda x: x)
         return {"magnitude": pick(mag), "magnitude_std": pick(s_mag), "phase_rad": pick(ph),

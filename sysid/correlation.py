@@ -2,16 +2,20 @@
 
 The order sweep needs a few lags (``<= 101``) of the auto- and cross-correlations of long records. Those are
 computed here by blocked matrix products (``lagged_products``), which touch every sample once and run at
-BLAS speed: about 8 N (B + K) flops for K lags and block length B ~ K, and no N x K regressor matrix.
+BLAS speed: about 8 N (B + K) flops for K lags and block length B ~ K, and no N x K regressor matrix. A
+record that fits in cache (channels x samples <= 2^17) takes one small product per lag instead, which
+costs less than the blocks' copies (a third of the time at N = 10^4).
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 import scipy.fft
 import scipy.linalg
 import scipy.signal
-import scipy.stats
+import scipy.special
 
 from sysid._validation import integer
 
@@ -27,6 +31,20 @@ __all__ = [
 
 _CHUNK = 1 << 15  # samples per matrix product: keeps the blocks in cache
 _FFT_MIN_LAG = 256  # above this many lags the FFT is cheaper (and the block products would be large)
+_DIRECT_MAX_SAMPLES = 1 << 17  # channels x samples up to which each lag is one product (the record in cache)
+
+
+@functools.lru_cache(maxsize=16)
+def _hann(n: int) -> np.ndarray:
+    """``scipy.signal.get_window("hann", n)``, computed once per segment length (read-only)."""
+    w = scipy.signal.get_window("hann", n)
+    w.flags.writeable = False
+    return w
+
+
+def _chi2_sf(x: float, df: int) -> float:
+    """``scipy.stats.chi2.sf(x, df)`` (the same special function, without the distribution's overhead)."""
+    return float(scipy.special.chdtrc(df, x)) if not x < 0 else 1.0  # NaN stays NaN
 
 
 def _lagged_products_fft(X: np.ndarray, K: int) -> np.ndarray:
@@ -73,6 +91,13 @@ def lagged_products(X: np.ndarray, max_lag: int) -> np.ndarray:
     K = integer("max_lag", max_lag, minimum=0)
     if K > _FFT_MIN_LAG:
         return _lagged_products_fft(X, K)
+    if m * L <= _DIRECT_MAX_SAMPLES:
+        # a record that fits in cache: one (m x m) product per lag is cheaper than the blocks' copies
+        out = np.empty((m, m, K + 1))
+        for k in range(min(K, L - 1) + 1):
+            out[:, :, k] = X[:, k:] @ X[:, : L - k].T
+        out[:, :, L:] = 0.0  # lags beyond the record
+        return out
     B = max(K, 16)
     nb = -(-L // B)
     Xp = np.zeros((m, K + nb * B))
@@ -145,7 +170,7 @@ def ljung_box(acf: np.ndarray, n: int, lags: int, *, model_df: int = 0, alpha: f
     k = np.arange(1, lags + 1)
     q = float(n * (n + 2) * np.sum(acf[1 : lags + 1] ** 2 / (n - k)))
     df = max(lags - model_df, 1)
-    p = float(scipy.stats.chi2.sf(q, df))
+    p = _chi2_sf(q, df)
     return {"statistic": q, "p_value": p, "lags": int(lags), "df": int(df), "alpha": float(alpha),
             "passed": bool(p >= alpha)}
 
@@ -201,7 +226,7 @@ def cross_correlation_test(
     except (np.linalg.LinAlgError, ValueError):
         stat = float(n * rho @ np.linalg.lstsq(scipy.linalg.toeplitz(rho_u), rho, rcond=None)[0])
     df = lags + 1
-    p = float(scipy.stats.chi2.sf(stat, df))
+    p = _chi2_sf(stat, df)
     return ({"statistic": stat, "p_value": p, "lags": int(lags), "df": int(df), "alpha": float(alpha),
              "passed": bool(p >= alpha), "max_abs_correlation": float(np.max(np.abs(rho)))}, rho)
 
@@ -296,7 +321,7 @@ def welch_spectra(u: np.ndarray, y: np.ndarray, nperseg: int, dt: float) -> tupl
     y = np.asarray(y, dtype=float)
     step = nperseg // 2
     nseg = 1 + (u.size - nperseg) // step
-    win = scipy.signal.get_window("hann", nperseg)  # periodic Hann, scipy's default
+    win = _hann(nperseg)  # periodic Hann, scipy's default
     scale = 1.0 / (np.sum(win**2) / dt)  # density scaling, as scipy.signal.welch
     f = np.fft.rfftfreq(nperseg, dt)
     Puu = np.zeros(f.size)

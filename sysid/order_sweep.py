@@ -93,7 +93,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 import scipy.signal
-import scipy.stats
+import scipy.special
 from numpy.typing import ArrayLike
 from scipy.linalg import lapack
 
@@ -376,8 +376,10 @@ def _theta_to_model(theta: np.ndarray, n: int, delay, loss: float, dt: float, n_
     blocks = np.reshape(theta, (n, m))
     a = np.concatenate([[1.0], -blocks[:, 0]])
     b = blocks[:, 1:].T.copy()
-    return ArxModel(order=n, a=a, b=b[0] if n_inputs == 1 else b, delay=delay, loss=float(loss), dt=dt,
-                    u_offset=offsets[0], y_offset=offsets[1])
+    if n_inputs == 1:  # the sweep's own arguments, already checked: no second pass of ArxModel's checks
+        return ArxModel._checked(n, a, b[0].copy(), int(delay), loss, dt, float(offsets[0]), offsets[1])
+    return ArxModel(order=n, a=a, b=b, delay=delay, loss=float(loss), dt=dt, u_offset=offsets[0],
+                    y_offset=offsets[1])
 
 
 def _ab_covariance(cov_theta: np.ndarray, n: int, n_inputs: int) -> np.ndarray:
@@ -670,7 +672,7 @@ def _criteria(loss: np.ndarray, orders: np.ndarray, M: int, extra: int = 0, per_
         df1 = float(per_order) * np.diff(orders).astype(float)
         df2 = M - float(per_order) * orders[1:].astype(float) - extra
         F = np.maximum(v0 - v1, 0.0) / df1 / (np.where(v1 > 0, v1, 1.0) / np.where(df2 > 0, df2, 1.0))
-        p_values = scipy.stats.f.sf(F, df1, np.where(df2 > 0, df2, 1.0))  # one vectorised call
+        p_values = scipy.special.fdtrc(df1, np.where(df2 > 0, df2, 1.0), F)  # scipy.stats.f.sf, vectorised
         p_values = np.where(v1 <= 0, np.where(v0 > 0, 0.0, 1.0), p_values)
         ftest[:-1] = np.where(df2 > 0, p_values, np.nan)
     return {"aic": aic, "fpe": fpe, "bic": bic, "ftest_p": ftest}

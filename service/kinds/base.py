@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import io
 import json
 import struct
@@ -68,15 +69,21 @@ class RecordInfo:
     validation: Mapping[str, Any] | None = None
 
 
+@functools.lru_cache(maxsize=256)
+def _npy_header(dtype: str, shape: tuple[int, ...]) -> bytes:
+    """The ``.npy`` (format 1.0) header ``np.save`` writes for a C-ordered array of this dtype and shape."""
+    buf = io.BytesIO()
+    npy_format.write_array_header_1_0(
+        buf, {"descr": npy_format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False, "shape": shape})
+    return buf.getvalue()
+
+
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     """What ``np.savez`` writes for ``arrays`` (an uncompressed zip of ``<name>.npy`` files, read back by
     ``np.load``), without ``zipfile``'s per-entry cost: a job stores a few dozen small arrays."""
     parts, central, offset = [], [], 0
     for key, a in arrays.items():
-        npy = io.BytesIO()
-        npy_format.write_array_header_1_0(npy, npy_format.header_data_from_array_1_0(a))
-        npy.write(np.ascontiguousarray(a).tobytes())
-        data = npy.getvalue()
+        data = _npy_header(a.dtype.str, a.shape) + np.ascontiguousarray(a).tobytes()
         name = f"{key}.npy".encode()
         crc, size = zlib.crc32(data), len(data)
         # local header: version 2.0, no flags, stored, 1980-01-01 00:00, crc, sizes, name length, no extra

@@ -7,6 +7,7 @@ import json
 import zipfile
 
 import numpy as np
+import pytest
 import scipy.signal
 
 from service.kinds.base import Curve, JobContext
@@ -52,3 +53,38 @@ def test_stored_curves_load_as_numpys_own_npz(tmp_path):
         np.testing.assert_array_equal(back.x, c.x)
         for k, v in c.series.items():
             np.testing.assert_array_equal(back.series[k], v)
+
+
+def test_library_sweep_leaves_the_diagnostics_for_first_use_and_the_job_reads_them_all():
+    # the library call computes the selected model's diagnostics only when read; the job's document and
+    # curves show them all, so the kind reads them once (under its own progress stage), and what a caller
+    # asks for later is the same value, not a recomputation
+    import sysid
+    from sysid.arx import fit_diagnostics
+
+    u, y = _record()
+    r = sysid.order_sweep(u, y, max_order=6, dt=0.01)
+    lazy = ("tests", "simulated", "fit", "frequency_data", "residuals")
+    assert not any(k in r.model._cache for k in lazy)
+    fr = r.model.frequency_data  # asked for: computed now, on the selected model only
+    assert "frequency_data" in r.model._cache and "tests" not in r.model._cache
+    m = r.model
+    ref = fit_diagnostics(m.arx_model, u, y, std_errors=m.std_errors, covariance=m.covariance, t0=0.0)
+    np.testing.assert_allclose(fr.empirical, ref.frequency_data.empirical, rtol=1e-10)
+    np.testing.assert_allclose(r.model.residuals, ref.residuals, rtol=1e-10, atol=1e-12 * np.std(y))
+    assert r.model.whiteness["p_value"] == pytest.approx(ref.whiteness["p_value"], rel=1e-8, abs=1e-15)
+    assert r.model.frequency_data is fr
+
+    stages = []
+    ctx = JobContext("j1", "r1", 0.01, 0.0, {"u": u, "y": y}, ["u"], ["y"], [], OrderSweepParams(max_order=6),
+                     report=lambda f, s: stages.append(s))
+    result = KIND.compute(ctx)
+    sweep = result.result["y"]  # one sweep per output
+    assert stages[-1] == f"diagnostics of order {sweep.selected_order}"
+    cache = sweep.model._cache
+    assert all(k in cache for k in lazy)  # the job computed every diagnostic inside compute ...
+    computed = {k: cache[k] for k in lazy}
+    doc = KIND.document(result)
+    KIND.curves(result, ctx)
+    assert all(cache[k] is computed[k] for k in lazy)  # ... and the document and curves reuse them
+    assert doc["model"]["whiteness"] == json.loads(json.dumps(computed["tests"]["whiteness"]))
