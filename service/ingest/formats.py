@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -195,7 +196,8 @@ def parse_stream(
     """``parse_record`` on a body that is still arriving through ``feed`` (run in a thread).
 
     The format is found from the content type and the first bytes. Tables are parsed while the body
-    arrives (``parse_csv_stream``); the other formats read it whole first.
+    arrives (``parse_csv_stream``); JSON is spooled to a file and read from there in passes that never
+    hold the whole text (``parse_json_file``); the other formats read it whole first.
 
     Raises
     ------
@@ -209,22 +211,33 @@ def parse_stream(
         fmt = detect_format(ctype, head, None)
         if fmt is None:
             raise UnknownFormatError(ctype)
-        if fmt.name != "csv":
-            return parse_record(fmt, feed.read_all(), options, limits)
         limits = limits or Limits()
-        from service.ingest.csv_format import parse_csv_stream
+        if fmt.name == "csv":
+            from service.ingest.csv_format import parse_csv_stream
 
-        raw = parse_csv_stream(
-            feed,
-            spool_dir,
-            dt=options.dt,
-            t0=options.t0,
-            time_column=options.time_column,
-            name=options.name,
-            encoding=options.charset,
-            names=options.names,
-            columns=options.columns,
-        )
+            raw = parse_csv_stream(
+                feed,
+                spool_dir,
+                dt=options.dt,
+                t0=options.t0,
+                time_column=options.time_column,
+                name=options.name,
+                encoding=options.charset,
+                names=options.names,
+                columns=options.columns,
+            )
+        elif fmt.name == "json":
+            from service.ingest.json_format import parse_json_file
+
+            with tempfile.TemporaryFile(dir=spool_dir) as spool:
+                block = bytearray(1 << 20)
+                while k := feed.readinto(block):
+                    spool.write(memoryview(block)[:k])
+                raw = parse_json_file(spool)
+            if options.name and not raw.name:
+                raw.name = options.name
+        else:
+            return parse_record(fmt, feed.read_all(), options, limits)
         if options.resample not in (None, "linear"):
             raise IngestError(f"resample={options.resample!r}: the only method is 'linear'")
         return finalize(raw, resample=options.resample, limits=limits)

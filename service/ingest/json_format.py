@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import re
-from typing import Any
+from collections.abc import Callable
+from typing import Any, BinaryIO
 
 import numpy as np
 import orjson
@@ -28,6 +30,8 @@ def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
 
 
 def _array(name: str, values: Any, where: list[Any], may_have_bools: bool = True) -> np.ndarray:
+    if isinstance(values, np.ndarray):  # parsed by _load_large
+        return values
     if not isinstance(values, list):
         raise IngestError(
             f"{'.'.join(map(str, where))} must be an array of numbers",
@@ -70,6 +74,164 @@ def _n_keys(value: Any) -> int:
     return 0
 
 
+_LARGE = 1 << 20  # bodies from this size try _load_large
+_FLAT_MIN = 1 << 16  # arrays of at least this many bytes are parsed piecewise
+_PIECE = 1 << 20
+_WINDOW = 4 << 20  # the windows of a spooled body read at once
+
+
+def _sentinel(k: int) -> bytes:
+    return b"-7.%08de-301" % k
+
+
+def _count(
+    buf: Any, sub: bytes, start: int, end: int, drop: Callable[[int], None] | None = None
+) -> int:
+    """``buf.count(sub, start, end)`` for one-byte ``sub``, also for an ``mmap`` (which has no count:
+    counted in windows, each released by ``drop`` after it)."""
+    if hasattr(buf, "count"):
+        return buf.count(sub, start, end)
+    n = 0
+    for a in range(start, end, _WINDOW):
+        n += buf[a : min(end, a + _WINDOW)].count(sub)
+        if drop is not None:
+            drop(a)
+    return n
+
+
+def _load_large(body: Any, drop: Callable[[int], None] | None = None) -> Any | None:
+    """The parsed document of a large body whose big arrays are flat arrays of numbers, or None.
+
+    ``body`` is the text (bytes, or an ``mmap`` of a spooled body); ``drop(n)`` is called once the first
+    ``n`` bytes have been read for the last time in a pass (an mmap releases those pages, so the body is
+    never resident whole).
+
+    Each flat array of at least 64 KiB (no ``[``, ``{`` or ``"`` inside) is cut out of the text and
+    replaced by a sentinel number; the rest (a few bytes: names, dt, metadata) is parsed by ``_load``
+    with all its checks. The arrays are parsed by orjson in 1 MiB pieces cut at commas, straight into
+    float64 arrays sized by their comma count, so no list of Python floats for a whole channel exists at
+    once (that list is 4 times the array). Every sentinel must come back exactly once, as a channel or
+    the time: anything else (a sentinel inside a string, a NaN, a boolean, null, a syntax error) returns
+    None, and the caller parses the whole body, which gives the precise message.
+    """
+    drop = drop or (lambda n: None)
+    if len(body) < _LARGE:
+        return None
+    brackets = 0
+    for a in range(0, len(body), _WINDOW):  # one pass in windows (an mmap releases each after it)
+        window = body[a : a + _WINDOW + 8]
+        if any(w in window for w in (b"e-301", b"true", b"false")):
+            drop(len(body))
+            return None
+        brackets += window.count(b"[", 0, _WINDOW)
+        drop(a + _WINDOW)
+    if brackets > 10_000:
+        return None  # many small arrays: nothing to gain
+    spans: list[tuple[int, int]] = []
+    pos = 0
+    while (start := body.find(b"[", pos)) >= 0:
+        end = body.find(b"]", start)
+        if end < 0:
+            return None
+        if end - start >= _FLAT_MIN and all(body.find(c, start + 1, end) < 0 for c in (b"[", b"{", b'"')):
+            spans.append((start, end))
+            pos = end + 1
+            drop(pos)
+        else:
+            pos = start + 1
+    drop(len(body))
+    if not spans:
+        return None
+    skeleton = bytearray()
+    prev = 0
+    for k, (start, end) in enumerate(spans):
+        skeleton += body[prev:start]
+        skeleton += _sentinel(k)
+        prev = end + 1
+    skeleton += body[prev:]
+    drop(len(body))
+    try:
+        doc = _load(bytes(skeleton))
+    except IngestError:
+        return None
+    del skeleton
+    wanted = {float(_sentinel(k)): k for k in range(len(spans))}
+    slots: list[tuple[dict[str, Any], str, int]] = []
+    if isinstance(doc, dict):
+        if isinstance(doc.get("channels"), dict):
+            slots += [(doc["channels"], key, v) for key, v in doc["channels"].items() if isinstance(v, float)]
+        if isinstance(doc.get("time"), float):
+            slots.append((doc, "time", doc["time"]))
+    used = sorted(wanted[v] for _, _, v in slots if v in wanted)
+    if used != list(range(len(spans))) or len(slots) != len(spans):
+        return None
+    for parent, key, v in sorted(slots, key=lambda slot: wanted[slot[2]]):  # in the order of the text
+        start, end = spans[wanted[v]]
+        arr = _flat_numbers(body, start, end, drop)
+        drop(end + 1)
+        if arr is None:
+            return None
+        parent[key] = arr
+    return doc
+
+
+def _flat_numbers(
+    body: Any, start: int, end: int, drop: Callable[[int], None] | None = None
+) -> np.ndarray | None:
+    """The numbers of the flat array ``body[start:end + 1]`` as float64, or None if any is not one."""
+    out = np.empty(_count(body, b",", start, end, drop) + 1)
+    n, a = 0, start + 1
+    while a < end:
+        b = end if end - a <= _PIECE else body.rfind(b",", a, a + _PIECE)
+        if b <= a:
+            return None
+        try:
+            values = orjson.loads(b"[" + body[a:b] + b"]")
+        except orjson.JSONDecodeError:
+            return None
+        k = len(values)
+        if n + k > len(out):
+            return None
+        try:
+            out[n : n + k] = values
+        except (TypeError, ValueError, OverflowError):
+            return None
+        n += k
+        a = b + 1
+        if drop is not None:
+            drop(a)
+    if n != len(out) or np.isnan(out).any():
+        return None  # an empty element or a null: the full parse says where
+    return out
+
+
+def parse_json_file(f: BinaryIO) -> RawRecord:
+    """``parse_json`` on a spooled body (a regular file), without holding the whole text in memory.
+
+    The file is memory-mapped and read by ``_load_large``, which releases the pages it has passed; only
+    a body it cannot take (see there) is read whole and parsed by ``parse_json``.
+    """
+    import mmap
+
+    f.seek(0, io.SEEK_END)
+    size = f.tell()
+    if size < _LARGE:
+        f.seek(0)
+        return parse_json(f.read())
+    with mmap.mmap(f.fileno(), size, access=mmap.ACCESS_READ) as mm:
+
+        def drop(n: int) -> None:
+            n -= n % mmap.PAGESIZE
+            if n > 0:
+                mm.madvise(mmap.MADV_DONTNEED, 0, n)
+
+        doc = _load_large(mm, drop)
+    if doc is None:
+        f.seek(0)
+        return parse_json(f.read())
+    return _record(doc, False)
+
+
 def _load(body: bytes) -> Any:
     """The parsed document; orjson when it can (strict JSON without duplicate keys), else the stdlib.
 
@@ -100,7 +262,14 @@ def _load_strict(body: bytes) -> Any:
 
 def parse_json(body: bytes) -> RawRecord:
     """Parse a JSON record body (see the module docstring)."""
-    doc = _load(body)
+    doc = _load_large(body)
+    if doc is None:
+        doc = _load(body)
+    return _record(doc, b"true" in body or b"false" in body)
+
+
+def _record(doc: Any, bools: bool) -> RawRecord:
+    """The record of a parsed document; ``bools``: whether the text has ``true``/``false`` at all."""
     if not isinstance(doc, dict):
         raise IngestError("the JSON body must be an object with 'dt' and 'channels'")
     unknown = sorted(set(doc) - ALLOWED)
@@ -115,7 +284,6 @@ def parse_json(body: bytes) -> RawRecord:
             "'channels' must be an object {name: [numbers]}",
             errors=[{"loc": ["channels"], "msg": "expected an object", "type": "dict_type"}],
         )
-    bools = b"true" in body or b"false" in body  # else no value can be a boolean: skip that check
     channels = {}
     for k in list(channels_doc):  # each list of Python floats is dropped once it is an array
         channels[str(k)] = _array(f"channel {k!r}", channels_doc.pop(k), ["channels", k], bools)

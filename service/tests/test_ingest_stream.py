@@ -179,3 +179,96 @@ def test_a_reader_that_stopped_drops_later_chunks_without_blocking():
             await asyncio.wait_for(feed.put(b"y" * 1000), 1)
 
     asyncio.run(run())
+
+
+# ---------------------------------------------------------------- JSON: large flat arrays in pieces
+
+_U = ",".join(repr(x) for x in rng.standard_normal(30_000).tolist())
+_T = ",".join(repr(k * 0.5) for k in range(30_000))
+_I = ",".join(str(k * 3) for k in range(30_000))
+def _fill(template: str, *arrays: str) -> str:
+    """``template`` with each ``%s`` replaced by the next of ``arrays``."""
+    for a in arrays:
+        template = template.replace("%s", a, 1)
+    return template
+
+
+JSON_BODIES = {
+    "dt": _fill('{"dt": 0.5, "channels": {"u": [%s], "y": [%s]}}', _U, _I),
+    "time": _fill('{"name": "r", "time": [%s], "channels": {"u": [%s]}, "metadata": {"a": [1, 2]}}', _T, _U),
+    "nan": _fill('{"dt": 0.5, "channels": {"u": [%s, NaN]}}', _U),
+    "null": _fill('{"dt": 0.5, "channels": {"u": [%s, null]}}', _U),
+    "bool": _fill('{"dt": 0.5, "channels": {"u": [%s, true]}}', _U),
+    "empty_element": _fill('{"dt": 0.5, "channels": {"u": [%s,, 1]}}', _U),
+    "trailing_comma": _fill('{"dt": 0.5, "channels": {"u": [%s,]}}', _U),
+    "duplicate": _fill('{"dt": 0.5, "channels": {"u": [%s], "u": [%s]}}', _U, _U),
+    "syntax_after": _fill('{"dt": 0.5, "channels": {"u": [%s]}, "name": }', _U),
+    "in_a_string": _fill('{"dt": 0.5, "name": "[%s]", "channels": {"u": [1, 2]}}', _I),
+    "in_metadata": _fill('{"dt": 0.5, "channels": {"u": [1, 2]}, "metadata": {"m": [%s]}}', _I),
+    "dt_array": _fill('{"dt": [%s], "channels": {"u": [1, 2]}}', _I),
+    "nested": _fill('{"dt": 0.5, "channels": {"u": [[%s]]}}', _U),
+    "sentinel_text": _fill('{"dt": 0.5, "t0": -7.00000000e-301, "channels": {"u": [%s]}}', _U),
+    "huge_int": _fill('{"dt": 0.5, "channels": {"u": [%s, 123456789012345678901234567890]}}', _U),
+    "overflow": _fill('{"dt": 0.5, "channels": {"u": [%s, 1e400]}}', _U),
+}
+
+
+def _json_outcome(body: bytes, large: bool, monkeypatch):
+    from service.ingest import json_format as jf
+
+    with monkeypatch.context() as m:
+        if large:
+            m.setattr(jf, "_LARGE", 0)
+            m.setattr(jf, "_PIECE", 4096)  # many pieces
+        else:
+            m.setattr(jf, "_load_large", lambda body: None)
+        try:
+            raw = jf.parse_json(body)
+        except IngestError as exc:
+            return ("error", exc.status, exc.detail, exc.errors)
+    return (
+        "ok",
+        {k: v.tolist() for k, v in raw.channels.items()},
+        None if raw.time is None else raw.time.tolist(),
+        raw.dt,
+        raw.t0,
+        raw.name,
+        raw.metadata,
+    )
+
+
+@pytest.mark.parametrize("case", sorted(JSON_BODIES))
+def test_large_json_in_pieces_gives_what_the_whole_parse_gives(monkeypatch, case):
+    body = JSON_BODIES[case].encode()
+    assert repr(_json_outcome(body, True, monkeypatch)) == repr(_json_outcome(body, False, monkeypatch))
+
+
+def test_large_json_pieces_are_used_for_flat_arrays(monkeypatch):
+    from service.ingest import json_format as jf
+
+    monkeypatch.setattr(jf, "_LARGE", 0)
+    seen = []
+    real = jf._flat_numbers
+    monkeypatch.setattr(jf, "_flat_numbers", lambda *a: seen.append(a[1:]) or real(*a))
+    raw = jf.parse_json(JSON_BODIES["time"].encode())
+    assert len(seen) == 2 and raw.time[-1] == 0.5 * 29_999
+    assert raw.channels["u"].tolist() == [float(x) for x in _U.split(",")]
+
+
+@pytest.mark.parametrize("case", ["dt", "time", "nan", "duplicate", "in_a_string"])
+def test_streamed_json_equals_the_in_memory_parse(monkeypatch, case):
+    from service.ingest import json_format as jf
+
+    monkeypatch.setattr(jf, "_LARGE", 1024)
+    body = JSON_BODIES[case].encode()
+
+    def outcome(fn):
+        try:
+            rec = fn()
+        except IngestError as exc:
+            return ("error", exc.detail)
+        return ("ok", {k: v.tolist() for k, v in rec.channels.items()}, rec.dt, rec.t0, rec.name)
+
+    streamed = outcome(lambda: _stream(body, 65536, ctype="application/json", name="given"))
+    whole = outcome(lambda: parse_record(BY_NAME["json"], body, IngestOptions(name="given")))
+    assert repr(streamed) == repr(whole)
