@@ -528,22 +528,19 @@ def _exact_gram(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple) -> np.n
 def _regressor(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, t0: int) -> np.ndarray:
     """``[Phi_{n_max}, y]`` on rows ``t0..N-1`` (interleaved columns), for the QR path and the tests.
 
-    Returned in Fortran order (what the Householder QR works on). Row ``t`` is
-    ``[x(t-1), .., x(t-n_max), y(t)]`` with ``x = [y, v_1, .., v_k]`` (see :func:`_channels`); the first
-    ``(1+k) n_max`` entries of every row are one contiguous window of the channels interleaved sample by
-    sample in reverse time, so the matrix is one strided copy, not a column per lag.
+    Returned in Fortran order (what the Householder QR works on): row ``t`` is
+    ``[x(t-1), .., x(t-n_max), y(t)]`` with ``x = [y, v_1, .., v_k]`` (see :func:`_channels`), and each
+    column, one channel delayed by one lag, is a single contiguous copy into the factor's work array.
     """
     U, delays = _as_inputs(U, delays)
     X, s_off = _channels(y, U, delays, pad_last=True)
     mc, L = X.shape
     s0 = t0 - s_off  # channel sample of the first row
     M, p = L - s0, mc * n_max
-    W = np.ascontiguousarray(X[:, ::-1].T).ravel()  # W[mc (L-1-s) + c] = X[c, s]
-    # row i (sample s = s0 + i) starts at x(s-1), i.e. W[mc (L - s)], and runs on through x(s-n_max)
-    rows = np.lib.stride_tricks.as_strided(W[mc * (L - s0) :], shape=(M, p),
-                                           strides=(-mc * W.itemsize, W.itemsize), writeable=False)
     Z = np.empty((M, p + 1), order="F")
-    Z[:, :p] = rows
+    for k in range(1, n_max + 1):  # column (k-1) mc + c is channel c delayed by k: one contiguous copy each
+        for c in range(mc):
+            Z[:, (k - 1) * mc + c] = X[c, s0 - k : L - k]
     Z[:, p] = X[0, s0:]
     return Z
 
