@@ -4,9 +4,10 @@
 and 26.29 / 36.96 / 52.68 s (TV-ERA). Targets: API at M = 20 <= 0.15 s on one core and >= 10x faster
 than TV-ERA in the same run; memory not growing with N beyond the per-sample results.
 
-Also printed: the per-sample cost of both B routes at M = 10 / 20 / 30 (issue 17: the Markov route at M = 30
-within 2x of M = 10) and the bytes per sample of the stored result (the kind's state_space.npz and curves),
-with a WH2009-size job (188 000 samples) written through the kind.
+Times are CPU seconds of the whole call (one thread: the machine's other load inflates them far less than
+the wall clock). Also printed: the per-sample cost of both B routes at M = 10 / 20 / 30 (issue 17: the
+Markov route at M = 30 within 2x of M = 10) and the bytes per sample of the stored result (the kind's
+state_space.npz and curves), with a WH2009-size job (188 000 samples) written through the kind.
 
 Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/subspace.py
      OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/subspace.py routes storage   (those parts only)
@@ -36,13 +37,17 @@ PAPER_REC = {10: 8.84, 15: 10.74, 20: 14.14}
 PAPER_ERA = {10: 26.29, 15: 36.96, 20: 52.68}
 
 
-def best_of(fn, repeats: int) -> float:
-    times = []
+def best_cpu(fn, repeats: int) -> tuple[float, float]:
+    """(CPU s, wall s) of the fastest of ``repeats`` calls (by CPU time: one thread, so CPU time is what
+    the call costs whatever else runs on the machine)."""
+    best = (np.inf, np.inf)
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, w0 = time.process_time(), time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        c, w = time.process_time() - c0, time.perf_counter() - w0
+        if c < best[0]:
+            best = (c, w)
+    return best
 
 
 def main() -> None:
@@ -52,20 +57,22 @@ def main() -> None:
         closed_loop_subspace(rec.r[:2000], rec.y[:2000], dt=rec.dt, order=4, hankel_rows=10, tracker=tr)
     print(f"two-link arm, N = {N} samples, 4 outputs, 2 references, order 4, OPENBLAS_NUM_THREADS="
           f"{os.environ.get('OPENBLAS_NUM_THREADS')}")
+    print("CPU s of the whole call, best of 5 (one thread: what the call costs whatever else runs)")
     print(f"{'M':>3} {'API s':>8} {'PAST s':>8} {'FAPI s':>8} {'TREND s':>8} {'TREND+h s':>9} "
           f"{'TV-ERA s':>9} {'ERA/API':>8} {'paper rec':>10} {'paper ERA':>10} {'paper/API':>10}")
     rows = []
     for M in (10, 15, 20):
         t = {}
         for tr in ("api", "past", "fapi", "trend"):
-            t[tr] = best_of(lambda tr=tr, M=M: closed_loop_subspace(
-                rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=M, forgetting=0.98, tracker=tr), 5)
-        t["trend_h"] = best_of(lambda M=M: closed_loop_subspace(  # with a horizon (W0 + h W1 as well)
-            rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=M, forgetting=0.98, tracker="trend", horizon=M), 5)
+            t[tr] = best_cpu(lambda tr=tr, M=M: closed_loop_subspace(
+                rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=M, forgetting=0.98, tracker=tr), 5)[0]
+        t["trend_h"] = best_cpu(lambda M=M: closed_loop_subspace(  # with a horizon (W0 + h W1 as well)
+            rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=M, forgetting=0.98, tracker="trend", horizon=M),
+            5)[0]
         p = M + 20 - 1
         r_ens, y_ens = ex.two_link_arm_ensemble(2 * 2 * p, 1, snr=50, n_samples=N)
-        t["era"] = best_of(lambda M=M, r_ens=r_ens, y_ens=y_ens: tv_era(
-            r_ens, y_ens, dt=rec.dt, order=4, hankel_rows=M, hankel_cols=20), 1)
+        t["era"] = best_cpu(lambda M=M, r_ens=r_ens, y_ens=y_ens: tv_era(
+            r_ens, y_ens, dt=rec.dt, order=4, hankel_rows=M, hankel_cols=20), 1)[0]
         rows.append((M, t))
         print(f"{M:>3} {t['api']:>8.3f} {t['past']:>8.3f} {t['fapi']:>8.3f} {t['trend']:>8.3f} "
               f"{t['trend_h']:>9.3f} {t['era']:>9.2f} "
@@ -73,6 +80,9 @@ def main() -> None:
               f"{PAPER_REC[M] / t['api']:>10.0f}")
     api20 = rows[-1][1]["api"]
     era20 = rows[-1][1]["era"]
+    mk20 = best_cpu(lambda: closed_loop_subspace(rec.r, rec.y[:, :2], dt=rec.dt, order=4, hankel_rows=20),
+                    5)[0]
+    print(f"the same with 2 outputs (Markov route for B), API, M=20: {mk20:.3f} s")
     print(f"targets: API at M=20 {api20:.3f} s (<= 0.15: {'met' if api20 <= 0.15 else 'NOT met'}); "
           f"TV-ERA/API {era20 / api20:.0f}x (>= 10: {'met' if era20 / api20 >= 10 else 'NOT met'})")
     print("TV-ERA: ensemble of 4 (M + 19) zero-initial-state experiments (least-squares Markov parameters "
@@ -98,9 +108,14 @@ def main() -> None:
 
 def routes() -> None:
     """Per-sample cost of the direct and Markov B routes on the same record (the arm: 4 outputs = order, so
-    both routes apply), M = 10 / 20 / 30; the Markov B step alone (a numba loop over ``markov_b``)."""
+    both routes apply), M = 10 / 20 / 30, as CPU time of the whole call (one thread, so the machine's other
+    load inflates it less than the wall clock); the Markov route with its default schedule (an exact solve
+    every ``markov_refresh(M)`` samples, docs/subspace.md) and with a solve every sample; ``markov_b`` alone
+    (a numba loop over one call) on a 4-output and a 2-output basis."""
     from numba import njit
 
+    import sysid.subspace as subspace
+    from sysid.subspace._kernel import markov_refresh, run_loop
     from sysid.subspace.realisation import markov_b
 
     @njit(cache=False)
@@ -108,27 +123,49 @@ def routes() -> None:
         for _ in range(k):
             markov_b(W, G, m, r, M, B)
 
+    def every_sample(*args):  # noqa: ANN002, ANN202
+        return run_loop(*args, 1)
+
+    def call(route: str, M: int, exact: bool = False) -> None:
+        subspace.run_loop = every_sample if exact else run_loop
+        try:
+            closed_loop_subspace(rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=M, b_route=route)
+        finally:
+            subspace.run_loop = run_loop
+
     rec = ex.two_link_arm(0, snr=50, n_samples=N)
+    r2000, y2000 = rec.r[:2000], rec.y[:2000]
     for route in ("direct", "markov"):
-        closed_loop_subspace(rec.r[:2000], rec.y[:2000], dt=rec.dt, order=4, hankel_rows=10, b_route=route)
-    print("B routes, per-sample cost of the whole loop (us, best of 5), arm, 4 outputs, 2 references, "
-          "order 4; markov_b alone on a 2-output basis:")
-    print(f"{'M':>3} {'direct us':>10} {'markov us':>10} {'markov/direct':>14} {'markov_b alone us':>18}")
+        closed_loop_subspace(r2000, y2000, dt=rec.dt, order=4, hankel_rows=10, b_route=route)
+    subspace.run_loop = every_sample
+    closed_loop_subspace(r2000, y2000, dt=rec.dt, order=4, hankel_rows=10, b_route="markov")
+    subspace.run_loop = run_loop
+    print("B routes, per-sample cost of the whole call (us CPU, best of 5; wall in brackets), arm, "
+          "4 outputs, 2 references, order 4; markov_b alone (us a call) on a 4- and a 2-output basis:")
+    print(f"{'M':>3} {'refresh':>7} {'direct us':>16} {'markov us':>16} {'markov/direct':>14} "
+          f"{'markov, solve every sample':>27} {'markov_b m=4':>13} {'markov_b m=2':>13}")
     cost = {}
     rng = np.random.default_rng(0)
     for M in (10, 20, 30):
-        t = {route: best_of(lambda route=route, M=M: closed_loop_subspace(
-            rec.r, rec.y, dt=rec.dt, order=4, hankel_rows=M, b_route=route), 5) / N * 1e6
-            for route in ("direct", "markov")}
-        W, G, B = rng.standard_normal((2 * M, 4)), rng.standard_normal((2 * M, 2 * M + 1)), np.zeros((4, 2))
-        b_steps(W, G, 2, 2, M, B, 10)
-        t["alone"] = best_of(lambda W=W, G=G, B=B, M=M: b_steps(W, G, 2, 2, M, B, 2000), 5) / 2000 * 1e6
+        t, w = {}, {}
+        for key, route, exact in (("direct", "direct", False), ("markov", "markov", False),
+                                  ("exact", "markov", True)):
+            t[key], w[key] = (v / N * 1e6 for v in best_cpu(lambda route=route, M=M, exact=exact: call(
+                route, M, exact), 5))
+        for m in (4, 2):
+            W, G = rng.standard_normal((m * M, 4)), rng.standard_normal((m * M, 2 * M + 1))
+            B = np.zeros((4, 2))
+            b_steps(W, G, m, 2, M, B, 10)
+            t[f"alone{m}"] = best_cpu(lambda W=W, G=G, B=B, M=M, m=m: b_steps(W, G, m, 2, M, B, 2000), 5)[0] \
+                / 2000 * 1e6
         cost[M] = t
-        print(f"{M:>3} {t['direct']:>10.2f} {t['markov']:>10.2f} {t['markov'] / t['direct']:>14.2f} "
-              f"{t['alone']:>18.2f}")
+        print(f"{M:>3} {markov_refresh(M):>7} {t['direct']:>7.2f} ({w['direct']:>6.2f}) "
+              f"{t['markov']:>7.2f} ({w['markov']:>6.2f}) {t['markov'] / t['direct']:>14.2f} "
+              f"{t['exact']:>17.2f} ({w['exact']:>6.2f}) {t['alone4']:>13.2f} {t['alone2']:>13.2f}")
     ratio = cost[30]["markov"] / cost[10]["markov"]
-    print(f"Markov route M=30 / M=10: {ratio:.2f}x whole loop ({'met' if ratio <= 2 else 'NOT met'} <= 2x), "
-          f"{cost[30]['alone'] / cost[10]['alone']:.2f}x the B step alone; direct route "
+    print(f"Markov route M=30 / M=10: {ratio:.2f}x whole call ({'met' if ratio <= 2 else 'NOT met'} <= 2x; "
+          f"solving every sample {cost[30]['exact'] / cost[10]['exact']:.2f}x, markov_b alone "
+          f"{cost[30]['alone4'] / cost[10]['alone4']:.2f}x); direct route "
           f"{cost[30]['direct'] / cost[10]['direct']:.2f}x")
 
 

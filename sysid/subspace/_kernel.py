@@ -48,19 +48,37 @@ def initial_state(r: int, m: int, M: int, n: int, prior: float) -> tuple[np.ndar
             np.eye(d) / prior, np.zeros((m, d)), np.zeros(3))
 
 
+@njit(cache=True)
+def markov_refresh(M: int) -> int:
+    """Samples between two exact solves of the Markov-route ``B`` in :func:`run_loop`: ``ceil(M / 4)``.
+
+    ``markov_b`` is ``O(M^2)`` a call; shared by ``ceil(M / 4)`` samples it costs ``O(M)`` a sample.
+    Measured (docs/subspace.md, "B routes"): validation fits within 1.1 points of a solve every sample
+    (mostly within 0.2), and the Markov parameters of the carried ``B`` about half as far from that solve
+    as the solve itself moves in one interval.
+    """
+    return max(1, -(-M // 4))
+
+
 @njit(cache=True, fastmath=_FM)
 def run_loop(rflat: np.ndarray, yflat: np.ndarray, start: int, stop: int, r: int, m: int, M: int, n: int,
              beta: float, lam: float, code: int, direct_b: bool, shift: int,
              beta_fast: float, kappa: float, settle: int, horizon: float, cuts: np.ndarray,
              discount: float, state: tuple, A_out: np.ndarray, B_out: np.ndarray, C_out: np.ndarray,
-             T_out: np.ndarray) -> None:
+             T_out: np.ndarray, b_every: int = 0) -> None:
     """Fill ``A_out[t], B_out[t], C_out[t]`` (basis of ``W(t)``) and ``T_out[t] = pinv(W(t)) W(t-1)``
     for ``t = start .. stop-1`` (``start >= M-1``) from the Hankel column that ends at sample ``t``,
     updating ``state`` (:func:`initial_state`) in place, so consecutive calls continue one run. With the
     trend tracker the realisation uses its basis extrapolated ``horizon`` samples ahead
     (``trackers.trend_step``). Where ``cuts[t]`` is set, every recursion's accumulated information is
     multiplied by ``discount`` before column ``t`` (a known change point: the past then weighs like
-    ``discount`` of itself)."""
+    ``discount`` of itself).
+
+    Markov route (``direct_b`` false): ``B(t)`` is solved by ``markov_b`` at the columns
+    ``t = M - 1 + i * b_every`` (``b_every = 0``: :func:`markov_refresh`, ``1``: every column) and
+    carried into the new basis in between, ``B(t) = T(t) B(t - 1)`` (held in state-space terms, as the
+    validation simulation carries the state); the schedule depends on ``t`` only, so chunks do not
+    change it."""
     P, G, W, Z, Cz, Phi, Wh, Pb, Th, detector = state
     p = r * M + 1
     q = m * M
@@ -83,6 +101,7 @@ def run_loop(rflat: np.ndarray, yflat: np.ndarray, start: int, stop: int, r: int
     e_base = detector[1]
     hold = int(detector[2])
     hold_len = int(3.0 / (1.0 - beta_fast)) if beta_fast < 1.0 else 0
+    every = b_every if b_every > 0 else markov_refresh(M)
     for t in range(start, stop):
         ubar[:p - 1] = rflat[(t - M + 1) * r:(t + 1) * r]
         ybar = yflat[(t - M + 1) * m:(t + 1) * m]
@@ -169,8 +188,17 @@ def run_loop(rflat: np.ndarray, yflat: np.ndarray, start: int, stop: int, r: int
                         acc += Wh[i, a] * Th[i, m + c]
                     ctp[a, c] = acc
             solve_small(gram, ctp, B_out[t])
-        else:
+        elif (t - (M - 1)) % every == 0:
             markov_b(Wh, G, m, r, M, B_out[t])
+        else:  # B(t) = T(t) B(t-1): the last solve, carried into the basis of W(t)
+            Tt = T_out[t]
+            Bp = B_out[t - 1]
+            for a in range(n):
+                for c in range(r):
+                    acc = 0.0
+                    for e in range(n):
+                        acc += Tt[a, e] * Bp[e, c]
+                    B_out[t, a, c] = acc
     detector[0] = e_fast
     detector[1] = e_base
     detector[2] = hold

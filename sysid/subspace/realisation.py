@@ -122,6 +122,14 @@ def matrix_root(Ad: np.ndarray, d: int) -> np.ndarray:
 
 
 @njit(cache=True, fastmath=_FM)
+def _dot(x: np.ndarray, y: np.ndarray) -> float:
+    acc = 0.0
+    for i in range(x.shape[0]):
+        acc += x[i] * y[i]
+    return acc
+
+
+@njit(cache=True, fastmath=_FM)
 def markov_b(W: np.ndarray, G: np.ndarray, m: int, r: int, M: int, B: np.ndarray) -> None:
     """``B`` from the Markov-parameter blocks of ``G`` (eqs 17-19, see module doc), into ``B`` (``n x r``).
 
@@ -132,84 +140,118 @@ def markov_b(W: np.ndarray, G: np.ndarray, m: int, r: int, M: int, B: np.ndarray
     (measured: the first few columns alone give validation fits of -100 % and worse where all give 50-85 %).
 
     The normal equations ``sum_j S_j^T Pi S_j B = sum_j S_j^T Pi G_j`` are summed without forming a
-    block twice: ``S_j^T S_j`` is a partial sum of the block rows' Gram matrices ``W_l^T W_l``,
-    ``sum_j S_j^T G_j = sum_l W_l^T D_(l+1)`` with ``D_d`` the sum of the ``d``-th block diagonal of ``G``
-    (``O(M^2 m r)`` additions), and the ``E`` correction needs ``W^T S_j`` (the lag-``j + 1`` block
-    autocorrelation of ``W``) and ``W^T G_j`` (one pass over ``G``): ``O(M^2 m n (n + r))`` multiply-adds
-    in plain loops, no small-matrix library calls.
+    block twice: ``sum_j S_j^T S_j = sum_l (M - 1 - l) W_l^T W_l`` (block row ``l`` enters ``M - 1 - l``
+    of the shifted bases); ``sum_j S_j^T G_j = sum_l W_l^T D_(l+1)`` with ``D_d`` the sum of the ``d``-th
+    block diagonal of ``G`` below the main (``O(M^2 m r)`` additions, in the pass over ``G`` that forms
+    ``V^T G``); with ``V = W R^-1`` (``W^T W = R^T R``) an orthonormal basis of ``span(W)``, the ``E``
+    correction is ``- sum_j (V^T S_j)^T [V^T S_j, V^T G_j]``, ``V^T S_j`` the lag-``(j + 1)`` block
+    cross-correlation of ``V`` and ``W``. ``O(M^2 m n (n + r))`` multiply-adds in loops over rows, columns
+    or lags (never innermost over ``n``, ``m`` or ``r``), no small-matrix library calls. ``run_loop``
+    solves this every ``markov_refresh(M)`` samples and carries ``B`` by the basis change in between
+    (``_kernel``).
     """
     q, n = W.shape
     L = M - 1
-    p = G.shape[1]
-    Wt = np.ascontiguousarray(W.T)  # rows of Wt are contiguous: the lagged products below are dot products
-    gw = np.empty((n, n))
-    for a in range(n):
-        for b in range(n):
-            acc = 0.0
-            for i in range(q):
-                acc += Wt[a, i] * Wt[b, i]
-            gw[a, b] = acc
-    gwi = np.empty((n, n))
-    solve_small(gw, np.eye(n), gwi)
-    # WG = W^T G (n x p), one pass over the rows of G
-    WG = np.zeros((n, p))
+    # every loop below runs over q, p or M (long, vectorised), never innermost over n, m or r
+    Wt = np.empty((n, q))  # W^T: rows contiguous
     for i in range(q):
         for a in range(n):
-            wa = W[i, a]
-            for c in range(p):
-                WG[a, c] += wa * G[i, c]
-    gram = np.zeros((n, n))
-    rhs = np.zeros((n, r))
-    # sum_j S_j^T S_j = sum_j prefix(L - j), prefix(l) = sum_{i < l} W_i^T W_i: block row i enters L - i
-    # of the partial sums
-    for i in range(L):
-        for ii in range(m):
-            row = i * m + ii
-            for a in range(n):
-                wa = (L - i) * W[row, a]
-                for b in range(n):
-                    gram[a, b] += wa * W[row, b]
-    # sum_j S_j^T G_j = sum_l W_l^T D_(l+1), D_d = sum_j G_(j+d, j) (the d-th block diagonal below the main)
-    Dd = np.empty((m, r))
-    for d in range(1, L + 1):
-        Dd[:, :] = 0.0
-        for j in range(M - d):
-            for ii in range(m):
-                for c in range(r):
-                    Dd[ii, c] += G[(j + d) * m + ii, j * r + c]
-        for ii in range(m):
-            for a in range(n):
-                wa = W[(d - 1) * m + ii, a]
-                for c in range(r):
-                    rhs[a, c] += wa * Dd[ii, c]
-    # the E correction: - sum_j (W^T S_j)^T gwi (W^T S_j) and - sum_j (W^T S_j)^T gwi (W^T G_j)
-    wts = np.empty((n, n))   # W^T S_j: the lag-(j+1) block autocorrelation of W
-    tmp = np.empty((n, n))   # gwi W^T S_j
-    for j in range(L):
-        off = (j + 1) * m
-        for b in range(n):
-            for a in range(n):
-                acc = 0.0
-                for i in range(q - off):
-                    acc += Wt[b, i + off] * Wt[a, i]
-                wts[b, a] = acc
+            Wt[a, i] = W[i, a]
+    wgt = np.empty(q)  # block row l enters L - l of the shifted bases S_j
+    for i in range(q):
+        wgt[i] = L - i // m
+    gw = np.empty((n, n))
+    gram = np.empty((n, n))  # sum_j S_j^T S_j = sum_l (L - l) W_l^T W_l
+    for a in range(n):
+        wa = Wt[a]
+        for b in range(a, n):
+            wb = Wt[b]
+            acc = 0.0
+            acc2 = 0.0
+            for i in range(q):
+                v = wa[i] * wb[i]
+                acc += v
+                acc2 += wgt[i] * v
+            gw[a, b] = acc
+            gw[b, a] = acc
+            gram[a, b] = acc2
+    # Cholesky W^T W = R^T R; V = W R^-1 is an orthonormal basis of span(W), Pi_perp = I - V V^T
+    R = np.zeros((n, n))
+    for j in range(n):
+        d = gw[j, j]
+        for k in range(j):
+            d -= R[k, j] * R[k, j]
+        d = np.sqrt(d) if d > 0.0 else 0.0  # a rank-deficient W: non-finite B, which the caller checks
+        R[j, j] = d
+        for b in range(j + 1, n):
+            acc = gw[j, b]
+            for k in range(j):
+                acc -= R[k, j] * R[k, b]
+            R[j, b] = acc / d
+    Vt = np.empty((n, q))  # V^T = R^-T W^T, row by row (forward substitution)
+    for a in range(n):
+        va = Vt[a]
+        va[:] = Wt[a]
+        for k in range(a):
+            f = R[k, a]
+            vk = Vt[k]
+            for i in range(q):
+                va[i] -= f * vk[i]
+        inv = 1.0 / R[a, a]
+        for i in range(q):
+            va[i] *= inv
+    # one pass over the rows of G: Kv = V^T G (block columns 0 .. M-2), and the block-diagonal sums
+    # D_e = sum_j G_(j+e, j) skewed into buf: row i of block row bi adds its first bi block columns at
+    # buf[ii, (M - bi) r:], so block column bj lands at (M - (bi - bj)) r: D_e[ii] = buf[ii, (M - e) r:][:r]
+    Lr = L * r
+    Kv = np.zeros((n, Lr))
+    buf = np.zeros((m, M * r))
+    for i in range(q):
+        g = G[i]
         for a in range(n):
-            for b in range(n):
-                acc = 0.0
-                for e in range(n):
-                    acc += gwi[a, e] * wts[e, b]
-                tmp[a, b] = acc
+            va = Vt[a, i]
+            ka = Kv[a]
+            for c in range(Lr):
+                ka[c] += va * g[c]
+        bi = i // m
+        lo = (M - bi) * r
+        dst = buf[i - bi * m, lo:]  # a view: no offset arithmetic in the loop
+        for c in range(bi * r):
+            dst[c] += g[c]
+    rhs = np.empty((n, r))  # sum_j S_j^T G_j = sum_l W_l^T D_(l+1)
+    for a in range(n):
+        for c in range(r):
+            acc = 0.0
+            for l in range(L):
+                for ii in range(m):
+                    acc += W[l * m + ii, a] * buf[ii, (M - 1 - l) * r + c]
+            rhs[a, c] = acc
+    # the E correction: - sum_j Av_j^T Av_j and - sum_j Av_j^T Kv_j, Av_j = V^T S_j, the lag-(j + 1) block
+    # cross-correlation of V and W: Av[b, a, j] = sum_i V[i + (j + 1) m, b] W[i, a]
+    Av = np.empty((n, n, L))
+    for b in range(n):
         for a in range(n):
-            for b in range(n):
-                acc = 0.0
-                for e in range(n):
-                    acc += wts[e, a] * tmp[e, b]
-                gram[a, b] -= acc
+            out = Av[b, a]
+            for j in range(L):
+                off = (j + 1) * m
+                out[j] = _dot(Vt[b, off:], Wt[a, :q - off])
+    Kc = np.empty((n, r, L))  # Kv_j columns with j contiguous
+    for e in range(n):
+        for j in range(L):
             for c in range(r):
-                acc = 0.0
-                for e in range(n):
-                    acc += tmp[e, a] * WG[e, j * r + c]
-                rhs[a, c] -= acc
+                Kc[e, c, j] = Kv[e, j * r + c]
+    for a in range(n):
+        for b in range(a, n):
+            acc = 0.0
+            for e in range(n):
+                acc += _dot(Av[e, a], Av[e, b])
+            gram[a, b] -= acc
+            gram[b, a] = gram[a, b]
+        for c in range(r):
+            acc = 0.0
+            for e in range(n):
+                acc += _dot(Av[e, a], Kc[e, c])
+            rhs[a, c] -= acc
     solve_small(gram, rhs, B)
 
 
