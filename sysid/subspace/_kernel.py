@@ -8,7 +8,7 @@ import numpy as np
 from numba import njit
 
 from sysid.subspace.preprocess import projection_step
-from sysid.subspace.realisation import markov_b, shift_a, solve_small
+from sysid.subspace.realisation import _dot, markov_b, shift_a, solve_small
 from sysid.subspace.trackers import TREND, tracker_step, trend_step
 
 _FM = {"reassoc", "contract", "arcp"}  # SIMD reductions; no nnan/ninf assumptions
@@ -94,6 +94,8 @@ def run_loop(rflat: np.ndarray, yflat: np.ndarray, start: int, stop: int, r: int
     ctp = np.empty((n, r))
     gram = np.empty((n, n))
     cross = np.empty((n, n))
+    Wht = np.empty((n, q))
+    Wpt = np.empty((n, q))
     # change detection (optional, kappa > 0): the energy of z outside the tracked subspace, short average
     # against a long baseline; a jump in the dynamics makes it leap, and both recursions then forget
     # with beta_fast for a few of their memories
@@ -140,15 +142,19 @@ def run_loop(rflat: np.ndarray, yflat: np.ndarray, start: int, stop: int, r: int
         for i in range(m):
             for j in range(n):
                 C_out[t, i, j] = Wh[i, j]
-        # basis change from W(t-1) to W(t)
-        gram[:, :] = 0.0
-        cross[:, :] = 0.0
+        # basis change from W(t-1) to W(t): dot products over the rows of the transposed bases
         for i in range(q):
             for a in range(n):
-                wa = Wh[i, a]
-                for b in range(n):
-                    gram[a, b] += wa * Wh[i, b]
-                    cross[a, b] += wa * Wprev[i, b]
+                Wht[a, i] = Wh[i, a]
+                Wpt[a, i] = Wprev[i, a]
+        for a in range(n):
+            x = Wht[a]
+            for b in range(n):
+                cross[a, b] = _dot(x, Wpt[b])
+                if b >= a:
+                    g = _dot(x, Wht[b])
+                    gram[a, b] = g
+                    gram[b, a] = g
         solve_small(gram, cross, T_out[t])
         if direct_b:
             for i in range(m):
@@ -209,15 +215,38 @@ def simulate(A: np.ndarray, B: np.ndarray, C: np.ndarray, T: np.ndarray, rs: np.
              start: int, stop: int, use_input: bool) -> np.ndarray:
     """Simulate the identified realisation from ``x(start) = x0`` up to ``stop`` (exclusive):
     ``x(t+1) = T(t+1) (A(t) x(t) + B(t) r(t))`` (state carried into the basis of ``W(t+1)``),
-    ``y(t) = C(t) x(t)``. Rows outside ``[start, stop)`` are zero."""
+    ``y(t) = C(t) x(t)``. Rows outside ``[start, stop)`` are zero. Plain loops: the products are a few
+    elements long, far below what a library call pays for itself."""
     N = rs.shape[0]
     m = C.shape[1]
+    n = A.shape[1]
+    nr = B.shape[2]
     out = np.zeros((N, m))
     x = x0.copy()
+    xn = np.empty(n)
     for t in range(start, stop):
-        out[t] = C[t] @ x
-        xn = A[t] @ x
-        if use_input:
-            xn = xn + B[t] @ rs[t]
-        x = T[t + 1] @ xn if t + 1 < N else xn
+        Ct = C[t]
+        At = A[t]
+        for i in range(m):
+            acc = 0.0
+            for j in range(n):
+                acc += Ct[i, j] * x[j]
+            out[t, i] = acc
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += At[i, j] * x[j]
+            if use_input:
+                for j in range(nr):
+                    acc += B[t, i, j] * rs[t, j]
+            xn[i] = acc
+        if t + 1 < N:
+            Tn = T[t + 1]
+            for i in range(n):
+                acc = 0.0
+                for j in range(n):
+                    acc += Tn[i, j] * xn[j]
+                x[i] = acc
+        else:
+            x[:] = xn
     return out

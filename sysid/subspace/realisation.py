@@ -77,6 +77,15 @@ def solve_small(A: np.ndarray, B: np.ndarray, X: np.ndarray) -> None:
 
 
 @njit(cache=True, fastmath=_FM)
+def _dot(x: np.ndarray, y: np.ndarray) -> float:
+    """``sum_i x[i] y[i]`` (``x`` and ``y`` 1-d views of equal length)."""
+    acc = 0.0
+    for i in range(x.shape[0]):
+        acc += x[i] * y[i]
+    return acc
+
+
+@njit(cache=True, fastmath=_FM)
 def shift_a(W: np.ndarray, m: int, A: np.ndarray, shift: int = 1) -> None:
     """``A^shift = pinv(W1) W2`` (eq 10 for ``shift = 1``) by the normal equations, into ``A``.
 
@@ -85,15 +94,22 @@ def shift_a(W: np.ndarray, m: int, A: np.ndarray, shift: int = 1) -> None:
     :func:`matrix_root` takes the root.
     """
     q, n = W.shape
-    gram = np.zeros((n, n))
-    rhs = np.zeros((n, n))
     off = shift * m
-    for i in range(q - off):
+    lng = q - off
+    Wt = np.empty((n, q))  # W^T: the products below are dot products over rows (long, vectorised)
+    for i in range(q):
         for a in range(n):
-            wa = W[i, a]
-            for b in range(n):
-                gram[a, b] += wa * W[i, b]
-                rhs[a, b] += wa * W[i + off, b]
+            Wt[a, i] = W[i, a]
+    gram = np.empty((n, n))
+    rhs = np.empty((n, n))
+    for a in range(n):
+        x = Wt[a, :lng]
+        for b in range(n):
+            rhs[a, b] = _dot(x, Wt[b, off:])
+            if b >= a:
+                g = _dot(x, Wt[b, :lng])
+                gram[a, b] = g
+                gram[b, a] = g
     solve_small(gram, rhs, A)
 
 
@@ -119,14 +135,6 @@ def matrix_root(Ad: np.ndarray, d: int) -> np.ndarray:
         root = np.abs(lam) ** (1.0 / d) * np.exp(1j * np.angle(lam) / d)
         A = (V * root[..., None, :]) @ np.linalg.inv(V)
     return np.real(A)
-
-
-@njit(cache=True, fastmath=_FM)
-def _dot(x: np.ndarray, y: np.ndarray) -> float:
-    acc = 0.0
-    for i in range(x.shape[0]):
-        acc += x[i] * y[i]
-    return acc
 
 
 @njit(cache=True, fastmath=_FM)
@@ -276,6 +284,12 @@ def pole_modes(poles: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np
     p = np.asarray(poles, dtype=complex)
     with np.errstate(divide="ignore", invalid="ignore"):
         s = continuous_poles(p, dt)
+    return _modes_of(p, s)
+
+
+def _modes_of(p: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`pole_modes` from the z-plane poles ``p`` and their s-plane images ``s``."""
+    with np.errstate(divide="ignore", invalid="ignore"):
         wn = np.abs(s)
         real_axis = np.abs(p.imag) <= 1e-9 * np.maximum(1.0, np.abs(p))
         fd = np.where(real_axis, np.nan, np.abs(s.imag) / (2 * np.pi))
@@ -316,9 +330,9 @@ def track_modes(
         NaN before ``start`` and where a track has no candidate.
     """
     poles = np.asarray(poles, dtype=complex)
-    fd, fn, zeta = pole_modes(poles, dt)
     with np.errstate(divide="ignore", invalid="ignore"):
         s = continuous_poles(poles, dt)
+    fd, fn, zeta = _modes_of(poles, s)
     ok = np.isfinite(fd) & (poles.imag > 0) & (fd < max_fraction_nyquist * 0.5 / dt)
     s = np.where(ok, s, 0j)
     tr = _track(np.ascontiguousarray(s), np.ascontiguousarray(ok), int(n_modes), int(start))
