@@ -11,6 +11,7 @@ import base64
 import hashlib
 import io
 import json
+import time
 
 import httpx
 import pytest
@@ -344,7 +345,12 @@ def test_job_on_a_record_deleted_while_queued_fails_with_a_problem(api: httpx.Cl
 def test_job_on_a_record_deleted_while_running_ends(api: httpx.Client) -> None:
     rec = upload_json(api, arx_record(n=400, seed=13))
     job = submit(api, rec["id"], kind="sleep", params={"seconds": 1.0, "steps": 10})
-    wait_for(api, job["id"], "running", timeout=30)
+    # "running" is shown from the start (stage "loading record"); the first progress of the
+    # computation means the samples are loaded: a record deleted before that fails the job instead
+    deadline = time.monotonic() + 30
+    while (j := api.get(f"/v1/jobs/{job['id']}").json())["progress"]["fraction"] <= 0.05:
+        assert j["status"] in ("queued", "running") and time.monotonic() < deadline, j
+        time.sleep(0.02)
     assert api.delete(f"/v1/records/{rec['id']}").status_code == 204
     assert wait_for(api, job["id"], timeout=30)["status"] == "succeeded"  # it had loaded the samples
 

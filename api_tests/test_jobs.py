@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import redis
 
 from api_tests.helpers import arx_record, assert_problem, still_healthy, submit, upload_json, wait_for
 
@@ -269,6 +270,29 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _still_running(stack, job_id: str, runner: dict) -> bool:
+    """Whether the job's attempt still runs: its executor process is alive and its RQ worker is on it.
+
+    A cancel ends the attempt in one of two ways, whichever comes first: RQ's stop command kills the
+    executor process, or the executor sees the canceled document at the job's next progress step and
+    stops the attempt itself (the executor then stays for the next job).
+    """
+    if not _alive(runner["pid"]):
+        return False
+    with redis.Redis.from_url(stack.redis_url) as broker:
+        current = broker.hget(f"rq:worker:{runner['rq_worker']}", "current_job")
+    return current is not None and current.decode().startswith(job_id + "-a")
+
+
+def _wait_stopped(stack, job_id: str, runner: dict, within: float) -> float:
+    """Seconds until the job's attempt stopped running; fails after ``within`` seconds."""
+    t0 = time.monotonic()
+    while _still_running(stack, job_id, runner):
+        assert time.monotonic() - t0 < within, f"job {job_id} still runs {within} s after its cancel"
+        time.sleep(0.02)
+    return time.monotonic() - t0
+
+
 def test_cancel_running_and_queued(api, stack, good_record):
     a = submit(api, good_record["id"], kind="sleep", params={"seconds": 60, "steps": 600})
     b = submit(api, good_record["id"], kind="sleep", params={"seconds": 60, "steps": 600})
@@ -279,16 +303,13 @@ def test_cancel_running_and_queued(api, stack, good_record):
     assert api.get(f"/v1/jobs/{queued['id']}").json()["status"] == "queued"  # both workers are busy
     r = api.post(f"/v1/jobs/{queued['id']}/cancel")
     assert r.status_code == 202 and r.json()["status"] == "canceled"
-    horse = _runner(stack, a["id"])["pid"]
-    assert _alive(horse)
+    runner = _runner(stack, a["id"])
+    assert _still_running(stack, a["id"], runner)
     r = api.post(f"/v1/jobs/{a['id']}/cancel")
     assert r.status_code == 202, r.text
     assert r.json()["status"] == "canceled"
     assert r.json()["progress"]["fraction"] > 0  # the progress it had reached (kept in the broker)
-    deadline = time.monotonic() + 15
-    while _alive(horse) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not _alive(horse), "the work horse of the canceled job is still running"
+    _wait_stopped(stack, a["id"], runner, within=10)  # at once: killed, or stopped at its next step
     assert api.post(f"/v1/jobs/{b['id']}/cancel").status_code == 202
     assert_problem(api.post(f"/v1/jobs/{a['id']}/cancel"), 409, "canceled")  # already terminal
     # the workers take the next jobs; the canceled ones stay canceled
@@ -296,6 +317,24 @@ def test_cancel_running_and_queued(api, stack, good_record):
     for j in (a, b, queued):
         assert api.get(f"/v1/jobs/{j['id']}").json()["status"] == "canceled"
     assert_problem(api.get(f"/v1/jobs/{a['id']}/result"), 409, "canceled")
+
+
+def test_cancel_kills_a_job_that_cannot_notice_it(api, stack, good_record):
+    """A job inside one long call (here a 60 s sleep without progress steps) never sees its cancel:
+    RQ's stop command kills its executor process, and the worker forks a new one for the next job."""
+    job = submit(api, good_record["id"], kind="sleep", params={"seconds": 60, "steps": 1})
+    wait_for(api, job["id"], "running", timeout=30)
+    runner = _runner(stack, job["id"])
+    time.sleep(1.0)  # past the check before the computation: the job is inside its one call
+    assert _still_running(stack, job["id"], runner)
+    assert api.post(f"/v1/jobs/{job['id']}/cancel").status_code == 202
+    _wait_stopped(stack, job["id"], runner, within=10)
+    deadline = time.monotonic() + 10
+    while _alive(runner["pid"]):  # the stop command killed it (no step ever checked the document)
+        assert time.monotonic() < deadline, "the executor of the canceled job is still alive"
+        time.sleep(0.05)
+    still_healthy(api, good_record["id"])
+    assert api.get(f"/v1/jobs/{job['id']}").json()["status"] == "canceled"
 
 
 def test_curve_thinning_keeps_bucket_extremes(api, good_record):

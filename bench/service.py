@@ -19,6 +19,7 @@ Targets (issue 17): 2 workers and 16 clients >= 60 jobs/s; one client p50 <= 25 
 from __future__ import annotations
 
 import argparse
+import http.client
 import io
 import json
 import os
@@ -27,7 +28,9 @@ import sys
 import tempfile
 import threading
 import time
+import urllib.parse
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -107,9 +110,70 @@ def cpu_seconds(root: int) -> float:
 
 
 POLL_S: float | None = None  # --poll: poll every POLL_S s instead of ?wait= (servers without it)
+CLIENT = "http.client"  # --client: the HTTP client of the load (see LeanClient)
 
 
-def run_job(c: httpx.Client, spec: dict) -> float:
+class LeanClient:
+    """A keep-alive HTTP/1.1 client on the standard library's ``http.client``, for the load's requests.
+
+    The clients run on the same cores as the service; ``httpx`` costs several times more CPU per request
+    (``--client httpx`` measures with it). Same interface as the calls of ``run_job``: ``post(path,
+    json=)`` and ``get(path, params=)`` returning an object with ``status_code``, ``text``, ``json()``.
+    """
+
+    class _Answer:
+        def __init__(self, status: int, body: bytes) -> None:
+            self.status_code, self.body = status, body
+
+        @property
+        def text(self) -> str:
+            return self.body.decode()
+
+        def json(self) -> Any:
+            return json.loads(self.body)
+
+    def __init__(self, base_url: str, timeout: float = 60) -> None:
+        u = urllib.parse.urlsplit(base_url)
+        self.conn = http.client.HTTPConnection(u.hostname, u.port, timeout=timeout)
+
+    def _request(self, method: str, path: str, body: bytes | None = None) -> LeanClient._Answer:
+        headers = {"Content-Type": "application/json"} if body is not None else {}
+        for retry in (True, False):
+            try:
+                self.conn.request(method, path, body=body, headers=headers)
+                r = self.conn.getresponse()
+                return self._Answer(r.status, r.read())
+            except (http.client.RemoteDisconnected, ConnectionResetError, BrokenPipeError):
+                self.conn.close()  # the server closed an idle keep-alive connection: once more
+                if not retry:
+                    raise
+        raise AssertionError("unreachable")
+
+    def post(self, path: str, json: Any) -> LeanClient._Answer:  # noqa: A002 - as httpx's
+        return self._request("POST", path, _json_bytes(json))
+
+    def get(self, path: str, params: dict[str, Any] | None = None) -> LeanClient._Answer:
+        if params:
+            path += "?" + urllib.parse.urlencode(params)
+        return self._request("GET", path)
+
+    def __enter__(self) -> LeanClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.conn.close()
+
+
+def _json_bytes(value: Any) -> bytes:
+    return json.dumps(value, separators=(",", ":")).encode()
+
+
+def client(url: str) -> Any:
+    """A client of the kind ``--client`` names."""
+    return httpx.Client(base_url=url, timeout=60) if CLIENT == "httpx" else LeanClient(url)
+
+
+def run_job(c: Any, spec: dict) -> float:
     """Submit one job and wait for it (``?wait=``, or polling with ``--poll``); seconds end to end."""
     t = time.perf_counter()
     r = c.post("/v1/jobs", json=spec)
@@ -132,8 +196,8 @@ def load(url: str, spec: dict, n_jobs: int, n_clients: int) -> tuple[float, list
     lat: list[float] = []
     errors: list[BaseException] = []
 
-    def client() -> None:
-        with httpx.Client(base_url=url, timeout=60) as c:
+    def one_client() -> None:
+        with client(url) as c:
             while True:
                 with lock:
                     if left[0] <= 0:
@@ -147,7 +211,7 @@ def load(url: str, spec: dict, n_jobs: int, n_clients: int) -> tuple[float, list
                 with lock:
                     lat.append(s)
 
-    threads = [threading.Thread(target=client) for _ in range(n_clients)]
+    threads = [threading.Thread(target=one_client) for _ in range(n_clients)]
     t = time.perf_counter()
     for th in threads:
         th.start()
@@ -210,9 +274,15 @@ def main() -> int:
     ap.add_argument("--samples", type=int, default=10_000)
     ap.add_argument("--uploads", action="store_true", help="also time 10^6 x 4 CSV and MCAP uploads")
     ap.add_argument("--poll", type=float, default=None, help="poll every POLL s instead of ?wait=")
+    ap.add_argument(
+        "--client",
+        choices=("http.client", "httpx"),
+        default="http.client",
+        help="the load's HTTP client (the standard library's costs the shared cores least)",
+    )
     args = ap.parse_args()
-    global POLL_S
-    POLL_S = args.poll
+    global POLL_S, CLIENT
+    POLL_S, CLIENT = args.poll, args.client
 
     u, y = arx(args.samples)
     lib_ms, job_ms, job_cpu_ms = baseline_ms(u, y)
@@ -232,10 +302,13 @@ def main() -> int:
         spec = {"kind": "order_sweep", "record_id": rec["id"], "inputs": ["u"], "outputs": ["y"]}
         spec["params"] = PARAMS
         load(base, spec, 4 * args.workers, args.workers)  # every worker up and warm
-        lat = np.array([run_job(c, spec) for _ in range(args.latency_jobs)]) * 1e3
+        with client(base) as one:
+            lat = np.array([run_job(one, spec) for _ in range(args.latency_jobs)]) * 1e3
         procs = {"api": api.pid, "workers": workers.pid, "broker": broker.pid}
         cpu0 = {k: cpu_seconds(p) for k, p in procs.items()}
+        clients0 = time.process_time()
         thr, under_load = load(base, spec, args.jobs, args.clients)
+        clients_ms = (time.process_time() - clients0) / args.jobs * 1e3
         cpu = {k: (cpu_seconds(p) - cpu0[k]) / args.jobs * 1e3 for k, p in procs.items()}
         loaded = np.array(under_load) * 1e3
 
@@ -259,6 +332,12 @@ def main() -> int:
             + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items())
             + f"; total {total:.1f} = {total / job_cpu_ms:.2f}x the in-process job's {job_cpu_ms:.1f}"
             f" -> at most {2e3 / total:.0f} jobs/s on 2 cores of their own",
+            flush=True,
+        )
+        print(
+            f"  CPU ms per job of this benchmark's own {args.clients} clients ({CLIENT}, on the same cores): "
+            f"{clients_ms:.1f}; service + clients {total + clients_ms:.1f} -> at most "
+            f"{2e3 / (total + clients_ms):.0f} jobs/s on 2 cores",
             flush=True,
         )
         if args.uploads:

@@ -82,12 +82,14 @@ def unauthorized(detail: str) -> ProblemError:
     )
 
 
-def require_api_key(
+async def require_api_key(
     request: Request,
     bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
     api_key: Annotated[str | None, Depends(api_key_scheme)],
 ) -> Principal:
     """The request's principal: the open one if no keys are configured, else the tenant of its key; ``401``.
+
+    ``async`` (it only compares digests): FastAPI runs it on the event loop, not in its thread pool.
 
     Parameters
     ----------

@@ -1,5 +1,9 @@
 """FastAPI dependencies shared by the routers: the app's settings and storage (as the request's tenant
-sees it)."""
+sees it).
+
+They are ``async`` because they do no I/O: FastAPI calls a synchronous dependency in its thread pool,
+a hand-off per dependency per request.
+"""
 
 from __future__ import annotations
 
@@ -13,7 +17,7 @@ from service.storage import Storage
 from service.tenants import TenantStorage
 
 
-def get_app_settings(request: Request) -> Settings:
+async def get_app_settings(request: Request) -> Settings:
     """The settings the app was created with (``create_app`` puts them in ``app.state``)."""
     return request.app.state.settings
 
@@ -21,7 +25,7 @@ def get_app_settings(request: Request) -> Settings:
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 
 
-def get_base_storage(request: Request) -> Storage:
+async def get_base_storage(request: Request) -> Storage:
     """The storage the app was created on (``create_app`` puts it in ``app.state``), every tenant's."""
     return request.app.state.storage
 
@@ -29,7 +33,7 @@ def get_base_storage(request: Request) -> Storage:
 BaseStorageDep = Annotated[Storage, Depends(get_base_storage)]
 
 
-def get_storage(request: Request, principal: PrincipalDep) -> TenantStorage:
+async def get_storage(request: Request, principal: PrincipalDep) -> TenantStorage:
     """The storage as the request's principal sees it (service/tenants.py)."""
     return TenantStorage(request.app.state.storage, principal)
 

@@ -50,8 +50,10 @@ def insufficient_storage(free: int, minimum: int) -> ProblemError:
     )
 
 
-def require_free_space(request: Request) -> None:
-    """Router dependency: refuse a write request with ``507`` while free space is below the reserve."""
+async def require_free_space(request: Request) -> None:
+    """Router dependency: refuse a write request with ``507`` while free space is below the reserve.
+
+    ``async`` (one ``statvfs``): FastAPI runs it on the event loop, not in its thread pool."""
     if request.method not in _WRITES:
         return
     settings = request.app.state.settings

@@ -260,12 +260,15 @@ class ListingIndex:
         return n
 
     # ------------------------------------------------------------------ writes
-    def put_job(self, doc: dict[str, Any]) -> None:
-        self._write(
+    def put_job(self, doc: dict[str, Any], size: int | None = None) -> None:
+        """Insert or update a job's row; ``size``: the bytes of its outputs (``None``: unchanged)."""
+        sql = (
             f"INSERT INTO jobs VALUES ({_Q9}) ON CONFLICT(id) DO UPDATE SET status = excluded.status, "
-            "finished_ts = excluded.finished_ts, doc = excluded.doc",
-            job_row(doc),
+            "finished_ts = excluded.finished_ts, doc = excluded.doc"
         )
+        if size is not None:
+            sql += ", bytes = excluded.bytes"
+        self._write(sql, job_row(doc, size or 0))
 
     def set_job_bytes(self, job_id: str, size: int) -> None:
         self._write("UPDATE jobs SET bytes = ? WHERE id = ?", (size, job_id))
@@ -363,6 +366,15 @@ class ListingIndex:
             if kind in durations:
                 durations[kind][0][float(le)] = int(n)
         return {"jobs": jobs, "stored_bytes": stored, "durations": durations}
+
+    def active_jobs(self, tenant: str | None) -> int:
+        """A tenant's jobs waiting or running (counted on the status index: O(active jobs))."""
+        with self._db() as db:
+            sql = (
+                f"SELECT COUNT(*) FROM jobs INDEXED BY jobs_by_status WHERE status IN {ACTIVE} "
+                "AND tenant IS ?"
+            )
+            return int(db.execute(sql, (tenant,)).fetchone()[0])
 
     def queued_total(self) -> int:
         """Jobs of every tenant waiting or running (the service-wide queue length)."""

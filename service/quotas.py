@@ -21,6 +21,7 @@ import threading
 import time
 
 from fastapi import Request
+from fastapi.concurrency import run_in_threadpool
 
 from service.auth import PrincipalDep
 from service.problems import TYPE_BASE, ProblemError
@@ -89,8 +90,12 @@ def _stores_a_record(request: Request) -> bool:
     return path == "/v1/signals/prbs" and store in ("true", "1", "yes", "on")
 
 
-def enforce(request: Request, principal: PrincipalDep) -> None:
-    """Router dependency: the rate of the request's key, then the tenant's quotas for what it adds."""
+async def enforce(request: Request, principal: PrincipalDep) -> None:
+    """Router dependency: the rate of the request's key, then the tenant's quotas for what it adds.
+
+    ``async``: it runs on the event loop (a submission's checks are two indexed counts of the active
+    jobs); only a record's quota, which sums what the tenant stores, goes to the thread pool.
+    """
     app = request.app
     settings = app.state.settings
     if principal.key_id is not None and settings.rate_limit_rps > 0:
@@ -104,7 +109,7 @@ def enforce(request: Request, principal: PrincipalDep) -> None:
             )
     index = app.state.storage.index
     if _stores_a_record(request):
-        use = index.usage(principal.tenant)
+        use = await run_in_threadpool(index.usage, principal.tenant)
         for what, used, limit, setting in (
             ("records", use["records"], settings.quota_records, "SYSID_QUOTA_RECORDS"),
             ("stored bytes", use["stored_bytes"], settings.quota_stored_bytes, "SYSID_QUOTA_STORED_BYTES"),
@@ -119,7 +124,7 @@ def enforce(request: Request, principal: PrincipalDep) -> None:
                 )
     elif request.method == "POST" and request.url.path in _SUBMITS:
         if settings.quota_active_jobs:
-            active = index.usage(principal.tenant)["active_jobs"]
+            active = index.active_jobs(principal.tenant)
             if active >= settings.quota_active_jobs:
                 raise _too_many(
                     f"quota reached: {active} jobs queued or running, the limit is "

@@ -64,6 +64,8 @@ class Settings(BaseSettings):
     stale_after_s: float = Field(20.0, gt=0, validation_alias="SYSID_STALE_AFTER_S")
     worker_ttl_s: int = Field(60, ge=15, validation_alias="SYSID_WORKER_TTL_S")
     worker_warmup: bool = Field(True, validation_alias="SYSID_WORKER_WARMUP")
+    # records an executor keeps in memory between jobs (worker/tasks.py RecordCache); 0 = none
+    record_cache_bytes: int = Field(128 * 1024**2, ge=0, validation_alias="SYSID_RECORD_CACHE_BYTES")
 
     # webhooks (worker/webhooks.py): the default tenant's signing key until it rotates; empty = generated
     webhook_secret: str = Field("", validation_alias="SYSID_WEBHOOK_SECRET", repr=False)

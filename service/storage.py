@@ -15,11 +15,17 @@ Every write is atomic: files are written to a temporary name and ``os.replace``-
 record is assembled in a temporary directory that is renamed into place in one step, so a reader never
 sees half an object and a crash leaves nothing half-written.
 
-A job's outcome is one durable write: the ending job document and all outputs go into ``outcome.zip``,
-which is fsynced once and renamed into place; ``job.json`` is then rewritten without an fsync. After a
-crash either both are there, or the bundle is and ``job.json`` still shows the job running (then
-``load_job`` answers from the bundle), or neither is (the job is re-run). Progress is not written here
-(it is kept in the broker, ``service/notify.py``).
+A new job is one durable write: its directory is assembled under ``tmp/`` and renamed into ``jobs/``, then
+its ``job.json`` is fsynced once (:func:`make_durable`). A job's outcome is one durable write too: the ending
+job document and all outputs go into ``outcome.zip``, which is renamed into the job's directory and
+fsynced once; ``job.json`` is then rewritten without an fsync. After a crash either both are there, or
+the bundle is and ``job.json`` still shows the job running (then ``load_job`` answers from the bundle),
+or neither is (the job is re-run). Progress is not written here (it is kept in the broker,
+``service/notify.py``).
+
+One fsync covers the renames before it because the journal of the filesystem commits metadata in order
+(ext4, XFS; NFS renames are synchronous): :func:`make_durable` first touches the file's inode, so the
+journal transaction its fsync waits for is the one of the rename or a later one.
 
 Read-modify-write of a job document happens under a lock (a POSIX record lock on the job's lock file
 plus a per-process thread lock), so API, workers and the reaper may update it concurrently; every write
@@ -44,6 +50,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 
 from service.index import Key, ListingIndex
 from service.jobs import TERMINAL
@@ -62,6 +69,27 @@ def _fsync_dir(path: Path) -> None:
             os.fsync(fd)
         finally:
             os.close(fd)
+
+
+def make_durable(path: Path) -> None:
+    """Make the file ``path`` and the renames that put it in place survive a power cut, with one fsync.
+
+    The file's inode is touched first (its times set to now): the journal transaction that fsync then
+    waits for is at least as new as every rename before, and the journal commits in order (module
+    docstring), so the file's data, its name and its directory's name are on disk when this returns.
+    """
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.utime(fd)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def dump_doc(doc: Any) -> bytes:
+    """A job document as compact JSON (orjson: the same bytes as ``json.dumps`` with compact separators,
+    several times faster)."""
+    return orjson.dumps(doc)
 
 
 def atomic_write_bytes(path: Path, data: bytes, *, fsync: bool = True) -> None:
@@ -98,11 +126,15 @@ def write_npz(f: Any, arrays: Mapping[str, np.ndarray]) -> None:
 
 
 def read_json(path: Path) -> Any:
-    """Read a JSON file; ``NotFound`` if it does not exist."""
+    """Read a JSON file; ``NotFound`` if it does not exist (``json.JSONDecodeError`` if it is not JSON)."""
     try:
-        return json.loads(path.read_bytes())
+        data = path.read_bytes()
     except FileNotFoundError as exc:
         raise NotFound(str(path)) from exc
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)  # NaN literals and the like, or a JSONDecodeError as before
 
 
 @dataclass(frozen=True)
@@ -182,6 +214,18 @@ class Storage:
             raise NotFound(record_id)
         return read_json(self.record_dir(record_id) / "summary.json")
 
+    def record_version(self, record_id: str) -> tuple[int, ...]:
+        """What identifies the stored record's files (inode, modification time and size of each); a stat
+        per file, no read. ``NotFound`` if the record does not exist."""
+        if not _safe_id(record_id):
+            raise NotFound(record_id)
+        d = self.record_dir(record_id)
+        try:
+            a, b = os.stat(d / "summary.json"), os.stat(d / "data.npz")
+        except (FileNotFoundError, NotADirectoryError) as exc:
+            raise NotFound(record_id) from exc
+        return a.st_ino, a.st_mtime_ns, a.st_size, b.st_ino, b.st_mtime_ns, b.st_size
+
     def record_arrays(self, record_id: str) -> dict[str, np.ndarray]:
         """The record's channels by name (float64 arrays), in summary order."""
         summary = self.record_summary(record_id)
@@ -209,9 +253,16 @@ class Storage:
         return self.root / "jobs" / job_id
 
     def create_job(self, doc: dict[str, Any]) -> bool:
-        """Create a job document; False if a job with this id already exists (atomic)."""
+        """Create a job document; False if a job with this id already exists (atomic).
+
+        One durable write: the directory (document and lock file) is assembled under ``tmp/``, renamed
+        into ``jobs/`` in one step, and the document is then made durable with the rename
+        (:func:`make_durable`).
+        """
         tmp = self._tmpdir()
-        atomic_write_json(tmp / "job.json", doc)
+        with open(tmp / "job.json", "wb") as f:
+            f.write(dump_doc(doc))
+        os.close(os.open(tmp / ".lock", os.O_RDWR | os.O_CREAT, 0o644))
         final = self.job_dir(doc["id"])
         try:
             os.rename(tmp, final)  # fails if final exists (non-empty directory)
@@ -220,9 +271,18 @@ class Storage:
             if final.exists():
                 return False
             raise
-        _fsync_dir(final.parent)
+        make_durable(final / "job.json")
         self.index.put_job(doc)
         return True
+
+    def job_stamp(self, job_id: str) -> tuple[int, int, int] | None:
+        """What changes whenever the job document is rewritten (every write replaces the file): its inode,
+        modification time and size; ``None`` if it is gone. A cheap "did anyone change this job?"."""
+        try:
+            st = os.stat(self.job_dir(job_id) / "job.json")
+        except (FileNotFoundError, NotADirectoryError):
+            return None
+        return st.st_ino, st.st_mtime_ns, st.st_size
 
     def load_job(self, job_id: str) -> dict[str, Any]:
         """The job document; a succeeded job's from its outcome if ``job.json`` lost that write in a crash."""
@@ -303,6 +363,7 @@ class Storage:
         *,
         fsync: bool = True,
         outputs: JobOutputs | None = None,
+        stored: Callable[[dict[str, Any]], None] | None = None,
     ) -> dict[str, Any]:
         """Apply ``change`` to the job document under the lock: every status change goes through here.
 
@@ -311,6 +372,10 @@ class Storage:
         lost in a power cut (running): the write is still atomic. With ``outputs`` (a job that
         succeeded) the new document and the outputs are installed together in one durable write
         (``outcome.zip``, see the module docstring).
+
+        ``stored`` (e.g. publishing the change) is called with the new document, still under the lock,
+        as soon as every reader finds the change: with ``outputs`` once the bundle is durable and in the
+        listing index, before ``job.json`` is rewritten (until then ``load_job`` answers from the bundle).
         """
         with self.job_lock(job_id):
             doc = self.load_job(job_id)
@@ -318,35 +383,45 @@ class Storage:
             if new is None:
                 return doc
             if outputs is not None:
-                self._install_outcome(job_id, new, outputs)
-                fsync = False  # the bundle holds the durable copy of this document
+                size = self._install_outcome(job_id, new, outputs)
+                self.index.put_job(new, size)
+                if stored is not None:
+                    stored(new)
+                # the bundle holds the durable copy of this document: job.json without an fsync
+                atomic_write_bytes(self.job_dir(job_id) / "job.json", dump_doc(new), fsync=False)
+                return new
             self._write_job_doc(job_id, new, fsync=fsync)
+            if stored is not None:
+                stored(new)
             return new
 
     def _write_job_doc(self, job_id: str, doc: dict[str, Any], *, fsync: bool) -> None:
-        """Write the job document (the one place a job document is written after its creation)."""
-        atomic_write_json(self.job_dir(job_id) / "job.json", doc, fsync=fsync)
+        """Write the job document (with the outcome bundle's, the only writes of a job document after
+        its creation)."""
+        atomic_write_bytes(self.job_dir(job_id) / "job.json", dump_doc(doc), fsync=fsync)
         self.index.put_job(doc)  # every status change passes here: the listing index follows
 
-    def _install_outcome(self, job_id: str, doc: dict[str, Any], outputs: JobOutputs) -> None:
-        """Write ``outcome.zip`` (document + outputs) with one fsync; rename it into the job's directory."""
+    def _install_outcome(self, job_id: str, doc: dict[str, Any], outputs: JobOutputs) -> int:
+        """Write ``outcome.zip`` (document + outputs), rename it into the job's directory and make it
+        durable with one fsync (:func:`make_durable`); returns its size in bytes."""
         tmp = self.root / "tmp" / f"{uuid.uuid4().hex}.zip"
+        final = self.job_dir(job_id) / OUTCOME
         try:
             with open(tmp, "wb") as f:
                 with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED) as z:
-                    z.writestr("job.json", json.dumps(doc, allow_nan=False, separators=(",", ":")))
+                    z.writestr("job.json", dump_doc(doc))
                     z.writestr("result.json", outputs.result)
                     for name, data in outputs.curves.items():
                         z.writestr(f"curves/{name}.npz", data)
                     for name, data in outputs.artifacts.items():
                         z.writestr(f"artifacts/{name}", data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.job_dir(job_id) / OUTCOME)
-            self.index.set_job_bytes(job_id, (self.job_dir(job_id) / OUTCOME).stat().st_size)
+                size = f.tell()
+            os.replace(tmp, final)
         finally:
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
+        make_durable(final)
+        return size
 
     def delete_job(self, job_id: str) -> None:
         if not _safe_id(job_id) or not self.job_dir(job_id).exists():

@@ -16,6 +16,7 @@ import os
 import signal
 import socket
 import sys
+import time
 from typing import Any
 
 import worker  # noqa: F401  (one BLAS thread, before numpy)
@@ -50,13 +51,32 @@ def refusal(job: Any) -> str | None:
 
 
 def make_worker_class() -> type:
+    from rq.executions import Execution
+    from rq.job import Job, JobStatus
+    from rq.suspension import is_suspended
     from rq.utils import now
     from rq.worker import BaseWorker, SimpleWorker, WorkerStatus
 
     from worker.executor import active
 
+    class SysidJob(Job):
+        """RQ's job, whose ``perform`` leaves out RQ's ``PERSIST`` of the job key (the worker sends it in
+        the round trip that starts the job, :meth:`SysidWorker.prepare_job_execution`)."""
+
+        def perform(self) -> Any:
+            import rq.job
+
+            rq.job._job_stack.push(self)
+            try:
+                self._result = self._execute()
+            finally:
+                assert self is rq.job._job_stack.pop()
+            return self._result
+
     class SysidWorker(SimpleWorker):
         """RQ ``SimpleWorker`` whose "horse" is the persistent executor process (see the module doc)."""
+
+        job_class = SysidJob
 
         def execute_job(self, job: Any, queue: Any) -> None:
             why = refusal(job)
@@ -80,8 +100,10 @@ def make_worker_class() -> type:
             self.handle_job_failure(job, queue, exc_string=f"refused by the sysid worker: {why}")
             self.set_state(WorkerStatus.IDLE)
 
-        # RQ talks to the broker several times around every job; the three methods below drop the
-        # round trips that change nothing (52 broker commands per job before, 44 after).
+        # RQ talks to the broker many times around every job (52 commands in about 12 round trips). The
+        # methods below send the same state in fewer round trips and drop what changes nothing: a job
+        # costs the dequeue (2 round trips), one to start it and one to end it (RQ's own data as RQ
+        # writes it: execution, registries, job status, result, worker fields).
         def heartbeat(self, timeout: int | None = None, pipeline: Any = None) -> None:
             """RQ's worker heartbeat, at most once a second unless it sets a TTL; one round trip."""
             if pipeline is not None:
@@ -97,6 +119,68 @@ def make_worker_class() -> type:
             if pipeline is None and state == self.get_state():
                 return
             super().set_state(state, pipeline=pipeline)
+
+        def check_for_suspension(self, burst: bool) -> None:
+            """``rq suspend`` is looked for at most once a second (RQ: before every job; one round trip)."""
+            t = time.monotonic()
+            if t - getattr(self, "_suspension_checked", float("-inf")) < 1.0:
+                return
+            self._suspension_checked = t
+            if is_suspended(self.connection, self):
+                super().check_for_suspension(burst)
+
+        def prepare_execution(self, job: Any) -> Any:
+            """RQ writes the execution here in a round trip of its own: it is written with the rest of
+            the job's start in :meth:`prepare_job_execution`, which follows at once."""
+            self._execution_pending = True
+            return None
+
+        def prepare_job_execution(self, job: Any, remove_from_intermediate_queue: bool = False) -> None:
+            """RQ's ``prepare_execution`` and ``prepare_job_execution`` (and the job's ``PERSIST``) in one
+            round trip."""
+            with self.connection.pipeline() as pipeline:
+                heartbeat_ttl = self.get_heartbeat_ttl(job)
+                if getattr(self, "_execution_pending", True):
+                    self.execution = Execution.create(
+                        job, heartbeat_ttl, pipeline=pipeline, worker_name=self.name
+                    )
+                    self._execution_pending = False
+                self.set_state(WorkerStatus.BUSY, pipeline=pipeline)
+                self.set_current_job_id(job.id, pipeline=pipeline)
+                self.set_current_job_working_time(0, pipeline=pipeline)
+                self.heartbeat(heartbeat_ttl, pipeline=pipeline)
+                job.heartbeat(now(), heartbeat_ttl, pipeline=pipeline)
+                job.prepare_for_execution(self.name, pipeline=pipeline)
+                if remove_from_intermediate_queue:
+                    pipeline.lrem(queue_intermediate_key(job.origin), 1, job.id)
+                pipeline.persist(job.key)
+                pipeline.execute()
+
+        def handle_job_success(self, job: Any, queue: Any, started_job_registry: Any) -> None:
+            """RQ's success bookkeeping in one transaction, with the worker back to idle.
+
+            RQ watches the job's dependents key and reads it first (two more round trips): the service
+            never enqueues a job that depends on another (``service.queue.enqueue``), so there are none.
+            """
+            with self.connection.pipeline() as pipeline:
+                self.increment_successful_job_count(pipeline=pipeline)
+                self.increment_total_working_time(job.ended_at - job.started_at, pipeline)
+                result_ttl = job.get_result_ttl(self.default_result_ttl)
+                if result_ttl != 0:
+                    execution = self.execution
+                    job._handle_success(
+                        result_ttl,
+                        pipeline=pipeline,
+                        worker_name=self.name,
+                        execution_id=execution.id if execution else None,
+                        execution_started_at=execution.created_at if execution else None,
+                        execution_ended_at=job.ended_at,
+                    )
+                job.cleanup(result_ttl, pipeline=pipeline, remove_from_queue=False)
+                self.cleanup_execution(job, pipeline=pipeline)
+                self.set_state(WorkerStatus.IDLE, pipeline=pipeline)
+                pipeline.execute()
+            job._status = JobStatus.FINISHED
 
         # RQ's SimpleWorker keeps a busy worker's key for the job's whole timeout (it cannot heartbeat
         # mid-job); this one heartbeats while it waits for its executor, so a worker killed mid-job
@@ -123,6 +207,14 @@ def make_worker_class() -> type:
             return None, None, None
 
     return SysidWorker
+
+
+def queue_intermediate_key(queue_name: str) -> str:
+    """RQ's intermediate list of a queue (where ``BLMOVE`` puts a job while a worker picks it up)."""
+    from rq import Queue
+    from rq.intermediate_queue import IntermediateQueue
+
+    return IntermediateQueue.get_intermediate_queue_key(Queue.redis_queue_namespace_prefix + queue_name)
 
 
 def main() -> int:

@@ -9,6 +9,10 @@ the document. A failure inside the kind ends the job ``failed`` with a problem d
 ``detail`` without file paths, ``error_id``; the traceback goes to the worker log under that id); the
 worker lives on. RQ's ``JobTimeoutException`` is recorded and re-raised, never swallowed. Attempts are
 fenced: an attempt that is no longer the job's current one writes nothing.
+
+The executor keeps the records it loaded (:class:`RecordCache`, bounded by ``SYSID_RECORD_CACHE_BYTES``):
+a stored record never changes, so a stat of its files tells whether the copy in memory is still the
+record (a deleted record is gone at once).
 """
 
 from __future__ import annotations
@@ -18,11 +22,15 @@ import json
 import logging
 import os
 import socket
+import threading
 import time
 import uuid
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+import orjson
 import redis
 from pydantic import BaseModel
 from rq.timeouts import JobTimeoutException
@@ -33,6 +41,7 @@ from service.diskspace import is_disk_full
 from service.jobs import (
     in_channel_terms,
     is_current,
+    is_terminal,
     job_problem,
     now_iso,
     timeout_problem,
@@ -55,6 +64,70 @@ def storage() -> Storage:
     if _storage is None or _storage.root != root.resolve():
         _storage = Storage(root)
     return _storage
+
+
+class RecordCache:
+    """Records loaded by this process, least recently used dropped first beyond ``max_bytes``.
+
+    An entry is the record's channel arrays (read-only) and summary, with the version of its files it
+    was read from (:meth:`Storage.record_version`): a lookup stats the files and reads the record again
+    if they changed, and raises ``NotFound`` at once if the record was deleted.
+    """
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        # (data dir, record id) -> (version, arrays, summary, bytes)
+        self._entries: OrderedDict[tuple[str, str], tuple[Any, dict[str, np.ndarray], dict[str, Any], int]]
+        self._entries = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+        self.hits = self.misses = 0
+
+    def get(self, st: Storage, record_id: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """The record's arrays and summary (``NotFound`` if there is no such record)."""
+        version = st.record_version(record_id)  # NotFound if the record is gone
+        key = (str(st.root), record_id)
+        with self._lock:
+            entry = self._entries.get(key)
+            if entry is not None and entry[0] == version:
+                self._entries.move_to_end(key)
+                self.hits += 1
+                return entry[1], entry[2]
+        self.misses += 1
+        summary = st.record_summary(record_id)
+        arrays = st.record_arrays(record_id)
+        if st.record_version(record_id) != version:  # replaced while it was read: do not keep it
+            return arrays, summary
+        size = sum(a.nbytes for a in arrays.values())
+        for a in arrays.values():
+            a.flags.writeable = False  # shared by the jobs that follow: a kind must not write its input
+        with self._lock:
+            old = self._entries.pop(key, None)
+            if old is not None:
+                self._bytes -= old[3]
+            if size <= self.max_bytes:
+                self._entries[key] = (version, arrays, summary, size)
+                self._bytes += size
+                while self._bytes > self.max_bytes:
+                    _, dropped = self._entries.popitem(last=False)
+                    self._bytes -= dropped[3]
+        return arrays, summary
+
+    def clear(self) -> None:
+        with self._lock:
+            self._entries.clear()
+            self._bytes = 0
+
+
+_records: RecordCache | None = None
+
+
+def records() -> RecordCache:
+    """This process's record cache."""
+    global _records
+    if _records is None:
+        _records = RecordCache(get_settings().record_cache_bytes)
+    return _records
 
 
 class _RecordDeleted(LookupError):  # noqa: N818
@@ -202,11 +275,12 @@ def _mark_running(doc: dict[str, Any], attempt: int) -> dict[str, Any]:
 
 class _ProgressReport:
     """``JobContext.report``: progress to the broker at most every 0.2 s within a stage (a new stage at
-    once, after the first 0.2 s), a cancel check every 0.05 s.
+    once, after the first 0.2 s), a cancel check at most every 0.05 s (and when ``force``-d).
 
     Progress is kept in the broker (``service.notify``), not in the job document; a job shorter than
     0.2 s publishes none. Raises ``JobCanceled`` once the client canceled, ``_Superseded`` once the
-    attempt is no longer current (both read from the job document).
+    attempt is no longer current (both read from the job document). A check costs a stat of the job
+    document; the document is read only if it was rewritten since this attempt wrote it.
     """
 
     def __init__(self, st: Storage, doc: dict[str, Any], attempt: int) -> None:
@@ -215,17 +289,20 @@ class _ProgressReport:
         self.tenant = doc.get("tenant")
         self.attempt = attempt
         self.fraction = 0.0  # the latest fraction reported (written with the outcome)
-        self.started = self.last_write = self.last_check = time.monotonic()
+        self.started = self.last_write = time.monotonic()
+        self.last_check = float("-inf")  # the first report checks
         self.last_stage = ""
+        self.stamp: tuple[int, int, int] | None = None  # the version of the document last read
 
     def __call__(self, fraction: float, stage: str, *, force: bool = False) -> None:
         self.fraction = fraction
         now = time.monotonic()
         new_stage = stage != self.last_stage
-        if not force and not new_stage and now - self.last_check < 0.05:
+        if force or now - self.last_check >= 0.05:
+            self.last_check = now
+            self._check()
+        elif not new_stage:
             return
-        self.last_check = now
-        self._check()
         # a new stage goes out at once (a long step must not show the stage before it), except in a
         # job's first 0.2 s, so that short jobs publish nothing
         if now - self.started < 0.2 or (not new_stage and now - self.last_write < 0.2):
@@ -238,6 +315,9 @@ class _ProgressReport:
             )
 
     def _check(self) -> None:
+        stamp = self.st.job_stamp(self.job_id)  # taken before the read: a later write shows next time
+        if stamp is not None and stamp == self.stamp:
+            return  # nobody rewrote the document since the last check read it
         try:
             doc = self.st.load_job(self.job_id)
         except (NotFound, ValueError):
@@ -246,24 +326,21 @@ class _ProgressReport:
             raise JobCanceled
         if not is_current(doc, self.attempt):
             raise _Superseded
+        self.stamp = stamp
 
 
 def _context(
     st: Storage, doc: dict[str, Any], params_model: type[BaseModel], report: Callable[[float, str], None]
 ) -> JobContext:
     """The kind's view of the job: the record's arrays and time base, the channels, the params."""
-    try:
-        arrays = st.record_arrays(doc["record_id"])
-        summary = st.record_summary(doc["record_id"])
-    except NotFound:
-        raise _RecordDeleted(doc["record_id"]) from None
-    params = params_model(**doc["params"])
-
-    def load(record_id: str) -> tuple[dict[str, Any], dict[str, Any]]:  # a validation record
+    def load(record_id: str) -> tuple[dict[str, Any], dict[str, Any]]:
         try:
-            return st.record_arrays(record_id), st.record_summary(record_id)
+            return records().get(st, record_id)
         except NotFound:
             raise _RecordDeleted(record_id) from None
+
+    arrays, summary = load(doc["record_id"])
+    params = params_model(**doc["params"])
 
     return JobContext(
         job_id=doc["id"],
@@ -297,12 +374,13 @@ def _result_document(doc: dict[str, Any], body: dict[str, Any], elapsed: float) 
 
 
 def _result_bytes(document: dict[str, Any]) -> bytes:
-    """The result document as JSON; values JSON cannot carry (numpy, NaN) converted only if there are any."""
+    """The result document as JSON: orjson for plain values and numpy arrays (NaN and infinities become
+    ``null``, as ``jsonable`` makes them), the ``jsonable`` walk only for what orjson cannot carry."""
     from sysid._jsonable import jsonable
 
     try:
-        return json.dumps(document, allow_nan=False).encode()
-    except (TypeError, ValueError):
+        return orjson.dumps(document, option=orjson.OPT_SERIALIZE_NUMPY)
+    except (TypeError, orjson.JSONEncodeError):
         return json.dumps(jsonable(document), allow_nan=False).encode()
 
 
@@ -356,15 +434,20 @@ def _finish(
         )
         return doc
 
+    def announce(doc: dict[str, Any]) -> None:
+        # as soon as readers find the outcome (for a success: before job.json is rewritten); the
+        # terminal event also queues the webhook delivery (notify.finish; worker/webhooks.py sends it)
+        with contextlib.suppress(redis.RedisError, OSError, RuntimeError):  # the reaper also deactivates it
+            conn = q.connection()
+            with conn.pipeline(transaction=False) as pipe:
+                notify.finish(conn, doc, pipeline=pipe)
+                pipe.srem(q.ACTIVE_SET, job_id)
+                pipe.execute()
+
     try:
-        doc = st.update_job(job_id, change, outputs=outputs)
+        doc = st.update_job(job_id, change, outputs=outputs, stored=announce)
     except NotFound:
         return
-    # the terminal event also queues the webhook delivery (notify.finish; worker/webhooks.py sends it)
-    with contextlib.suppress(redis.RedisError, OSError, RuntimeError):  # the reaper also deactivates it
-        conn = q.connection()
-        with conn.pipeline(transaction=False) as pipe:
-            if doc["status"] == status:
-                notify.finish(conn, doc, pipeline=pipe)
-            pipe.srem(q.ACTIVE_SET, job_id)
-            pipe.execute()
+    if doc["status"] != status and is_terminal(doc):  # superseded by an ending (a cancel): not active
+        with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
+            q.deactivate(job_id, q.connection())

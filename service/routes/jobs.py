@@ -7,9 +7,9 @@ import json
 import logging
 from typing import Annotated, Any, Literal
 
+import orjson
 import redis
 from fastapi import APIRouter, Depends, Header, Query, Response
-from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
 from service import curves, notify, pagination, submission
@@ -43,7 +43,7 @@ def _job_not_found(job_id: str) -> ProblemError:
     )
 
 
-def load_job(storage: StorageDep, job_id: str) -> dict[str, Any]:
+def load_job(storage: Storage, job_id: str) -> dict[str, Any]:
     """The job document of the path's ``job_id``; ``404`` if there is none."""
     try:
         return storage.load_job(job_id)
@@ -51,13 +51,23 @@ def load_job(storage: StorageDep, job_id: str) -> dict[str, Any]:
         raise _job_not_found(job_id) from None
 
 
-JobDoc = Annotated[dict[str, Any], Depends(load_job)]
+async def _job_doc(storage: StorageDep, job_id: str) -> dict[str, Any]:
+    # async: a small file read on the event loop costs less than FastAPI's hand-off to its thread pool
+    return load_job(storage, job_id)
 
 
-def _accepted(doc: dict[str, Any]) -> JSONResponse:
-    return JSONResponse(
-        public_view(doc), status_code=202, headers={"Location": f"/v1/jobs/{doc['id']}", "Retry-After": "1"}
+JobDoc = Annotated[dict[str, Any], Depends(_job_doc)]
+
+
+def _json(body: Any, status_code: int = 200, headers: dict[str, str] | None = None) -> Response:
+    """A JSON answer serialised by orjson (the route's ``response_model`` documents it)."""
+    return Response(
+        orjson.dumps(body), status_code=status_code, headers=headers, media_type="application/json"
     )
+
+
+def _accepted(doc: dict[str, Any]) -> Response:
+    return _json(public_view(doc), 202, {"Location": f"/v1/jobs/{doc['id']}", "Retry-After": "1"})
 
 
 @router.post(
@@ -79,7 +89,7 @@ def submit_job(
             "(as long as that job exists); the same key with a different body is refused (422).",
         ),
     ] = None,
-) -> JSONResponse:
+) -> Response:
     """Validate and queue a job: ``202`` with the job and ``Location: /v1/jobs/{id}``."""
     return _accepted(submission.submit(storage, settings, spec, idempotency_key))
 
@@ -139,22 +149,24 @@ async def get_job(
             "this many seconds with the job as it is then (no polling needed).",
         ),
     ] = None,
-) -> dict[str, Any]:
+) -> Response:
+    # on the event loop throughout: the document is a small file read, the wait an event of the
+    # process's one broker subscription (service/notify.py)
     client = notify.async_client(settings.redis_url) if settings.redis_url else None
     job_id = doc["id"]
     if wait and not is_terminal(doc):
 
         async def load() -> dict[str, Any]:
-            try:
-                return await run_in_threadpool(storage.load_job, job_id)
-            except NotFound:
-                raise _job_not_found(job_id) from None
+            return load_job(storage, job_id)
 
         doc = await notify.wait_for_job(client, job_id, wait, load)
     if client is not None and doc["status"] == "running":
         with contextlib.suppress(redis.RedisError, OSError):
             doc = notify.with_live_progress(doc, await notify.async_live_progress(client, job_id))
-    return public_view(doc)
+    view = public_view(doc)
+    view.setdefault("callback_url", None)  # as JobView serialises them (this answer skips its validation)
+    view.setdefault("deliveries", None)
+    return _json(view)
 
 
 @router.post(
@@ -239,7 +251,11 @@ def finished_job(doc: JobDoc) -> dict[str, Any]:
     return doc
 
 
-FinishedJob = Annotated[dict[str, Any], Depends(finished_job)]
+async def _finished_doc(doc: JobDoc) -> dict[str, Any]:
+    return finished_job(doc)
+
+
+FinishedJob = Annotated[dict[str, Any], Depends(_finished_doc)]
 
 
 @router.get("/{job_id}/result", summary="The job's result document", responses={404: {}, 409: {}})
@@ -329,7 +345,7 @@ def list_artifacts(storage: StorageDep, doc: FinishedJob) -> dict[str, Any]:
 @router.get(
     "/{job_id}/artifacts/{name}",
     summary="Download one artifact",
-    dependencies=[Depends(finished_job)],
+    dependencies=[Depends(_finished_doc)],
     responses={
         200: {"content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}},
         404: {},
