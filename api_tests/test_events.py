@@ -78,6 +78,8 @@ def test_all_jobs_stream_and_its_resume(stack: Stack, api: httpx.Client, good_re
     params = {"kind": "sleep", "duration": 1}
     by_time = read_events(stack, "/v1/events", {"Last-Event-ID": mine[0]["at"]}, params)
     assert [(e.json()["job_id"], e.json()["status"]) for e in by_time] == [(job_ids[0], "succeeded")]
+    # an id past anything logged (or not an id the broker takes): nothing to replay, the stream goes on
+    assert read_events(stack, "/v1/events", {"Last-Event-ID": "9" * 30 + "-0"}, params) == []
 
 
 def test_all_jobs_resume_replays_the_progress_missed(stack: Stack, api: httpx.Client, good_record: dict):

@@ -238,5 +238,8 @@ def _since_time(last_event_id: str) -> str:
     key = notify.log_key(last_event_id)
     if key is None:
         return last_event_id
-    at = datetime.fromtimestamp(key[0] / 1000, UTC)
+    try:
+        at = datetime.fromtimestamp(key[0] / 1000, UTC)
+    except (OverflowError, ValueError, OSError):  # an id beyond any time: nothing was updated after it
+        return "9999"
     return at.isoformat(timespec="milliseconds").replace("+00:00", "Z")
