@@ -8,7 +8,8 @@ first ``max(2 M, 4 n)`` validation samples (what ``closed_loop_subspace`` does);
 Run ours (the project's venv):      OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/subspace_peers.py
 Run the peers (a venv with numpy, scipy, pandas, sippy-unipi, nfoursid, mcap; not runtime dependencies):
                                     OPENBLAS_NUM_THREADS=1 <venv>/bin/python bench/subspace_peers.py --peers
-Both print one table per data set; `--json PATH` also writes the figures. `--mode1` (ours): how well
+Both print one table per data set; `--json PATH` also writes the figures. `--auto`: forgetting="auto" on the
+paper's simulations. `--mode1` (ours): how well
 robot_arm's data pin down the damping of its first mode (by segment, and the fit against a set damping).
 Data: ../shared/data (or $SYSID_DATA).
 """
@@ -137,6 +138,8 @@ def ours(d: dict) -> dict[str, dict]:
         "batch": {"mode": "batch"},  # cva, mode check
         "batch_unchecked": {"mode": "batch", "mode_check": False},
         "batch_refined": {"mode": "batch", "refine": True},
+        "batch_feedthrough": {"mode": "batch", "feedthrough": True},
+        "auto": {"forgetting": "auto"},  # the stationarity test's choice
         "recursive_f1": {"forgetting": 1.0},
     }
     for name, kw in settings.items():
@@ -145,13 +148,16 @@ def ours(d: dict) -> dict[str, dict]:
                                    validation_start=n_est * d["dt"], **kw)
         el = time.perf_counter() - t0
         if out.A.ndim == 2:  # batch: one realisation
-            A, B, C = out.A, out.B, out.C
+            A, B, C, D = out.A, out.B, out.C, out.D
         else:  # recursive: the realisation at the end of the estimation samples
             A, B, C = out.A[n_est - 1], out.B[n_est - 1], out.C[n_est - 1]
-        fit = validation_fit(A, B, C, np.zeros((C.shape[0], B.shape[1])), d["r"][d["val"]], d["y"][d["val"]],
-                             BLOCK_ROWS)
+            D = np.zeros((C.shape[0], B.shape[1]))
+        fit = validation_fit(A, B, C, D, d["r"][d["val"]], d["y"][d["val"]], BLOCK_ROWS)
         res[name] = {"fit": fit.tolist(), "own_fit": np.asarray(out.fit_percent).tolist(),
                      "modes": modes(A, d["dt"]), "seconds": el, "warnings": list(out.warnings)}
+        if "stationarity" in out.info:
+            st = out.info["stationarity"]
+            res[name]["stationarity"] = {k: st[k] for k in ("windows", "max_move", "choice")}
     return res
 
 
@@ -188,13 +194,43 @@ def mode1_study() -> None:
         th = theta.copy()
         th[k] = np.exp(-z * theta[k + 1] / np.sqrt(1 - z * z))
         A = _modal_a(th, sizes)
-        B, x0, off = fit_input_response(A, C, Rc, Yc, 0, 600)
+        B, x0, off, _ = fit_input_response(A, C, Rc, Yc, 0, 600)
         e = simulate_lti(A, B, C, Rc, x0, 0, 600)[:600] + off - Yc[:600]
         vf = validation_fit(A, B, C, np.zeros((1, 1)), Rc[600:], Yc[600:], BLOCK_ROWS)
         print(f"  damping {z:.3f}: estimation rms {np.sqrt(np.mean(e ** 2)):.4f}  validation fit {vf[0]:.2f}")
 
 
+def auto_on_simulations() -> None:
+    """forgetting="auto" on the paper's simulations (time-varying) and an LTI arm-like loop."""
+    from sysid.subspace import closed_loop_subspace
+    from sysid.subspace import examples as ex
+
+    cases = {}
+    for snr in (None, 30):
+        rec = ex.two_link_arm(0, snr=snr)
+        cases[f"two-link arm, SNR {snr}"] = (rec.r, rec.y, rec.dt, 4, 20)
+    rec = ex.spring_mass(0, snr=50)
+    cases["spring-mass, SNR 50"] = (rec.r, rec.y, rec.dt, 4, 60)
+    _, _, _, C, F, _, _ = ex._arm_system(200, 0.01)
+    A1, B1 = ex._zoh(*ex._arm_continuous(20.0), 0.01)
+    rng = np.random.default_rng(0)
+    r = rng.standard_normal((10_000, 2))
+    y = ex._simulate(np.broadcast_to(A1 - B1 @ F, (10_000, 4, 4)), np.broadcast_to(B1, (10_000, 4, 2)), C, r)
+    cases["arm frozen at t = 0 (LTI), SNR 30"] = (r, y + rng.standard_normal(y.shape) * y.std(0) / 30, 0.01,
+                                                  4, 20)
+    for name, (r, y, dt, n, M) in cases.items():
+        t0 = time.process_time()
+        out = closed_loop_subspace(r, y, dt=dt, order=n, hankel_rows=M, forgetting="auto")
+        st = out.info["stationarity"]
+        print(f"  {name:<34} windows {st['windows']}, max move {st['max_move']:.4f}: {st['choice']}"
+              f"{'' if st['choice'] == 'batch' else ', forgetting ' + str(st['forgetting'])}"
+              f"  ({time.process_time() - t0:.2f} s CPU with the estimate)")
+
+
 def main() -> None:
+    if "--auto" in sys.argv:
+        auto_on_simulations()
+        return
     if "--mode1" in sys.argv:
         mode1_study()
         return
@@ -208,6 +244,8 @@ def main() -> None:
         for k, v in res.items():
             ms = ", ".join(f"{f:.4g} Hz/{z:.3g}" for f, z in v["modes"])
             print(f"  {k:<14} fit {np.round(v['fit'], 1)}  {v['seconds']:.2f} s  modes {ms}")
+            if "stationarity" in v:
+                print(f"      stationarity test: {v['stationarity']}")
             for w in v.get("warnings", []):
                 print(f"      warning: {w[:150]}")
     if "--json" in sys.argv:

@@ -13,9 +13,10 @@ and ``basis_change`` (from the previous *stored* sample to this one, to run the 
 ``STORE_MAX_SAMPLES`` samples, then thinned to at most that many; ``store_every=1`` for the full set).
 
 ``mode="batch"`` (one time-invariant estimate from the samples before ``validation_start``, or from the
-whole record). Result: ``BatchSubspaceResult.to_dict()`` (``A``, ``B``, ``C``, ``modes`` with their share
-of the output and the mode check, ``dropped_modes``, ``singular_values``). Curves ``simulated_output``,
-``residuals``, ``singular_values``. Artifact ``state_space.npz``: ``A``, ``B``, ``C`` (float64).
+whole record). Result: ``BatchSubspaceResult.to_dict()`` (``A``, ``B``, ``C``, ``D``, ``modes`` with their
+share of the output and the mode check, ``dropped_modes``, ``singular_values``). Curves ``simulated_output``,
+``residuals``, ``singular_values``. Artifact ``state_space.npz``: ``A``, ``B``, ``C``, ``D`` (float64;
+``D`` zero with ``feedthrough`` false).
 
 ``forgetting="auto"``: a stationarity test chooses between the two (the result is then either); its
 figures are in ``info.stationarity``.
@@ -77,6 +78,8 @@ class ClosedLoopSubspaceParams(KindParams):
         False, description="batch only: finish with an output-error refinement of the poles and C, kept "
                            "only if it lowers every output's simulation error on the last 20 % of the "
                            "estimation samples (held out).")
+    feedthrough: bool = Field(
+        True, description="batch only: fit a direct term D of y = C x + D r with B (the result's D).")
     validation_start: float | None = Field(
         None, ge=0, description="s from the first sample where the validation simulation starts; batch: "
                                 "the samples before it estimate the model (default: the whole record, "
@@ -198,7 +201,7 @@ def compute(ctx: JobContext) -> Any:
         def step(done: float) -> None:
             ctx.progress(COMPUTE_END * done, "estimation")
     else:
-        for name in ("weighting", "mode_check", "refine"):
+        for name in ("weighting", "mode_check", "refine", "feedthrough"):
             kwargs.pop(name)
         first = "tracking"
 
@@ -310,7 +313,7 @@ def thinned_realisation(result: Any, every: int) -> dict[str, np.ndarray]:
 def artifacts(result: Any, ctx: JobContext) -> dict[str, bytes]:
     buf = io.BytesIO()
     if _is_batch(result):
-        np.savez_compressed(buf, A=result.A, B=result.B, C=result.C, t0=np.array(ctx.t0),
+        np.savez_compressed(buf, A=result.A, B=result.B, C=result.C, D=result.D, t0=np.array(ctx.t0),
                             dt=np.array(result.dt))
         return {"state_space.npz": buf.getvalue()}
     p: ClosedLoopSubspaceParams = ctx.params  # type: ignore[assignment]

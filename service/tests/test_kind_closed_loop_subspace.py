@@ -34,7 +34,7 @@ def test_params_defaults_are_the_library_defaults():
     assert p.model_dump() == {"order": 4, "hankel_rows": 20, "forgetting": 0.98, "tracker": "api",
                               "feedback": None, "projection_forgetting": None, "b_route": "auto",
                               "horizon": 0.0, "mode": "recursive", "weighting": "cva", "mode_check": True,
-                              "refine": False,
+                              "refine": False, "feedthrough": True,
                               "validation_start": None, "store_every": None, "store_precision": "float32",
                               "forget_at": None}
     with pytest.raises(ValidationError):

@@ -295,7 +295,8 @@ def _feedback_gain(R: np.ndarray, Y: np.ndarray, u: ArrayLike | None,
 
 
 def _batch(R: np.ndarray, Y: np.ndarray, *, dt: float, order: int, M: int, weighting: str, mode_check: bool,
-           refine: bool, validation_start: float | None, u: ArrayLike | None, feedback: ArrayLike | None,
+           refine: bool, feedthrough: bool, validation_start: float | None, u: ArrayLike | None,
+           feedback: ArrayLike | None,
            progress: Callable[[float], None] | None) -> BatchSubspaceResult:
     """``closed_loop_subspace(mode="batch")`` (see :mod:`~sysid.subspace.batch`)."""
     N, nr = R.shape
@@ -319,19 +320,23 @@ def _batch(R: np.ndarray, Y: np.ndarray, *, dt: float, order: int, M: int, weigh
     r_std, y_std = R[:stop].std(axis=0), Y[:stop].std(axis=0)
     Rs, Ys = R / r_std, Y / y_std
     est = batch_subspace(Rs, Ys, dt=dt, order=order, hankel_rows=M, weighting=weighting,
-                         mode_check=mode_check, v0=v0, refine=refine, progress=progress)
+                         mode_check=mode_check, v0=v0, refine=refine, feedthrough=feedthrough,
+                         progress=progress)
     if not np.all(np.isfinite(est["A"])) or not np.all(np.isfinite(est["ysim"])):
         raise ValueError("the batch estimate produced non-finite values: the data are singular for this "
                          "order and hankel_rows (check the excitation of r)")
     A = est["A"]
     B = est["B"] / r_std[:, None].T
     C = est["C"] * y_std[:, None]
+    D = est["D"] * y_std[:, None] / r_std[None, :]
     ysim = est["ysim"] * y_std
     v = est["v0"]
     resid, fit = _validation_fit(Y, ysim, v)
     open_loop = None
     if F is not None:
-        ol = modes_from_poles(np.linalg.eigvals(A + B @ F @ C), dt)
+        # u = r - F y around y = C x + D r: the plant's B is B (I - F D)^-1 (D = 0: A = A_cl + B F C)
+        Bp = np.linalg.solve((np.eye(nr) - F @ D).T, B.T).T
+        ol = modes_from_poles(np.linalg.eigvals(A + Bp @ F @ C), dt)
         open_loop = {"modes": [{"mean_frequency_hz": md.frequency_hz,
                                 "mean_natural_frequency_hz": md.natural_frequency_hz,
                                 "mean_damping_ratio": md.damping_ratio} for md in ol]}
@@ -351,7 +356,7 @@ def _batch(R: np.ndarray, Y: np.ndarray, *, dt: float, order: int, M: int, weigh
     if v0 is None:
         notes.append("no validation_start: the fit is measured on the estimation samples themselves")
     params = {"mode": "batch", "order": order, "hankel_rows": M, "weighting": weighting,
-              "mode_check": mode_check, "refine": refine,
+              "mode_check": mode_check, "refine": refine, "feedthrough": feedthrough,
               "validation_start": v * dt if v0 is not None else None}
     return BatchSubspaceResult(
         dt=dt, params=params, A=A, B=B, C=C, modes=est["modes"], dropped_modes=est["dropped"],
@@ -361,7 +366,7 @@ def _batch(R: np.ndarray, Y: np.ndarray, *, dt: float, order: int, M: int, weigh
         info={"n_references": nr, "n_outputs": m, "n_samples": N, "order_after_check": int(A.shape[0]),
               "output_error_loss": None if est["losses"] is None else
               {"subspace": est["losses"][0], "refined": est["losses"][1]}},
-        warnings=tuple(notes))
+        warnings=tuple(notes), D=D)
 
 
 
@@ -401,6 +406,7 @@ def closed_loop_subspace(
     validation_start: float | None = None, shift: int = 1, jump_detection: float | None = None,
     fast_forgetting: float | None = None, horizon: float = 0.0, forget_at: ArrayLike | None = None,
     mode: str = "recursive", weighting: str = "cva", mode_check: bool = True, refine: bool = False,
+    feedthrough: bool = True,
     progress: Callable[[float], None] | None = None,
 ) -> SubspaceResult | BatchSubspaceResult:
     """Track the state-space model and pseudo-modes of a time-varying closed loop, sample by sample.
@@ -492,8 +498,16 @@ def closed_loop_subspace(
         ``C`` (:func:`~sysid.subspace.batch.refine_output_error`; ``B``, initial state and offsets solved
         linearly at each step), started from the subspace estimate and kept only if it lowers the
         simulation error of every output on the last 20 % of the estimation samples, held out.
-        Measured: robot_arm validation fit 92.6 -> 96.5 %, cart-pole 77.6 / 95.4 % (from -107 / 96),
-        but the CD player arm's first output 64.3 -> -10.6 % (docs/subspace.md): hence opt-in.
+        Measured with ``feedthrough`` (the default): CD player arm 69.5 / 78.6 -> 72.4 / 83.3 %; on
+        robot_arm, Silverbox and the cart-pole it is refused (the held-out error does not fall). Without
+        ``feedthrough``: robot_arm 92.6 -> 96.5 %, but the CD player arm's first output 64.3 -> -7.5 %
+        (docs/subspace.md). Opt-in (2-3 s more on these records).
+    feedthrough : bool
+        ``mode="batch"`` only (default True): fit a direct term ``D`` of ``y = C x + D r`` with ``B``
+        (output-error least squares; returned as ``D``). Measured validation fits without / with it
+        (docs/subspace.md): robot_arm 92.6 -> 96.3 %, CD player arm 64.3 / 74.3 -> 69.5 / 78.6 % (SIPPY
+        N4SID 67.3 / 77.7, nfoursid 66.3 / 78.4), cart-pole -107 / 96.2 -> 99.7 / 96.3 %, Silverbox
+        85.9 % either way; with ``D = 0`` in truth it fits a ``D`` near zero.
     progress : callable, optional
         Called with the fraction of samples tracked so far (0-1], after each chunk of the per-sample
         loop (at most 20 calls; the modes and the validation simulation that follow take a few % more).
@@ -533,8 +547,8 @@ def closed_loop_subspace(
             auto = _auto_memory(R, Y, dt=dt, order=order, M=M, validation_start=validation_start)
         if auto is not None and auto["stationary"] is not False:
             res = _batch(R, Y, dt=dt, order=order, M=M, weighting=weighting, mode_check=bool(mode_check),
-                         refine=bool(refine), validation_start=validation_start, u=u, feedback=feedback,
-                         progress=progress)
+                         refine=bool(refine), feedthrough=bool(feedthrough),
+                         validation_start=validation_start, u=u, feedback=feedback, progress=progress)
             notes = () if auto["stationary"] is not None else (
                 f"forgetting='auto': the estimation part is too short to cut into two windows of "
                 f"{2 * (2 * M + 2 * (nr + m) * M)} samples for the stationarity test; treated as "
@@ -551,7 +565,7 @@ def closed_loop_subspace(
         "fast_forgetting", fast_forgetting, minimum=0, maximum=1, open_low=True)
     if mode == "batch":
         return _batch(R, Y, dt=dt, order=order, M=M, weighting=weighting, mode_check=bool(mode_check),
-                      refine=bool(refine),
+                      refine=bool(refine), feedthrough=bool(feedthrough),
                       validation_start=validation_start, u=u, feedback=feedback, progress=progress)
     choice("tracker", tracker, tuple(TRACKERS))
     horizon = number("horizon", horizon, minimum=0, maximum=N)

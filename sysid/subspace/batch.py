@@ -170,10 +170,12 @@ def simulate_lti(A: np.ndarray, B: np.ndarray, C: np.ndarray, rs: np.ndarray, x0
 
 
 def fit_input_response(A: np.ndarray, C: np.ndarray, Rs: np.ndarray, Ys: np.ndarray, start: int,
-                       stop: int, *, fit_b: bool = True, B: np.ndarray | None = None
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``B`` (when ``fit_b``), the initial state ``x(start)`` and the output offsets by least squares on the
-    simulation error over ``[start, stop)`` (module doc, step 5).
+                       stop: int, *, fit_b: bool = True, B: np.ndarray | None = None,
+                       feedthrough: bool = False, D: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``B`` and ``D`` (when ``fit_b``; ``D`` only with ``feedthrough``), the initial state ``x(start)`` and
+    the output offsets by least squares on the simulation error of ``y = C x + D r`` over
+    ``[start, stop)`` (module doc, step 5).
 
     Parameters
     ----------
@@ -184,15 +186,21 @@ def fit_input_response(A: np.ndarray, C: np.ndarray, Rs: np.ndarray, Ys: np.ndar
     start, stop : int
         Samples fitted.
     fit_b : bool
-        Fit ``B``; otherwise ``B`` (given) is kept and only the initial state and offsets are fitted.
+        Fit ``B`` (and ``D``); otherwise ``B`` and ``D`` (given) are kept and only the initial state and
+        offsets are fitted.
     B : ndarray, optional
         The given ``B`` when ``fit_b`` is False.
+    feedthrough : bool
+        With ``fit_b``: fit a direct term ``D`` too (else ``D = 0``).
+    D : ndarray, optional
+        The given ``D`` (m x r) when ``fit_b`` is False; default zero.
 
     Returns
     -------
     B : ndarray (n x r)
     x0 : ndarray (n,)
     offsets : ndarray (m,)
+    D : ndarray (m x r)
     """
     n, m, r = A.shape[0], C.shape[0], Rs.shape[1]
     L = stop - start
@@ -200,17 +208,28 @@ def fit_input_response(A: np.ndarray, C: np.ndarray, Rs: np.ndarray, Ys: np.ndar
     forced, free = _state_responses(np.ascontiguousarray(A), np.ascontiguousarray(C), rs, start, stop)
     target = Ys[start:stop].astype(float)
     cols = [free.reshape(L * m, n), np.kron(np.ones((L, 1)), np.eye(m))]
+    fit_d = fit_b and feedthrough
     if fit_b:
         cols.insert(0, forced.reshape(L * m, n * r))
     else:
         target = target - np.einsum("tiac,ac->ti", forced, B)
+        if D is not None:
+            target = target - rs[start:stop] @ np.asarray(D, dtype=float).T
+    if fit_d:
+        cols.append(np.kron(rs[start:stop], np.eye(m)))  # row t: [r_1(t) I_m, ..., r_r(t) I_m]
     Phi = np.hstack(cols)
     scale = np.linalg.norm(Phi, axis=0)
     scale[scale == 0] = 1.0
     sol = np.linalg.lstsq(Phi / scale, target.ravel(), rcond=None)[0] / scale
     k = n * r if fit_b else 0
     B_out = sol[:k].reshape(n, r) if fit_b else np.asarray(B, dtype=float)
-    return B_out, sol[k:k + n], sol[k + n:]
+    if fit_d:
+        D_out = sol[k + n + m:].reshape(r, m).T
+    elif not fit_b and D is not None:
+        D_out = np.asarray(D, dtype=float)
+    else:
+        D_out = np.zeros((m, r))
+    return B_out, sol[k:k + n], sol[k + n:k + n + m], D_out
 
 
 def mode_shares(A: np.ndarray, B: np.ndarray, C: np.ndarray, Rs: np.ndarray, start: int, stop: int,
@@ -285,7 +304,7 @@ def _window_modes(Rs: np.ndarray, Ys: np.ndarray, order: int, hankel_rows: int, 
     Rc = np.ascontiguousarray(Rs - Rs.mean(axis=0))
     Yc = np.ascontiguousarray(Ys - Ys.mean(axis=0))
     fit = batch_fit(Rc, Yc, order, hankel_rows, "cva")
-    B, _, _ = fit_input_response(fit.A, fit.C, Rc, Yc, 0, len(Rc))
+    B, _, _, _ = fit_input_response(fit.A, fit.C, Rc, Yc, 0, len(Rc))
     return mode_shares(fit.A, B, fit.C, Rc, 0, len(Rc), dt)
 
 
@@ -452,6 +471,8 @@ class BatchSubspaceResult:
         As in the recursive result (``simulated_output`` NaN before the validation start).
     feedback, open_loop, feedback_estimated : as in the recursive result (``open_loop`` holds ``modes``).
     warnings : tuple of str
+    D : ndarray, shape (outputs, references), optional
+        The direct term of ``y = C x + D r`` (physical units): fitted with ``feedthrough=True``, else zero.
     """
 
     dt: float
@@ -474,6 +495,7 @@ class BatchSubspaceResult:
     feedback_estimated: bool = False
     info: dict = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    D: np.ndarray | None = None
 
     def to_dict(self, include_arrays: bool = False) -> dict:
         """JSON-ready document; ``time`` and the outputs only with ``include_arrays=True``.
@@ -492,7 +514,7 @@ class BatchSubspaceResult:
             "n_samples": int(self.time.shape[0]), "n_modes": len(self.modes), "modes": self.modes,
             "dropped_modes": self.dropped_modes, "singular_values": self.singular_values[:40],
             "estimation_samples": self.estimation_stop, "validation_start_s": self.validation_start * self.dt,
-            "fit_percent": self.fit_percent, "A": self.A, "B": self.B, "C": self.C,
+            "fit_percent": self.fit_percent, "A": self.A, "B": self.B, "C": self.C, "D": self.D,
             "feedback": self.feedback, "feedback_estimated": self.feedback_estimated,
             "open_loop": self.open_loop, "info": self.info, "warnings": list(self.warnings),
         }
@@ -519,7 +541,7 @@ def _public(md: dict) -> dict:
 
 def batch_subspace(Rs: np.ndarray, Ys: np.ndarray, *, dt: float, order: int, hankel_rows: int,
                    weighting: str, mode_check: bool, v0: int | None, refine: bool = False,
-                   progress: Callable[[float], None] | None = None) -> dict:
+                   feedthrough: bool = False, progress: Callable[[float], None] | None = None) -> dict:
     """The batch estimate on scaled channels (module doc): ``A, B, C`` (scaled units), the modes, the
     dropped modes, the singular values and the scaled simulated output from the validation start.
 
@@ -537,6 +559,8 @@ def batch_subspace(Rs: np.ndarray, Ys: np.ndarray, *, dt: float, order: int, han
         Drop the modes :func:`mode_support` does not support (and refit ``B``).
     refine : bool
         Finish with :func:`refine_output_error` (the poles and ``C`` by output-error least squares).
+    feedthrough : bool
+        Fit a direct term ``D`` (``y = C x + D r``) with ``B`` (else ``D = 0``).
     v0 : int or None
         First validation sample: samples before it estimate the model; None: the whole record estimates
         and is simulated.
@@ -546,7 +570,7 @@ def batch_subspace(Rs: np.ndarray, Ys: np.ndarray, *, dt: float, order: int, han
     Returns
     -------
     dict
-        ``A, B, C, modes, dropped, singular_values, stop, v0, ysim`` (scaled), ``losses`` (the
+        ``A, B, C, D, modes, dropped, singular_values, stop, v0, ysim`` (scaled), ``losses`` (the
         simulation-error loss before and after the refinement, or None).
     """
     N = Rs.shape[0]
@@ -558,7 +582,7 @@ def batch_subspace(Rs: np.ndarray, Ys: np.ndarray, *, dt: float, order: int, han
     if progress is not None:
         progress(0.4)
     A, C = fit.A, fit.C
-    B, _, _ = fit_input_response(A, C, Rc, Yc, 0, stop)
+    B, _, _, D = fit_input_response(A, C, Rc, Yc, 0, stop, feedthrough=feedthrough)
     modes = _summaries(A, B, C, Rc, stop, dt)
     dropped: list[dict] = []
     if mode_check:
@@ -572,12 +596,12 @@ def batch_subspace(Rs: np.ndarray, Ys: np.ndarray, *, dt: float, order: int, han
             dropped = []
         if dropped:
             A, C = keep_modes(A, C, [md["states"] for md in dropped])
-            B, _, _ = fit_input_response(A, C, Rc, Yc, 0, stop)
+            B, _, _, D = fit_input_response(A, C, Rc, Yc, 0, stop, feedthrough=feedthrough)
             modes = mode_support(_summaries(A, B, C, Rc, stop, dt), other, dt)
     losses = None
     if refine:
-        A, C, *losses = refine_output_error(A, C, Rc, Yc, stop)
-        B, _, _ = fit_input_response(A, C, Rc, Yc, 0, stop)
+        A, C, *losses = refine_output_error(A, C, Rc, Yc, stop, feedthrough=feedthrough)
+        B, _, _, D = fit_input_response(A, C, Rc, Yc, 0, stop, feedthrough=feedthrough)
         checked = {round(md["mean_frequency_hz"], 6): md for md in modes}
         modes = _summaries(A, B, C, Rc, stop, dt)
         if mode_check:  # the supported/moved verdicts of the subspace estimate, by the nearest mode
@@ -589,10 +613,11 @@ def batch_subspace(Rs: np.ndarray, Ys: np.ndarray, *, dt: float, order: int, han
         progress(0.8)
     n = A.shape[0]
     L = min(N - v0, max(2 * hankel_rows, 4 * n))
-    _, x0, _ = fit_input_response(A, C, Rc, Yc, v0, v0 + L, fit_b=False, B=B)
+    _, x0, _, _ = fit_input_response(A, C, Rc, Yc, v0, v0 + L, fit_b=False, B=B, D=D)
     ysim = simulate_lti(A, B, C, np.ascontiguousarray(Rc), x0, v0, N) + mu_y
+    ysim[v0:] += Rc[v0:] @ D.T
     ysim[v0:] += (Ys[v0:] - ysim[v0:]).mean(axis=0)
-    return {"A": A, "B": B, "C": C, "modes": [_public(md) for md in modes],
+    return {"A": A, "B": B, "C": C, "D": D, "modes": [_public(md) for md in modes],
             "dropped": [_public(md) for md in dropped], "singular_values": fit.singular_values,
             "stop": stop, "v0": v0, "ysim": ysim, "losses": losses}
 
@@ -632,8 +657,8 @@ def _modal_a(theta: np.ndarray, sizes: list[int]) -> np.ndarray:
 
 
 def refine_output_error(A: np.ndarray, C: np.ndarray, Rs: np.ndarray, Ys: np.ndarray, stop: int,
-                        holdout: float = REFINE_HOLDOUT, max_evaluations: int = 200
-                        ) -> tuple[np.ndarray, np.ndarray, float, float]:
+                        holdout: float = REFINE_HOLDOUT, max_evaluations: int = 200,
+                        feedthrough: bool = False) -> tuple[np.ndarray, np.ndarray, float, float]:
     """Output-error refinement of a subspace estimate: the poles (real modal form) and ``C`` by
     trust-region least squares (``scipy.optimize.least_squares``, poles kept inside the unit circle) on the
     simulation error over the first ``1 - holdout`` of ``[0, stop)``, with ``B``, the initial state and the
@@ -653,6 +678,8 @@ def refine_output_error(A: np.ndarray, C: np.ndarray, Rs: np.ndarray, Ys: np.nda
         Fraction of ``[0, stop)`` held out to accept or refuse the refinement.
     max_evaluations : int
         Bound on the residual evaluations.
+    feedthrough : bool
+        Fit a direct term ``D`` with ``B`` at every step.
 
     Returns
     -------
@@ -673,8 +700,8 @@ def refine_output_error(A: np.ndarray, C: np.ndarray, Rs: np.ndarray, Ys: np.nda
 
     def errors(p: np.ndarray, upto: int) -> np.ndarray:
         Ap, Cp = unpack(p)
-        B, x0, off = fit_input_response(Ap, Cp, Rs, Ys, 0, fit_stop)
-        return simulate_lti(Ap, B, Cp, rs, x0, 0, upto)[:upto] + off - Ys[:upto]
+        B, x0, off, D = fit_input_response(Ap, Cp, Rs, Ys, 0, fit_stop, feedthrough=feedthrough)
+        return simulate_lti(Ap, B, Cp, rs, x0, 0, upto)[:upto] + rs[:upto] @ D.T + off - Ys[:upto]
 
     lo, hi = [], []
     for size in sizes:  # rho in (0, 1), angle in (0, pi); a real pole in (-1, 1)

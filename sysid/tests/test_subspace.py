@@ -591,27 +591,81 @@ def _robot_arm():
     return np.loadtxt(path)
 
 
+# the batch peers on the same splits, 20 block rows (OPENBLAS_NUM_THREADS=1 <venv with sippy-unipi and
+# nfoursid>/bin/python bench/subspace_peers.py --peers): validation fit %, (damped Hz, damping) per mode
+ROBOT_ARM_PEERS = {
+    "sippy_N4SID": (94.7, [(0.05813, 0.00637), (0.1268, 0.0044), (0.4538, 0.0348)]),
+    "sippy_MOESP": (87.2, [(0.05786, 0.0100), (0.1269, 0.00502), (0.4427, 0.0642)]),
+    "sippy_CVA": (90.0, [(0.05793, 0.0179), (0.1268, 0.0046), (0.4363, 0.0594)]),
+    "nfoursid": (94.8, [(0.05812, 0.00651), (0.1268, 0.00445), (0.4538, 0.0348)]),
+}
+CD_PLAYER_PEERS = {"sippy_N4SID": (67.3, 77.7), "nfoursid": (66.3, 78.4)}  # MOESP and CVA diverge
+
+
+def _peer_spread(mode: int, what: int) -> tuple[float, float]:
+    values = [modes[mode][what] for _, modes in ROBOT_ARM_PEERS.values()]
+    return min(values), max(values)
+
+
 def test_batch_mode_on_robot_arm_meets_the_batch_peers():
-    # DaISy robot_arm, estimation 0:600, validation 600:1024, order 6, 20 block rows
-    # (bench/subspace_peers.py):
-    # SIPPY N4SID 94.7 %, MOESP 87.2 %, CVA 90.0 %, nfoursid 94.8 %; the recursive tracker's final
-    # realisation (forgetting 1) 82.9 %
+    # DaISy robot_arm, estimation 0:600, validation 600:1024, order 6, 20 block rows, the defaults (CVA,
+    # mode check, feedthrough): 96.3 % (92.6 % without the direct term), above every peer; the
+    # recursive tracker's final realisation (forgetting 1) 82.9 %
     ra = _robot_arm()
     res = closed_loop_subspace(ra[:, 0], ra[:, 1], dt=1.0, order=6, hankel_rows=20, mode="batch",
                                validation_start=600.0)
-    assert res.fit_percent[0] >= 90.0, res.fit_percent
-    f = sorted(m["mean_frequency_hz"] for m in res.modes)
-    assert f[0] == pytest.approx(0.0581, abs=5e-4) and f[1] == pytest.approx(0.1268, abs=5e-4)
+    assert res.fit_percent[0] >= max(fit for fit, _ in ROBOT_ARM_PEERS.values()) + 1, res.fit_percent
+    assert res.D.shape == (1, 1) and abs(res.D[0, 0]) > 0  # torque -> acceleration: a direct term
+    got = sorted((m["mean_frequency_hz"], m["mean_damping_ratio"]) for m in res.modes)
+    assert len(got) == 2  # the peers' third mode (0.44-0.45 Hz) comes out as two real poles here
+    for k in (0, 1):  # frequencies within the peers' spread, widened by 0.2 %
+        lo, hi = _peer_spread(k, 0)
+        assert 0.998 * lo <= got[k][0] <= 1.002 * hi, (k, got)
+    lo, hi = _peer_spread(1, 1)
+    assert lo <= got[1][1] <= hi, got  # mode 2's damping 0.0047 in 0.0044-0.0050
+
+
+@pytest.mark.xfail(strict=True, reason="robot_arm mode 1's damping 0.0028 (refine without feedthrough "
+                   "0.0057) against the peers' 0.0064-0.018: the data do not pin it down (0.0012-0.0057 on "
+                   "segments, validation fit within 0.4 points over 0.002-0.010; docs/subspace.md)")
+def test_robot_arm_mode1_damping_within_the_peers_spread():
+    ra = _robot_arm()
+    res = closed_loop_subspace(ra[:, 0], ra[:, 1], dt=1.0, order=6, hankel_rows=20, mode="batch",
+                               validation_start=600.0)
+    z1 = min(res.modes, key=lambda m: m["mean_frequency_hz"])["mean_damping_ratio"]
+    lo, hi = _peer_spread(0, 1)
+    assert lo <= z1 <= hi, z1
+
+
+def test_batch_feedthrough_on_the_cd_player_arm_beats_n4sid():
+    # DaISy CD player arm (2 x 2), estimation 0:1024, validation 1024:2048, n = 4, M = 20: 69.5 / 78.6 %
+    # with the direct term (default), 64.3 / 74.3 % without; refine=True 72.4 / 83.3 %
+    path = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "daisy",
+                        "CD_player_arm.dat")
+    if not os.path.exists(path):
+        pytest.skip("DaISy CD_player_arm not available")
+    cd = np.loadtxt(path)
+    kw = {"dt": 1.0, "order": 4, "hankel_rows": 20, "mode": "batch", "validation_start": 1024.0}
+    res = closed_loop_subspace(cd[:, :2], cd[:, 2:], **kw)
+    best = np.max([fits for fits in CD_PLAYER_PEERS.values()], axis=0)
+    assert np.all(res.fit_percent >= best), (res.fit_percent, best)
+    assert res.D.shape == (2, 2) and np.abs(res.D).max() > 0.1 * np.abs(res.C @ res.B).max()
+    plain = closed_loop_subspace(cd[:, :2], cd[:, 2:], feedthrough=False, **kw)
+    assert np.all(plain.D == 0) and np.all(plain.fit_percent < best), plain.fit_percent
+    refined = closed_loop_subspace(cd[:, :2], cd[:, 2:], refine=True, **kw)
+    assert np.all(refined.fit_percent >= res.fit_percent + 2), refined.fit_percent
 
 
 def test_batch_refinement_lowers_the_output_error_on_robot_arm():
-    # output-error refinement of the poles and C (held-out acceptance): robot_arm validation fit 92.6 ->
-    # 96.5 % (SIPPY N4SID 94.7, nfoursid 94.8), mode-1 damping 0.0028 -> 0.0057 (peers 0.0064-0.018)
+    # output-error refinement of the poles and C (held-out acceptance), without the direct term: robot_arm
+    # validation fit 92.6 -> 96.5 % (SIPPY N4SID 94.7, nfoursid 94.8), mode-1 damping 0.0028 -> 0.0057
+    # (peers 0.0064-0.018). With the direct term (default) the refinement is refused there (the held-out
+    # error does not fall; 96.3 % either way)
     ra = _robot_arm()
-    plain = closed_loop_subspace(ra[:, 0], ra[:, 1], dt=1.0, order=6, hankel_rows=20, mode="batch",
-                                 validation_start=600.0)
-    res = closed_loop_subspace(ra[:, 0], ra[:, 1], dt=1.0, order=6, hankel_rows=20, mode="batch",
-                               validation_start=600.0, refine=True)
+    kw = {"dt": 1.0, "order": 6, "hankel_rows": 20, "mode": "batch", "validation_start": 600.0,
+          "feedthrough": False}
+    plain = closed_loop_subspace(ra[:, 0], ra[:, 1], **kw)
+    res = closed_loop_subspace(ra[:, 0], ra[:, 1], refine=True, **kw)
     loss = res.info["output_error_loss"]
     assert plain.info["output_error_loss"] is None and loss["refined"] < loss["subspace"]
     assert res.fit_percent[0] >= 95.0 and res.fit_percent[0] > plain.fit_percent[0] + 2, res.fit_percent
