@@ -251,3 +251,26 @@ def test_a_batch_callback_url_goes_to_each_job_without_its_own(hook_stack: Stack
                        "callback_url")
     assert sorted(d["id"] for d in batch_hook.bodies()) == sorted(j["id"] for j in jobs[:2])
     assert [d["id"] for d in own_hook.bodies()] == [jobs[2]["id"]]
+
+
+def test_the_client_and_the_cli_read_and_rotate_the_secret(hook_stack: Stack):
+    import subprocess
+    import sys
+
+    def cli(*args: str) -> str:
+        out = subprocess.run(
+            [sys.executable, "-m", "sysid_client.cli", "--url", hook_stack.url, "--api-key", KEYS["beta"],
+             *args],
+            capture_output=True, text=True, timeout=60, check=True,
+        )
+        return out.stdout.strip()
+
+    with Client(hook_stack.url, api_key=KEYS["beta"]) as c:
+        current = c.webhook_secret()
+        assert current["tenant"] == "beta" and cli("webhook-secret") == current["secret"]
+        rotated = json.loads(cli("--json", "webhook-secret", "--rotate"))
+        assert rotated["tenant"] == "beta" and rotated["secret"] != current["secret"]
+        assert c.webhook_secret() == rotated
+        again = c.webhook_secret(rotate=True)
+        assert again["secret"] not in (current["secret"], rotated["secret"])
+        assert cli("webhook-secret") == again["secret"]

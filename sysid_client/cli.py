@@ -230,6 +230,12 @@ def cmd_kinds(client: Client, args: argparse.Namespace, out: Output) -> int:
     return EXIT_OK
 
 
+def cmd_webhook_secret(client: Client, args: argparse.Namespace, out: Output) -> int:
+    secret = client.webhook_secret(rotate=args.rotate)
+    out.emit(secret, secret["secret"])  # the secret alone: SECRET=$(sysid webhook-secret)
+    return EXIT_OK
+
+
 def cmd_batch(client: Client, args: argparse.Namespace, out: Output) -> int:
     from sysid_client.batch import load_manifest, run_manifest
 
@@ -327,6 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
     command("cancel", cmd_cancel, "cancel a queued or running job").add_argument("job_id")
     command("delete", cmd_delete, "delete jobs (job_…) and records (rec_…)").add_argument("ids", nargs="+")
     command("kinds", cmd_kinds, "the job kinds and what they do")
+    sp = command("webhook-secret", cmd_webhook_secret, "this tenant's webhook secret (the signatures' key)")
+    sp.add_argument("--rotate", action="store_true", help="replace it with a new one first")
 
     sp = command("batch", cmd_batch, "upload the records and submit the jobs of a manifest (idempotent)")
     sp.add_argument(

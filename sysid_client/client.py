@@ -387,6 +387,18 @@ class Client:
     def kinds(self) -> list[dict[str, Any]]:
         return self._json("GET", "/v1/kinds")
 
+    # -- webhooks ----------------------------------------------------------------------------------
+
+    def webhook_secret(self, *, rotate: bool = False) -> dict[str, Any]:
+        """This tenant's webhook secret: ``{tenant, secret, created_at, source}``.
+
+        ``rotate=True`` replaces it first (``POST /v1/webhooks/secret/rotate``): deliveries from then on
+        are signed with the new one.
+        """
+        if rotate:
+            return self._json("POST", "/v1/webhooks/secret/rotate", retry=True)
+        return self._json("GET", "/v1/webhooks/secret")
+
     # -- helpers -----------------------------------------------------------------------------------
 
     def _pages(self, path: str, params: dict[str, Any]) -> Iterator[dict[str, Any]]:
