@@ -99,7 +99,7 @@ def parse_arrow(
                 ns = arr.cast(pa.timestamp("ns") if pa.types.is_timestamp(typ) else pa.duration("ns"))
                 time = ns.cast(pa.int64()).to_numpy().astype(np.float64) * 1e-9
             else:
-                time = arr.to_numpy().astype(np.float64)
+                time = arr.to_numpy().astype(np.float64, copy=False)
             continue
         if wanted is not None and col not in wanted:
             continue
@@ -109,7 +109,7 @@ def parse_arrow(
             raise IngestError(
                 f"column {col!r} has {arr.null_count} null values; select the others with ?columns="
             )
-        channels[col] = arr.to_numpy().astype(np.float64)
+        channels[col] = arr.to_numpy().astype(np.float64, copy=False)
     if time is not None and dt is not None:
         raise IngestError(f"the table has a time column ({time_name!r}) and ?dt= was given; give one of them")
     return RawRecord(

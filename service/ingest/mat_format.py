@@ -145,7 +145,7 @@ def _flatten(name: str, value: Any, out: dict[str, np.ndarray], scalars: dict[st
     if arr.size == 1:
         scalars[name] = float(arr.reshape(-1)[0])
     elif arr.ndim == 1 or (arr.ndim == 2 and min(arr.shape) == 1):
-        out[name] = arr.reshape(-1).astype(np.float64)
+        out[name] = arr.reshape(-1).astype(np.float64, copy=False)
     elif arr.ndim == 2:
         cols = arr if arr.shape[0] >= arr.shape[1] else arr.T
         for j in range(cols.shape[1]):

@@ -17,6 +17,7 @@ a small file that expands without bound is refused (413) before its memory is sp
 
 from __future__ import annotations
 
+from array import array
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -216,23 +217,52 @@ def _stamp_ns(value: Any) -> int | None:
 
 
 class _Topic:
-    """One topic's messages: times (ns) and payloads, decoded at the end."""
+    """One topic's messages: times (ns) and payloads, decoded at the end.
+
+    The times are kept as unsigned 64-bit arrays and the payloads back to back in one buffer with their
+    end offsets (a JSON topic's each followed by a comma, so a batch is one slice of the buffer): a list
+    of a million ``bytes`` and Python ints is several times the payloads themselves.
+    """
 
     def __init__(self, topic: str, decoder: Callable[[bytes], Any] | None) -> None:
         self.topic = topic
         self.decoder = decoder
-        self.log_times: list[int] = []
-        self.publish_times: list[int] = []
-        self.datas: list[bytes] = []
+        self.log_times = array("Q")
+        self.publish_times = array("Q")
+        self._payloads = bytearray()
+        self._ends = array("Q")
+
+    def __len__(self) -> int:
+        return len(self._ends)
+
+    def add(self, log_time: int, publish_time: int, data: bytes) -> None:
+        self.log_times.append(log_time)
+        self.publish_times.append(publish_time)
+        self._payloads += data
+        if self.decoder is None:
+            self._payloads += b","
+        self._ends.append(len(self._payloads))
+
+    def _start(self, i: int) -> int:
+        return self._ends[i - 1] if i else 0
+
+    def payloads(self, lo: int, hi: int) -> list[bytes]:
+        """Messages ``lo`` to ``hi`` as they are in the file."""
+        cut = 1 if self.decoder is None else 0
+        return [bytes(self._payloads[self._start(i) : self._ends[i] - cut]) for i in range(lo, hi)]
 
     def decode(self, lo: int, hi: int) -> list[Any]:
-        """Messages ``lo`` to ``hi`` decoded; their payloads are released."""
-        datas = self.datas[lo:hi]
-        self.datas[lo:hi] = [b""] * len(datas)
+        """Messages ``lo`` to ``hi`` decoded."""
         if self.decoder is None:
-            return _decode_json(self.topic, datas, lo)
+            try:  # one C-level parse for the whole batch
+                out = orjson.loads(b"[" + self._payloads[self._start(lo) : self._ends[hi - 1] - 1] + b"]")
+            except orjson.JSONDecodeError:
+                out = None
+            if out is not None and len(out) == hi - lo:
+                return out
+            return _decode_json(self.topic, self.payloads(lo, hi), lo)
         out = []
-        for i, d in enumerate(datas, start=lo):
+        for i, d in enumerate(self.payloads(lo, hi), start=lo):
             try:
                 out.append(self.decoder(d))
             except Exception as exc:  # noqa: BLE001 - any decoder failure is a corrupt message
@@ -277,7 +307,7 @@ def _series(t: _Topic, fields: list[str] | None, time_source: str) -> Series | N
     The messages are decoded in batches of ``_BATCH`` (their field paths from the first message), so the
     decoded objects of only one batch are alive at a time.
     """
-    n = len(t.datas)
+    n = len(t)
     first = t.decode(0, 1)
     paths: list[tuple[str, Path]] = []
     if not isinstance(first[0], (str, bytes, bool, int, float)) and first[0] is not None:
@@ -399,10 +429,8 @@ def parse_mcap(
                             t = by_topic[ch.topic] = _Topic(ch.topic, _decoder(ch, schemas.get(ch.schema_id)))
                     by_channel[rec.channel_id] = t
                 if t is not None:
-                    t.log_times.append(rec.log_time)
-                    t.publish_times.append(rec.publish_time)
-                    t.datas.append(rec.data)
-                    if len(t.datas) > limits.max_samples:
+                    t.add(rec.log_time, rec.publish_time, rec.data)
+                    if len(t) > limits.max_samples:
                         raise _too_large(
                             f"topic {t.topic!r} has more than {limits.max_samples} messages, the limit of "
                             "samples (SYSID_MAX_SAMPLES)"

@@ -117,7 +117,7 @@ def parse_mdf(
                 raise IngestError(
                     f"the MDF file has several signals named {sig.name!r}; select with ?columns="
                 )
-            group[1][sig.name] = samples.astype(np.float64)
+            group[1][sig.name] = samples.astype(np.float64, copy=False)
             if sig.unit:
                 units[sig.name] = str(sig.unit)
     except IngestError:

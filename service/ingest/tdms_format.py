@@ -63,7 +63,7 @@ def _read_channels(
             data = np.asarray(ch[:])
             if data.dtype.kind not in "fiu" or data.size == 0:
                 continue
-            channels[key] = data.astype(np.float64)
+            channels[key] = data.astype(np.float64, copy=False)
             props = ch.properties
             if "wf_increment" in props:
                 increments[key] = float(props["wf_increment"])
