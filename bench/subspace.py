@@ -140,24 +140,39 @@ def routes() -> None:
     subspace.run_loop = every_sample
     closed_loop_subspace(r2000, y2000, dt=rec.dt, order=4, hankel_rows=10, b_route="markov")
     subspace.run_loop = run_loop
-    print("B routes, per-sample cost of the whole call (us CPU, best of 5; wall in brackets), arm, "
-          "4 outputs, 2 references, order 4; markov_b alone (us a call) on a 4- and a 2-output basis:")
+    rounds = 9
+    print(f"B routes, per-sample cost of the whole call (us CPU, fastest of {rounds} rounds that time every "
+          f"configuration in turn; wall of that call in brackets), arm, 4 outputs, 2 references, order 4; "
+          f"markov_b alone (us a call) on a 4- and a 2-output basis:")
     print(f"{'M':>3} {'refresh':>7} {'direct us':>16} {'markov us':>16} {'markov/direct':>14} "
           f"{'markov, solve every sample':>27} {'markov_b m=4':>13} {'markov_b m=2':>13}")
-    cost = {}
+    configs = [(M, key, route, exact) for M in (10, 20, 30)
+               for key, route, exact in (("direct", "direct", False), ("markov", "markov", False),
+                                         ("exact", "markov", True))]
     rng = np.random.default_rng(0)
+    alone = {}  # markov_b alone: random basis and G, 4 and 2 outputs, 2 references, order 4
     for M in (10, 20, 30):
-        t, w = {}, {}
-        for key, route, exact in (("direct", "direct", False), ("markov", "markov", False),
-                                  ("exact", "markov", True)):
-            t[key], w[key] = (v / N * 1e6 for v in best_cpu(lambda route=route, M=M, exact=exact: call(
-                route, M, exact), 5))
         for m in (4, 2):
-            W, G = rng.standard_normal((m * M, 4)), rng.standard_normal((m * M, 2 * M + 1))
-            B = np.zeros((4, 2))
-            b_steps(W, G, m, 2, M, B, 10)
-            t[f"alone{m}"] = best_cpu(lambda W=W, G=G, B=B, M=M, m=m: b_steps(W, G, m, 2, M, B, 2000), 5)[0] \
-                / 2000 * 1e6
+            alone[M, m] = (rng.standard_normal((m * M, 4)), rng.standard_normal((m * M, 2 * M + 1)),
+                           np.zeros((4, 2)))
+            b_steps(*alone[M, m][:2], m, 2, M, alone[M, m][2], 10)
+    cpu = {(M, key): np.inf for M, key, _, _ in configs} | {(M, f"alone{m}"): np.inf for M, m in alone}
+    wall = dict(cpu)
+    k_alone = 1000
+    for _ in range(rounds):  # interleaved: a burst of other load hits one round, not one configuration
+        for M, key, route, exact in configs:
+            c, w = best_cpu(lambda route=route, M=M, exact=exact: call(route, M, exact), 1)
+            if c < cpu[M, key]:
+                cpu[M, key], wall[M, key] = c, w
+        for (M, m), (W, G, B) in alone.items():
+            c = best_cpu(lambda W=W, G=G, B=B, M=M, m=m: b_steps(W, G, m, 2, M, B, k_alone), 1)[0]
+            cpu[M, f"alone{m}"] = min(cpu[M, f"alone{m}"], c)
+    cost = {}
+    for M in (10, 20, 30):
+        t = {key: cpu[M, key] / N * 1e6 for key in ("direct", "markov", "exact")}
+        w = {key: wall[M, key] / N * 1e6 for key in ("direct", "markov", "exact")}
+        for m in (4, 2):
+            t[f"alone{m}"] = cpu[M, f"alone{m}"] / k_alone * 1e6
         cost[M] = t
         print(f"{M:>3} {markov_refresh(M):>7} {t['direct']:>7.2f} ({w['direct']:>6.2f}) "
               f"{t['markov']:>7.2f} ({w['markov']:>6.2f}) {t['markov'] / t['direct']:>14.2f} "
@@ -167,6 +182,9 @@ def routes() -> None:
           f"solving every sample {cost[30]['exact'] / cost[10]['exact']:.2f}x, markov_b alone "
           f"{cost[30]['alone4'] / cost[10]['alone4']:.2f}x); direct route "
           f"{cost[30]['direct'] / cost[10]['direct']:.2f}x")
+    api20 = cpu[20, "direct"]
+    print(f"10^4 samples at M=20 (API, direct route, the main table's call): {api20:.3f} s CPU "
+          f"({'met' if api20 <= 0.15 else 'NOT met'} <= 0.15 s)")
 
 
 def storage() -> None:
