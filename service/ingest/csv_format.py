@@ -31,7 +31,6 @@ _COMMENTS = ("#", "%")
 _SNIFF_BYTES = 64 * 1024
 _SNIFF_LINES = 50
 _BLOCK_ROWS = 1 << 17
-_ARROW_THREADS = True
 _LINE_END = re.compile(r"\r\n|\r|\n")
 _LINE_END_BYTES = re.compile(rb"\r\n|\r|\n")
 _DECIMAL_COMMA = re.compile(r"^\s*[-+]?(\d+,\d*|,\d+)([eE][-+]?\d+)?\s*$")
@@ -349,7 +348,7 @@ def _arrow_numbers(source: _Source, head_text: str, layout: Layout) -> np.ndarra
     try:
         reader = pc.open_csv(
             source.stream_from(offset),
-            read_options=pc.ReadOptions(column_names=names, use_threads=_ARROW_THREADS, block_size=1 << 20),
+            read_options=pc.ReadOptions(column_names=names, use_threads=True, block_size=1 << 20),
             parse_options=pc.ParseOptions(
                 delimiter=layout.delimiter, quote_char='"', ignore_empty_lines=True
             ),

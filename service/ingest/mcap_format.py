@@ -338,6 +338,8 @@ def _series(t: _Topic, fields: list[str] | None, time_source: str) -> Series | N
             cols[name][lo:hi] = _column([_get(m, path) for m in msgs], name, t.topic, lo)
         if time_path is not None:
             times[lo:hi] = _stamps(msgs, time_path, lo, t.topic, time_source)
+    if n < 2 or bool((times[1:] >= times[:-1]).all()):
+        return times, cols  # already in time order (the usual case): no sorted copies
     order = np.argsort(times, kind="stable")
     return times[order], {k: v[order] for k, v in cols.items()}
 
