@@ -311,6 +311,10 @@ def main() -> int:
         clients_ms = (time.process_time() - clients0) / args.jobs * 1e3
         cpu = {k: (cpu_seconds(p) - cpu0[k]) / args.jobs * 1e3 for k, p in procs.items()}
         loaded = np.array(under_load) * 1e3
+        # the in-process job again, with the service idle: on a shared machine its CPU time drifts with
+        # the load; the mean of the two is what the service's figures are compared with
+        job_cpu_before = job_cpu_ms
+        job_cpu_ms = (job_cpu_ms + baseline_ms(u, y)[2]) / 2
 
         print(f"order_sweep, {args.samples} samples, max_order {PARAMS['max_order']}; {args.workers} workers")
         print(f"  in-process, sysid.order_sweep:              {lib_ms:7.1f} ms")
@@ -331,7 +335,13 @@ def main() -> int:
             "  CPU ms per job in the throughput run: "
             + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items())
             + f"; total {total:.1f} = {total / job_cpu_ms:.2f}x the in-process job's {job_cpu_ms:.1f}"
+            f" (CPU, mean of {job_cpu_before:.1f} before and {2 * job_cpu_ms - job_cpu_before:.1f} after)"
             f" -> at most {2e3 / total:.0f} jobs/s on 2 cores of their own",
+            flush=True,
+        )
+        print(
+            f"  service overhead beyond the job, CPU ms per job: workers {cpu['workers'] - job_cpu_ms:.1f}, "
+            f"API {cpu['api']:.1f}, broker {cpu['broker']:.1f}",
             flush=True,
         )
         print(

@@ -46,16 +46,24 @@ def connection(settings: Settings | None = None) -> redis.Redis:
 def forget_connections() -> None:
     """Drop the shared clients (in a forked child, so it never uses its parent's sockets)."""
     _connection.cache_clear()
+    _shared_queue.cache_clear()
 
 
 def queue(settings: Settings | None = None, conn: redis.Redis | None = None) -> Queue:
     settings = settings or get_settings()
+    if conn is None:  # on the shared client: one Queue object per broker and queue (made once)
+        return _shared_queue(redis_url(settings), settings.queue_name, settings.job_timeout_s)
     return Queue(
         settings.queue_name,
-        connection=conn or connection(settings),
+        connection=conn,
         serializer=JSONSerializer,
         default_timeout=settings.job_timeout_s,
     )
+
+
+@lru_cache(maxsize=8)
+def _shared_queue(url: str, name: str, timeout_s: int) -> Queue:
+    return Queue(name, connection=_connection(url), serializer=JSONSerializer, default_timeout=timeout_s)
 
 
 def rq_id(job_id: str, attempt: int) -> str:
@@ -65,8 +73,8 @@ def rq_id(job_id: str, attempt: int) -> str:
 def enqueue(job_id: str, attempt: int, settings: Settings | None = None, *, at_front: bool = False) -> str:
     """Put attempt ``attempt`` of job ``job_id`` on the queue; returns the RQ job id."""
     settings = settings or get_settings()
-    conn = connection(settings)
-    q = queue(settings, conn)
+    q = queue(settings)
+    conn = q.connection
     rid = rq_id(job_id, attempt)
     with conn.pipeline() as pipe:
         q.enqueue(

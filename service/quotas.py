@@ -83,11 +83,12 @@ def _too_many(detail: str, retry_after_s: float, slug: str, **ext: object) -> Pr
 
 
 def _stores_a_record(request: Request) -> bool:
-    path = request.url.path
+    path = request.scope["path"]  # (not request.url: building it costs more than the whole check)
     if request.method == "POST" and path in _STORES:
         return True
-    store = request.query_params.get("store", "").lower()
-    return path == "/v1/signals/prbs" and store in ("true", "1", "yes", "on")
+    if path != "/v1/signals/prbs":
+        return False
+    return request.query_params.get("store", "").lower() in ("true", "1", "yes", "on")
 
 
 async def enforce(request: Request, principal: PrincipalDep) -> None:
@@ -122,7 +123,7 @@ async def enforce(request: Request, principal: PrincipalDep) -> None:
                     "quota-exceeded",
                     quota=setting,
                 )
-    elif request.method == "POST" and request.url.path in _SUBMITS:
+    elif request.method == "POST" and request.scope["path"] in _SUBMITS:
         if settings.quota_active_jobs:
             active = index.active_jobs(principal.tenant)
             if active >= settings.quota_active_jobs:

@@ -53,7 +53,6 @@ import numpy as np
 import orjson
 
 from service.index import Key, ListingIndex
-from service.jobs import TERMINAL
 
 OUTCOME = "outcome.zip"
 
@@ -293,12 +292,14 @@ class Storage:
             doc = read_json(d / "job.json")
         except json.JSONDecodeError:
             doc = None
-        if doc is None or doc.get("status") not in TERMINAL:
+        # a bundle exists only for a job that succeeded: job.json may still say running (a crash lost its
+        # rewrite, or the worker has not rewritten it yet), never queued
+        if doc is None or doc.get("status") == "running":
             with (
                 contextlib.suppress(FileNotFoundError, KeyError, zipfile.BadZipFile),
                 zipfile.ZipFile(d / OUTCOME) as z,
             ):
-                return json.loads(z.read("job.json"))
+                return orjson.loads(z.read("job.json"))
         if doc is None:
             raise NotFound(job_id)
         return doc
