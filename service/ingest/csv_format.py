@@ -2,11 +2,14 @@
 
 The layout is sniffed from the first lines: comment lines (``#`` or ``%``), the delimiter (``;``, ``,``,
 tab or runs of whitespace), a decimal comma (with ``;``), and whether the first row is a header of names
-(else the channels are ``c0, c1, ...`` or the client's ``names``). The numbers are parsed by pandas' C
-parser. After the parse: empty trailing columns (a trailing delimiter) are dropped; a column with a value
-only in its first data row (the benchmark files' ``fs``, ``Ts``, overload flags) is metadata, and a
-sample-rate or time-step name (``fs``, ``Ts``, ``dt``) sets ``dt``; any other column with empty cells is
-refused, naming it, unless the client selects the others (``columns``).
+(else the channels are ``c0, c1, ...`` or the client's ``names``). The numbers are parsed by pyarrow's
+streaming CSV reader where it can (a one-character delimiter, no comment lines or NaN literals; a
+streamed body while it arrives, ``parse_csv_stream``), else by pandas' C parser, which gives the same
+numbers and the messages that name a line. After the parse: empty trailing columns (a trailing
+delimiter) are dropped; a column with a value only in its first data row (the benchmark files' ``fs``,
+``Ts``, overload flags) is metadata, and a sample-rate or time-step name (``fs``, ``Ts``, ``dt``) sets
+``dt``; any other column with empty cells is refused, naming it, unless the client selects the others
+(``columns``).
 """
 
 from __future__ import annotations
