@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS := 1
 export OMP_NUM_THREADS := 1
 
-.PHONY: install browser lint test test-unit test-api run bench openapi demo
+.PHONY: install browser lint test test-unit test-api test-slow run bench openapi demo
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -32,9 +32,13 @@ test-unit: install
 test-api: install
 	$(PY) -m pytest -q api_tests
 
-# Everything: lint, unit tests and API tests.
+# Everything but the slow sweeps: lint, unit tests and API tests (pyproject: addopts = -m "not slow").
 test: lint
 	$(PY) -m pytest -q
+
+# The full accuracy sweeps marked @pytest.mark.slow (their representative subsets run in `make test`).
+test-slow: install
+	$(PY) -m pytest -q -m slow
 
 # The whole stack on one machine; honours SYSID_PORT, SYSID_WORKERS, SYSID_DATA_DIR, REDIS_URL. Ctrl-C stops it.
 run: install

@@ -17,7 +17,10 @@ def _window_codes(s: np.ndarray, bits: int) -> np.ndarray:
     return code
 
 
-@pytest.mark.parametrize("bits", range(3, 25))
+# 23 and 24 bits (8 and 17 M samples, ~11 s) are slow (`make test-slow`); 3..22 bits run in the suite
+@pytest.mark.parametrize(
+    "bits", [*range(3, 23), *(pytest.param(b, marks=pytest.mark.slow) for b in (23, 24))]
+)
 def test_mls_is_maximal_length(bits):
     s = mls_bits(bits)
     Np = 2**bits - 1

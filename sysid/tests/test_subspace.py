@@ -1,7 +1,7 @@
 """Closed-loop recursive subspace identification (issue 6, paper 002).
 
-The full 20-trial acceptance run of the two-link arm (three settings, ARM_SETTINGS) runs by default
-(about 45 s); ``SYSID_QUICK=1`` skips it while developing.
+The full 20-trial acceptance run of the two-link arm (three settings, ARM_SETTINGS, about 2 min) is
+marked slow (``make test-slow``); ``make test`` runs 3 trials of one cell of each setting.
 """
 
 from __future__ import annotations
@@ -216,11 +216,15 @@ def test_trend_tracker_on_the_arm():
     assert mean[2] <= paper[2] / 5 and mean[3] <= paper[3] / 5, mean
 
 
-@pytest.mark.parametrize("snr", [None, 30])
-def test_two_link_arm_reduced(snr):
-    _check_arm(snr, 3)
+@pytest.mark.parametrize(
+    ("snr", "setting"), [(None, "api"), (30, "api"), (50, "trend_tuned"), (100, "trend")]
+)
+def test_two_link_arm_reduced(snr, setting):
+    # 3 trials of a cell of each setting: the fast subset of the acceptance table in `make test`
+    _check_arm(snr, 3, setting)
 
 
+@pytest.mark.slow  # every cell, 20 trials: `make test-slow`
 @pytest.mark.skipif(bool(os.environ.get("SYSID_QUICK")), reason="full 20-trial acceptance run (SYSID_QUICK)")
 @pytest.mark.parametrize("setting", list(ARM_SETTINGS))
 @pytest.mark.parametrize("snr", [None, 100, 50, 30])
