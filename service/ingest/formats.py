@@ -5,6 +5,7 @@ from __future__ import annotations
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import IO
 
 from service.ingest import IngestError, Limits, RawRecord, Record, finalize
 from service.ingest.stream import BodyFeed
@@ -186,6 +187,20 @@ class UnknownFormatError(Exception):
     """The upload is in none of the record formats (answered 415)."""
 
 
+def _spooled(feed: BodyFeed, spool_dir: str | None) -> IO[bytes]:
+    """The rest of the body written to a temporary file (removed when closed), positioned at its start."""
+    spool = tempfile.TemporaryFile(dir=spool_dir)  # noqa: SIM115 - the caller's context manager closes it
+    try:
+        block = bytearray(1 << 20)
+        while k := feed.readinto(block):
+            spool.write(memoryview(block)[:k])
+        spool.seek(0)
+    except BaseException:
+        spool.close()
+        raise
+    return spool
+
+
 def parse_stream(
     ctype: str,
     feed: BodyFeed,
@@ -197,7 +212,8 @@ def parse_stream(
 
     The format is found from the content type and the first bytes. Tables are parsed while the body
     arrives (``parse_csv_stream``); JSON is spooled to a file and read from there in passes that never
-    hold the whole text (``parse_json_file``); the other formats read it whole first.
+    hold the whole text (``parse_json_file``); MCAP is spooled too and read from the file record by record
+    (``parse_mcap``); the other formats read it whole first.
 
     Raises
     ------
@@ -229,13 +245,13 @@ def parse_stream(
         elif fmt.name == "json":
             from service.ingest.json_format import parse_json_file
 
-            with tempfile.TemporaryFile(dir=spool_dir) as spool:
-                block = bytearray(1 << 20)
-                while k := feed.readinto(block):
-                    spool.write(memoryview(block)[:k])
+            with _spooled(feed, spool_dir) as spool:
                 raw = parse_json_file(spool)
             if options.name and not raw.name:
                 raw.name = options.name
+        elif fmt.name == "mcap":  # read from the spool record by record, never held whole
+            with _spooled(feed, spool_dir) as spool:
+                return parse_record(fmt, spool, options, limits)  # type: ignore[arg-type]
         else:
             return parse_record(fmt, feed.read_all(), options, limits)
         if options.resample not in (None, "linear"):

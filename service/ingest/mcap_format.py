@@ -13,13 +13,17 @@ step (or the client's ``dt``).
 
 Compressed chunks are decompressed here, each bounded by what is left of ``max_decompressed_bytes``, so
 a small file that expands without bound is refused (413) before its memory is spent.
+
+Each chunk's messages are decoded into their topic's columns before the next chunk is read, so no
+decompressed payload outlives its chunk; the file itself may be passed as a binary file (the upload's
+spool), read record by record.
 """
 
 from __future__ import annotations
 
 from array import array
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import orjson
@@ -30,7 +34,7 @@ from service.ingest.grid import Series, on_common_grid
 Path = tuple[str | int, ...]
 _NUMBER = (int, float)
 TIME_SOURCES = ("log_time", "publish_time")
-_BATCH = 20_000  # messages decoded at once
+_BATCH = 20_000  # messages decoded at once (at most)
 
 
 def _too_large(what: str) -> IngestError:
@@ -64,19 +68,38 @@ def _decompress(chunk: Any, budget: int) -> bytes:
     return out
 
 
-def _records(body: bytes, budget: int) -> Iterator[Any]:
-    """The file's records with chunks opened (``budget``: decompressed bytes allowed in all)."""
+def _records(stream: BinaryIO, budget: int) -> Iterator[Any]:
+    """The file's records with chunks opened, ``None`` after each chunk's messages (``budget``:
+    decompressed bytes allowed in all).
+
+    A failure of the reader (not of the caller's handling of a record) is an ``IngestError``.
+    """
     from mcap.records import Chunk
     from mcap.stream_reader import StreamReader, breakup_chunk
 
-    for rec in StreamReader(open_bytes(body), skip_magic=False, emit_chunks=True).records:
+    records = StreamReader(stream, skip_magic=False, emit_chunks=True).records
+    while True:
+        try:
+            rec = next(records)
+            if isinstance(rec, Chunk):
+                rec.data = _decompress(rec, budget)
+                rec.compression = ""
+                budget -= len(rec.data)
+                opened = breakup_chunk(rec)
+                rec.data = b""  # the decompressed payload does not outlive its chunk
+            else:
+                opened = [rec]
+        except StopIteration:
+            return
+        except IngestError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - any reader failure = unreadable file
+            raise IngestError(
+                f"the MCAP file could not be read (truncated or corrupt?): {type(exc).__name__}: {exc}"
+            ) from None
+        yield from opened
         if isinstance(rec, Chunk):
-            rec.data = _decompress(rec, budget)
-            rec.compression = ""
-            budget -= len(rec.data)
-            yield from breakup_chunk(rec)
-        else:
-            yield rec
+            yield None
 
 
 def _decoder(channel: Any, schema: Any) -> Callable[[bytes], Any] | None:
@@ -217,27 +240,44 @@ def _stamp_ns(value: Any) -> int | None:
 
 
 class _Topic:
-    """One topic's messages: times (ns) and payloads, decoded at the end.
+    """One topic's channels, decoded from its messages batch by batch as the file is read.
 
-    The times are kept as unsigned 64-bit arrays and the payloads back to back in one buffer with their
-    end offsets (a JSON topic's each followed by a comma, so a batch is one slice of the buffer): a list
-    of a million ``bytes`` and Python ints is several times the payloads themselves.
+    The messages of a batch (at most one chunk's, or ``_BATCH``) wait as payloads back to back in one
+    buffer with their end offsets (a JSON topic's each followed by a comma, so the batch is one slice
+    for orjson); ``flush`` decodes them into the topic's columns, which grow in place (``ndarray.resize``,
+    a ``realloc``), so neither a decompressed payload nor a decoded message outlives its batch. The
+    field paths come from the topic's first message; only the chosen time source's stamps are kept.
     """
 
-    def __init__(self, topic: str, decoder: Callable[[bytes], Any] | None) -> None:
+    def __init__(
+        self, topic: str, decoder: Callable[[bytes], Any] | None, fields: list[str] | None, time_source: str
+    ) -> None:
         self.topic = topic
         self.decoder = decoder
-        self.log_times = array("Q")
-        self.publish_times = array("Q")
+        self.fields = fields
+        self.time_source = time_source
+        self.time_path: Path | None = None
+        if time_source not in TIME_SOURCES:
+            self.time_path = tuple(int(k) if k.isdigit() else k for k in time_source.strip("/").split("/"))
+        self.n = 0  # messages decoded
+        self.chosen: list[tuple[str, Path]] | None = None  # the channels, from the first message
+        self.cols: dict[str, np.ndarray] = {}
+        self.times = np.empty(0, dtype=np.uint64)
+        self._log_times = array("Q")
+        self._publish_times = array("Q")
         self._payloads = bytearray()
         self._ends = array("Q")
 
     def __len__(self) -> int:
+        return self.n + len(self._ends)
+
+    def pending(self) -> int:
+        """Messages added and not yet decoded."""
         return len(self._ends)
 
     def add(self, log_time: int, publish_time: int, data: bytes) -> None:
-        self.log_times.append(log_time)
-        self.publish_times.append(publish_time)
+        self._log_times.append(log_time)
+        self._publish_times.append(publish_time)
         self._payloads += data
         if self.decoder is None:
             self._payloads += b","
@@ -246,23 +286,23 @@ class _Topic:
     def _start(self, i: int) -> int:
         return self._ends[i - 1] if i else 0
 
-    def payloads(self, lo: int, hi: int) -> list[bytes]:
-        """Messages ``lo`` to ``hi`` as they are in the file."""
+    def _pending_payloads(self) -> list[bytes]:
         cut = 1 if self.decoder is None else 0
-        return [bytes(self._payloads[self._start(i) : self._ends[i] - cut]) for i in range(lo, hi)]
+        return [bytes(self._payloads[self._start(i) : self._ends[i] - cut]) for i in range(len(self._ends))]
 
-    def decode(self, lo: int, hi: int) -> list[Any]:
-        """Messages ``lo`` to ``hi`` decoded."""
+    def _decode_pending(self) -> list[Any]:
+        """The waiting messages decoded (numbered from ``self.n`` in errors)."""
+        k = len(self._ends)
         if self.decoder is None:
             try:  # one C-level parse for the whole batch
-                out = orjson.loads(b"[" + self._payloads[self._start(lo) : self._ends[hi - 1] - 1] + b"]")
+                out = orjson.loads(b"[" + self._payloads[: self._ends[k - 1] - 1] + b"]")
             except orjson.JSONDecodeError:
                 out = None
-            if out is not None and len(out) == hi - lo:
+            if out is not None and len(out) == k:
                 return out
-            return _decode_json(self.topic, self.payloads(lo, hi), lo)
+            return _decode_json(self.topic, self._pending_payloads(), self.n)
         out = []
-        for i, d in enumerate(self.payloads(lo, hi), start=lo):
+        for i, d in enumerate(self._pending_payloads(), start=self.n):
             try:
                 out.append(self.decoder(d))
             except Exception as exc:  # noqa: BLE001 - any decoder failure is a corrupt message
@@ -270,6 +310,66 @@ class _Topic:
                     f"topic {self.topic!r}: message {i} could not be decoded: {type(exc).__name__}: {exc}"
                 ) from None
         return out
+
+    def _choose(self, first: Any) -> list[tuple[str, Path]]:
+        paths: list[tuple[str, Path]] = []
+        if not isinstance(first, (str, bytes, bool, int, float)) and first is not None:
+            _paths(first, self.topic.rstrip("/"), (), paths)
+        tp = self.time_path
+        return [
+            (name, path)
+            for name, path in paths
+            if (tp is None or path[: len(tp)] != tp)  # the time field is not a channel
+            and _selected(name, self.topic, self.fields)
+        ]
+
+    def _reserve(self, n: int) -> None:
+        """Room for ``n`` samples in the columns and times (doubling, in place)."""
+        if n <= len(self.times):
+            return
+        size = max(n, 2 * len(self.times), 1024)
+        for arr in (self.times, *self.cols.values()):
+            arr.resize(size, refcheck=False)
+
+    def flush(self) -> None:
+        """Decode the waiting messages into the columns and drop their payloads."""
+        k = len(self._ends)
+        if not k:
+            return
+        if self.chosen is None or self.chosen:
+            msgs = self._decode_pending()
+            if self.chosen is None:
+                self.chosen = self._choose(msgs[0])
+                self.cols = {name: np.empty(0) for name, _ in self.chosen}
+        if self.chosen:
+            lo, hi = self.n, self.n + k
+            self._reserve(hi)
+            for name, path in self.chosen:
+                self.cols[name][lo:hi] = _column([_get(m, path) for m in msgs], name, self.topic, lo)
+            if self.time_path is not None:
+                self.times[lo:hi] = _stamps(msgs, self.time_path, lo, self.topic, self.time_source)
+            else:
+                stamps = self._log_times if self.time_source == "log_time" else self._publish_times
+                self.times[lo:hi] = np.frombuffer(stamps, dtype=np.uint64)
+        self.n += k
+        self._log_times = array("Q")
+        self._publish_times = array("Q")
+        self._payloads = bytearray()
+        self._ends = array("Q")
+
+    def series(self) -> Series | None:
+        """(times in ns as uint64, channels) sorted by time; None if the topic has no numeric field."""
+        self.flush()
+        if not self.chosen:
+            return None
+        n = self.n
+        for arr in (self.times, *self.cols.values()):
+            arr.resize(n, refcheck=False)
+        times, cols = self.times, self.cols
+        if n < 2 or bool((times[1:] >= times[:-1]).all()):
+            return times, cols  # already in time order (the usual case): no sorted copies
+        order = np.argsort(times, kind="stable")
+        return times[order], {k: v[order] for k, v in cols.items()}
 
 
 def _decode_json(topic: str, datas: list[bytes], offset: int) -> list[Any]:
@@ -301,49 +401,6 @@ def _stamps(msgs: list[Any], path: Path, offset: int, topic: str, time_source: s
     return np.asarray(stamps, dtype=np.uint64)
 
 
-def _series(t: _Topic, fields: list[str] | None, time_source: str) -> Series | None:
-    """(times in ns as uint64, channels) of one topic, sorted by time; None if it has no numeric field.
-
-    The messages are decoded in batches of ``_BATCH`` (their field paths from the first message), so the
-    decoded objects of only one batch are alive at a time.
-    """
-    n = len(t)
-    first = t.decode(0, 1)
-    paths: list[tuple[str, Path]] = []
-    if not isinstance(first[0], (str, bytes, bool, int, float)) and first[0] is not None:
-        _paths(first[0], t.topic.rstrip("/"), (), paths)
-    time_path = None
-    if time_source not in TIME_SOURCES:
-        time_path = tuple(int(k) if k.isdigit() else k for k in time_source.strip("/").split("/"))
-    chosen = [
-        (name, path)
-        for name, path in paths
-        if (time_path is None or path[: len(time_path)] != time_path)  # the time field is not a channel
-        and _selected(name, t.topic, fields)
-    ]
-    if not chosen:
-        return None
-    cols = {name: np.empty(n) for name, _ in chosen}
-    if time_path is None:
-        times = np.asarray(t.log_times if time_source == "log_time" else t.publish_times, dtype=np.uint64)
-    else:
-        times = np.empty(n, dtype=np.uint64)
-    batches = [(0, lambda: first)] + [
-        (lo, lambda lo=lo: t.decode(lo, min(n, lo + _BATCH))) for lo in range(1, n, _BATCH)
-    ]
-    for lo, decode in batches:
-        msgs = decode()
-        hi = lo + len(msgs)
-        for name, path in chosen:
-            cols[name][lo:hi] = _column([_get(m, path) for m in msgs], name, t.topic, lo)
-        if time_path is not None:
-            times[lo:hi] = _stamps(msgs, time_path, lo, t.topic, time_source)
-    if n < 2 or bool((times[1:] >= times[:-1]).all()):
-        return times, cols  # already in time order (the usual case): no sorted copies
-    order = np.argsort(times, kind="stable")
-    return times[order], {k: v[order] for k, v in cols.items()}
-
-
 def _merge_duplicates(times: np.ndarray, cols: dict[str, np.ndarray]) -> Series:
     """Messages of one topic that share a time, averaged into one sample."""
     unique, inverse, counts = np.unique(times, return_inverse=True, return_counts=True)
@@ -365,7 +422,7 @@ def _refuse_duplicates(topic: str, times: np.ndarray, time_source: str) -> None:
 
 
 def parse_mcap(
-    body: bytes,
+    body: bytes | bytearray | BinaryIO,
     *,
     resample: str | None = None,
     name: str | None = None,
@@ -375,12 +432,13 @@ def parse_mcap(
     time_source: str | None = None,
     limits: Limits | None = None,
 ) -> RawRecord:
-    """Parse an MCAP file's bytes (see the module docstring).
+    """Parse an MCAP file (see the module docstring).
 
     Parameters
     ----------
-    body : bytes
-        The file.
+    body : bytes, bytearray or binary file
+        The file's bytes, or the file itself (read from its start, record by record, so it is never
+        held whole).
     resample : {None, "linear"}
         Put topics with different timestamps (or repeated ones) on one uniform grid.
     name : str, optional
@@ -398,12 +456,17 @@ def parse_mcap(
     -------
     RawRecord
     """
-    from mcap.exceptions import McapError
     from mcap.records import Channel, Message, Schema
 
     limits = limits or Limits()
-    if not body.startswith(b"\x89MCAP"):
+    if isinstance(body, (bytes, bytearray, memoryview)):
+        stream: BinaryIO = open_bytes(body)
+    else:
+        stream = body
+        stream.seek(0)
+    if stream.read(5) != b"\x89MCAP":
         raise IngestError("the body is not an MCAP file (missing the MCAP magic bytes)")
+    stream.seek(0)
     wanted = _split(topics)
     field_list = _split(fields)
     source = time_source or "log_time"
@@ -411,38 +474,41 @@ def parse_mcap(
     channels: dict[int, Any] = {}
     by_channel: dict[int, _Topic | None] = {}
     by_topic: dict[str, _Topic] = {}
-    try:
-        for rec in _records(body, limits.max_decompressed_bytes):
-            if isinstance(rec, Schema):
-                schemas[rec.id] = rec
-            elif isinstance(rec, Channel):
-                channels[rec.id] = rec
-            elif isinstance(rec, Message):
-                t = by_channel.get(rec.channel_id, False)
-                if t is False:
-                    ch = channels.get(rec.channel_id)
-                    if ch is None:
-                        raise IngestError(f"an MCAP message refers to an unknown channel {rec.channel_id}")
-                    if wanted is not None and ch.topic not in wanted:
-                        t = None
-                    else:
-                        t = by_topic.get(ch.topic)
-                        if t is None:
-                            t = by_topic[ch.topic] = _Topic(ch.topic, _decoder(ch, schemas.get(ch.schema_id)))
-                    by_channel[rec.channel_id] = t
-                if t is not None:
-                    t.add(rec.log_time, rec.publish_time, rec.data)
-                    if len(t) > limits.max_samples:
-                        raise _too_large(
-                            f"topic {t.topic!r} has more than {limits.max_samples} messages, the limit of "
-                            "samples (SYSID_MAX_SAMPLES)"
-                        )
-    except IngestError:
-        raise
-    except (McapError, Exception) as exc:  # any reader failure = unreadable file
-        raise IngestError(
-            f"the MCAP file could not be read (truncated or corrupt?): {type(exc).__name__}: {exc}"
-        ) from None
+    waiting: set[str] = set()  # topics with messages not yet decoded
+    for rec in _records(stream, limits.max_decompressed_bytes):
+        if isinstance(rec, Message):
+            t = by_channel.get(rec.channel_id, False)
+            if t is False:
+                ch = channels.get(rec.channel_id)
+                if ch is None:
+                    raise IngestError(f"an MCAP message refers to an unknown channel {rec.channel_id}")
+                if wanted is not None and ch.topic not in wanted:
+                    t = None
+                else:
+                    t = by_topic.get(ch.topic)
+                    if t is None:
+                        dec = _decoder(ch, schemas.get(ch.schema_id))
+                        t = by_topic[ch.topic] = _Topic(ch.topic, dec, field_list, source)
+                by_channel[rec.channel_id] = t
+            if t is not None:
+                t.add(rec.log_time, rec.publish_time, rec.data)
+                if len(t) > limits.max_samples:
+                    raise _too_large(
+                        f"topic {t.topic!r} has more than {limits.max_samples} messages, the limit of "
+                        "samples (SYSID_MAX_SAMPLES)"
+                    )
+                if t.pending() >= _BATCH:
+                    t.flush()
+                else:
+                    waiting.add(t.topic)
+        elif rec is None:  # the end of a chunk: its messages are decoded before the next is opened
+            for topic in waiting:
+                by_topic[topic].flush()
+            waiting.clear()
+        elif isinstance(rec, Schema):
+            schemas[rec.id] = rec
+        elif isinstance(rec, Channel):
+            channels[rec.id] = rec
     if wanted is not None:
         missing = [w for w in wanted if w not in by_topic]
         if missing:
@@ -452,7 +518,7 @@ def parse_mcap(
         raise IngestError("the MCAP file has no messages")
     per_topic: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
     for topic, t in by_topic.items():
-        series = _series(t, field_list, source)
+        series = t.series()
         if series is not None:
             per_topic[topic] = series
     if not per_topic:
