@@ -5,7 +5,7 @@ from __future__ import annotations
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import IO
+from typing import IO, Any
 
 from service.ingest import IngestError, Limits, RawRecord, Record, finalize
 from service.ingest.stream import BodyFeed
@@ -48,19 +48,16 @@ def _json(data: bytes, o: IngestOptions, limits: Limits) -> RawRecord:
     return raw
 
 
+def _table_options(o: IngestOptions) -> dict[str, Any]:
+    """The keywords of ``parse_csv`` / ``parse_csv_stream`` from the upload options."""
+    return {"dt": o.dt, "t0": o.t0, "time_column": o.time_column, "name": o.name, "encoding": o.charset,
+            "names": o.names, "columns": o.columns}
+
+
 def _table(data: bytes, o: IngestOptions, limits: Limits) -> RawRecord:
     from service.ingest.csv_format import parse_csv
 
-    return parse_csv(
-        data,
-        dt=o.dt,
-        t0=o.t0,
-        time_column=o.time_column,
-        name=o.name,
-        encoding=o.charset,
-        names=o.names,
-        columns=o.columns,
-    )
+    return parse_csv(data, **_table_options(o))
 
 
 def _mcap(data: bytes, o: IngestOptions, limits: Limits) -> RawRecord:
@@ -231,17 +228,7 @@ def parse_stream(
         if fmt.name == "csv":
             from service.ingest.csv_format import parse_csv_stream
 
-            raw = parse_csv_stream(
-                feed,
-                spool_dir,
-                dt=options.dt,
-                t0=options.t0,
-                time_column=options.time_column,
-                name=options.name,
-                encoding=options.charset,
-                names=options.names,
-                columns=options.columns,
-            )
+            raw = parse_csv_stream(feed, spool_dir, **_table_options(options))
         elif fmt.name == "json":
             from service.ingest.json_format import parse_json_file
 
