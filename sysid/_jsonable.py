@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+_SMALL = 256  # arrays up to this size are checked for non-finite values in Python, larger ones by numpy
+
 
 def jsonable(value: Any) -> Any:
     """Recursively convert numpy scalars/arrays, complex numbers and dataclass-likes to JSON values.
@@ -28,7 +30,16 @@ def jsonable(value: Any) -> Any:
         return [jsonable(v) for v in value]
     if isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
         # a real array: tolist() gives the Python numbers; only non-finite values need the walk
-        if value.dtype.kind != "f" or np.isfinite(value).all():
+        if value.dtype.kind != "f":
+            return value.tolist()
+        if value.size <= _SMALL:
+            # a finite sum means every element is finite (a NaN or an infinity makes the sum NaN or
+            # infinite; an overflowing sum of finite values only sends the array down the walk); for
+            # the coefficient-sized arrays of a result this is ~3x cheaper than np.isfinite(...).all()
+            flat = value.ravel().tolist()
+            if math.isfinite(sum(flat)):
+                return flat if value.ndim == 1 else value.tolist()
+        elif np.isfinite(value).all():
             return value.tolist()
         return jsonable(value.tolist())
     if hasattr(value, "to_dict") and callable(value.to_dict):
