@@ -7,6 +7,7 @@ import functools
 import io
 import json
 import struct
+import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,12 +69,6 @@ class RecordInfo:
     validation: Mapping[str, Any] | None = None
 
 
-try:  # ISA-L's CRC-32 (installed with asammdf, the MDF reader): ~20x zlib's, the same checksum
-    from isal.isal_zlib import crc32 as _crc32
-except ImportError:  # pragma: no cover - without it, zlib's
-    from zlib import crc32 as _crc32
-
-
 @functools.lru_cache(maxsize=256)
 def _npy_header(dtype: str, shape: tuple[int, ...]) -> bytes:
     """The ``.npy`` (format 1.0) header ``np.save`` writes for a C-ordered array of this dtype and shape."""
@@ -90,7 +85,7 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     for key, a in arrays.items():
         data = _npy_header(a.dtype.str, a.shape) + np.ascontiguousarray(a).tobytes()
         name = f"{key}.npy".encode()
-        crc, size = _crc32(data), len(data)
+        crc, size = zlib.crc32(data), len(data)
         # local header: version 2.0, no flags, stored, 1980-01-01 00:00, crc, sizes, name length, no extra
         local = struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, 0, 0, 0x21, crc, size, size, len(name), 0)
         central.append(struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, 0, 0, 0x21, crc, size, size,
