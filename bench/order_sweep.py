@@ -16,7 +16,9 @@ record, max order 20) exactly as the worker runs it, part by part, in CPU ms (me
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/order_sweep.py --job [--repeat 60]
 
 the library call, the kind's ``compute`` (the sweep and the diagnostics the document shows), the result
-document, its ``json.dumps``, the curves and their ``.npz`` bytes; target: the whole job <= 8 ms.
+document, its ``json.dumps``, the curves and their ``.npz`` bytes; target: the whole job <= 8 ms. Then the
+exact route's triangular factor of ``[Phi y]`` on its own, both ways in the same run (interleaved): the
+CholeskyQR2 the sweep uses and the Householder QR it falls back to on ill-conditioned records.
 """
 
 from __future__ import annotations
@@ -32,7 +34,8 @@ from pathlib import Path
 import numpy as np
 import scipy.signal
 
-from sysid.order_sweep import _fit_all_orders, order_sweep
+from sysid.arx import rms_scale
+from sysid.order_sweep import _fit_all_orders, _regressor_r, order_sweep
 
 
 def naive_sweep(u: np.ndarray, y: np.ndarray, max_order: int, delay: int = 1) -> list[np.ndarray]:
@@ -117,6 +120,25 @@ def job_parts(repeat: int) -> None:
         print(f"  {name:38s} {np.median(col):7.2f}")
     whole = np.median(runs[:, 1:].sum(axis=1))
     print(f"  {'whole job (compute .. npz bytes)':38s} {whole:7.2f}   target <= 8 ms: {whole <= 8.0}")
+
+    # the factor of [Phi y] as the sweep forms it (detrended, RMS units, common range t0 = max_order)
+    us, ys = u - u.mean(), y - y.mean()
+    us, ys = us / rms_scale(us), ys / rms_scale(ys)
+    solvers = {}
+
+    def factor(cholesky: bool) -> float:
+        t = time.process_time()
+        solvers[cholesky] = _regressor_r(ys, us[None, :], n_max, (1,), n_max, cholesky=cholesky)[1]
+        return (time.process_time() - t) * 1e3
+
+    factor(True), factor(False)  # warm up
+    times = np.array([[factor(True), factor(False)] for _ in range(repeat)])
+    (q_min, h_min), (q_med, h_med) = times.min(axis=0), np.median(times, axis=0)
+    shape = f"{us.size - n_max} x {2 * n_max + 1}"
+    print(f"  factor of [Phi y] ({shape}), regressor copy included, CPU ms min / median of {repeat}:")
+    print(f"    {solvers[True]:12s} (the sweep's)       {q_min:7.2f} / {q_med:.2f}")
+    print(f"    {solvers[False]:12s} (Householder)      {h_min:7.2f} / {h_med:.2f}   "
+          f"ratio {q_min / h_min:.2f} / {q_med / h_med:.2f}")
 
 
 def main() -> None:

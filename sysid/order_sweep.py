@@ -54,12 +54,15 @@ Two estimators (``method``):
     ``t0 = n_max + max(d - 1, 0)`` (every regressor of the largest order is measured there), so the losses
     of all orders are comparable. One triangular factor ``R`` of ``[Phi_{n_max}, y]`` gives every order:
     ``theta_n`` solves ``R[:2n, :2n] theta = R[:2n, -1]`` and the residual sum of squares is
-    ``sum_{i >= 2n} R[i, -1]^2``. ``R`` comes from a Householder QR of the regressor for short records
-    (``M (2 n_max + 1)^2 <= 2e7``: the most accurate), and otherwise from the Cholesky factor of the exact
+    ``sum_{i >= 2n} R[i, -1]^2``. ``R`` comes from a QR factorization of the regressor for short records
+    (``M (2 n_max + 1)^2 <= 2e7``: the most accurate): CholeskyQR2 (two Cholesky passes over matrix
+    products, as accurate as Householder's up to a condition number of about 1e6 of the equilibrated
+    ``[Phi y]``), or the Householder QR beyond that; and otherwise from the Cholesky factor of the exact
     Gram matrix ``[Phi y]^T [Phi y]``, built from the same O(N n_max) correlation sums plus end corrections
     (a 2x2 rank-one update per block along each diagonal), never forming Phi; if that Cholesky factor shows
     an ill-conditioned regressor (a relative pivot below 1e-4, where squaring the condition number costs
-    real digits) the factor is recomputed by QR when affordable (``M (2 n_max + 1)^2 <= 2e9``).
+    real digits) the factor is recomputed from the regressor as for short records when affordable
+    (``M (2 n_max + 1)^2 <= 2e9``).
     Preferable for short records (N < ~50 n_max, where levinson's end effects matter), for ill-conditioned
     (very smooth, lightly damped) records, for reproducing batch LS, and whenever the exact per-order loss
     is wanted; on well-conditioned long records it costs no more than levinson.
@@ -95,7 +98,7 @@ import scipy.linalg
 import scipy.signal
 import scipy.special
 from numpy.typing import ArrayLike
-from scipy.linalg import lapack
+from scipy.linalg import blas, lapack
 
 from sysid._jsonable import jsonable
 from sysid._validation import choice, integer, number, signal, signal_2d, siso_record, varying
@@ -132,8 +135,14 @@ LEVINSON_TAPER = 0.05  # Tukey taper fraction of the record (2.5 % cosine ramp a
 _MAX_ABS_VALUE = 1e150  # larger samples would overflow their squared sums
 # relative loss (x output RMS^2) below which a fit is exact to rounding: (1e-12 x the output RMS)^2
 LOSS_ROUNDING_FLOOR = 1e-24
-_QR_WORK_LIMIT = 2e7  # M (2 n_max + 1)^2 up to which "exact" uses Householder QR of the regressor
-_QR_BLOCK = 8  # columns per compact-WY block of that QR (geqrt; 8 was the fastest at 41 columns)
+_QR_WORK_LIMIT = 2e7  # M (2 n_max + 1)^2 up to which "exact" factors the regressor itself (no Gram sums)
+_QR_BLOCK = 8  # columns per compact-WY block of the Householder QR (geqrt; 8 was the fastest at 41 columns)
+# CholeskyQR2 is used when the estimated 1-norm condition number of its first, column-equilibrated factor
+# is at most this. Yamamoto, Nakatsukasa, Yanagisawa & Fukaya (ETNA 44, 2015) and Fukaya et al. (SISC 42,
+# 2020): CholeskyQR2 is backward stable with O(u) orthogonality for kappa_2 <~ u^(-1/2) ~ 1e8. At 1e6 the
+# first pass leaves Q1 orthogonal to about kappa^2 u ~ 1e-4, so the second pass factors a matrix of
+# condition ~1, with room for the estimate's factor (dtrcon, 1-norm: within n of kappa_2) below 1e8.
+_CHOLQR2_MAX_COND = 1e6
 _GRAM_ILL_CONDITIONED = 1e-4  # smallest relative Cholesky pivot below which "exact" redoes the factor by QR
 _QR_FALLBACK_LIMIT = 2e9  # ... if the QR costs at most this much (M (2 n_max + 1)^2; ~10 s on one core)
 _RANK_TOL = {"qr": 1e-10, "gram": 1e-7}  # relative pivot below which a regressor column is dependent
@@ -171,7 +180,8 @@ class OrderSweepResult:
     sample_range : tuple of int
         First and last sample index of the equations behind the losses (the common range).
     solver : str
-        ``"levinson"``, ``"qr"`` or ``"gram-cholesky"`` (how the exact factor was obtained).
+        ``"levinson"``, ``"cholesky-qr2"``, ``"qr"`` (Householder) or ``"gram-cholesky"`` (how the exact
+        factor was obtained).
     models : list of ArxModel
         One per order.
     model : ArxFit
@@ -545,6 +555,39 @@ def _regressor(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, t0: int)
     return Z
 
 
+def _regressor_r(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, t0: int,
+                 cholesky: bool = True) -> tuple[np.ndarray, str]:
+    """The ``(c, c)`` upper-triangular factor ``R`` of ``Z = [Phi_{n_max}, y]`` (``Z = Q R``), and how.
+
+    CholeskyQR2 ("cholesky-qr2") with matrix-matrix BLAS, about 1.5x faster than the Householder QR at
+    10^4 x 41 (docs/throughput.md): ``G = Z^T Z`` (GEMM); ``R1`` the Cholesky factor of ``G`` equilibrated
+    to a unit diagonal, columns scaled back; ``Q1 = Z R1^-1`` (TRSM, in place); ``R2`` the Cholesky factor
+    of ``Q1^T Q1``; ``R = R2 R1``. The second pass makes ``Q = Q1 R2^-1`` orthogonal to rounding, so ``R``
+    is as accurate as Householder's whenever the first factor is conditioned well enough
+    (``_CHOLQR2_MAX_COND``). Otherwise (a Cholesky factor that fails, an estimate above the limit, a
+    non-finite value: near-collinear regressors, a noise-free record whose ``y`` lies in their span) the
+    Householder QR of ``Z`` ("qr"); ``cholesky=False`` asks for that one directly (tests, bench).
+    """
+    Z = _regressor(y, U, n_max, delays, t0)
+    if not cholesky:
+        return _householder_r(Z), "qr"
+    G = Z.T @ Z  # GEMM: faster than SYRK here
+    d = np.sqrt(np.diag(G))
+    if np.all(np.isfinite(G)) and np.all(d > 0):
+        R1, info = lapack.dpotrf(G / d[:, None] / d[None, :], lower=0, clean=1)
+        rcond = lapack.dtrcon(R1)[0] if info == 0 else 0.0
+        if rcond * _CHOLQR2_MAX_COND >= 1.0:
+            R1 *= d[None, :]  # R1^T R1 = G
+            Q1 = blas.dtrsm(1.0, R1, Z, side=1, lower=0, overwrite_b=1)  # Z R1^-1, Z's storage
+            R2, info = lapack.dpotrf(Q1.T @ Q1, lower=0, clean=1)
+            if info == 0:
+                R = R2 @ R1
+                if np.all(np.isfinite(R)):
+                    return R, "cholesky-qr2"
+            Z = _regressor(y, U, n_max, delays, t0)  # overwritten by Q1: built again
+    return _householder_r(Z), "qr"
+
+
 def _householder_r(Z: np.ndarray) -> np.ndarray:
     """The ``(c, c)`` upper-triangular factor of a Householder QR of the ``M x c`` matrix ``Z`` (M >= c).
 
@@ -584,7 +627,11 @@ def _r_factor_from_gram(Ga: np.ndarray) -> np.ndarray:
 
 
 def _exact_fits(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, solver: str = "auto") -> _Fits:
-    """Exact nested least squares of orders 1..n_max on one common range, from one triangular factor."""
+    """Exact nested least squares of orders 1..n_max on one common range, from one triangular factor.
+
+    ``solver``: ``"auto"`` (by size), ``"qr"`` (factor the regressor: CholeskyQR2, Householder when
+    ill-conditioned), ``"householder"`` (that fallback alone) or ``"gram"`` (correlation sums).
+    """
     U, delays = _as_inputs(U, delays)
     N = y.size
     mc = 1 + U.shape[0]
@@ -604,13 +651,12 @@ def _exact_fits(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, solver:
             # The Gram route squares the condition number: on ill-conditioned records (near-dependent
             # regressor columns) it would lose the digits that QR keeps, so pay for the QR.
             solver = "qr"
-    if solver == "qr":
-        R = _householder_r(_regressor(y, U, n_max, delays, t0))
+    if solver in ("qr", "householder"):
+        R, solver_name = _regressor_r(y, U, n_max, delays, t0, cholesky=solver == "qr")
         col_norm = np.sqrt(np.einsum("ij,ij->j", R, R))  # Q is orthogonal: the columns' norms of Phi
-        solver_name = "qr"
     elif solver != "gram":
         raise ValueError(f"unknown solver {solver!r}")
-    tol = _RANK_TOL["qr" if solver == "qr" else "gram"]
+    tol = _RANK_TOL["gram" if solver == "gram" else "qr"]
     piv = np.abs(np.diag(R))[:p]
     dependent = piv <= tol * np.where(col_norm[:p] > 0, col_norm[:p], 1.0)
     first_bad = int(np.argmax(dependent)) if dependent.any() else p

@@ -3,6 +3,7 @@ same rows, and Monte-Carlo checks of order selection and standard errors."""
 
 from __future__ import annotations
 
+import importlib
 import json
 from pathlib import Path
 
@@ -147,7 +148,7 @@ def test_every_order_matches_lstsq_on_the_same_rows(delay, solver):
     t0 = n_max + max(delay - 1, 0)
     if solver == "public":
         r = sysid.order_sweep(u, y, max_order=n_max, delay=delay, method="exact", detrend="none")
-        assert r.sample_range == (t0, N - 1) and r.n_equations == N - t0 and r.solver == "qr"
+        assert r.sample_range == (t0, N - 1) and r.n_equations == N - t0 and r.solver == "cholesky-qr2"
         thetas, losses = [theta_of(m) for m in r.models], r.loss
     else:
         fits = _exact_fits(y, u, n_max, delay, solver="gram")
@@ -159,6 +160,141 @@ def test_every_order_matches_lstsq_on_the_same_rows(delay, solver):
         np.testing.assert_allclose(thetas[n - 1], ref, rtol=0, atol=1e-8 * np.abs(ref).max())
         sse = np.sum((y[t0:] - Phi[:, : 2 * n] @ ref) ** 2)
         assert losses[n - 1] == pytest.approx(sse / (N - t0), rel=1e-8)
+
+
+# --------------------------------------------------------------------------------------------------
+# the exact route's factor: CholeskyQR2, and the Householder QR where the regressor is ill-conditioned
+def lagged_regressor(y, U, delays, n, t0):
+    """Independent ``Phi_n`` and target, k inputs: row t = [y(t-1), u_1(t-d_1), .., u_k(t-d_k), ..]."""
+    t = np.arange(t0, y.size)
+    cols = []
+    for k in range(1, n + 1):
+        cols.append(y[t - k])
+        cols += [u[t - d - k + 1] for u, d in zip(U, delays, strict=True)]
+    return np.column_stack(cols), y[t0:]
+
+
+def factor_errors(fits, y, U, delays, n_max):
+    """Largest relative difference from numpy's lstsq over the orders: parameters (in units of the columns'
+    norms, so a badly scaled record is measured fairly) and losses. The reference solves the problem with
+    equilibrated columns (lstsq's SVD is not scale-invariant)."""
+    mc = 1 + len(U)
+    t0 = n_max + max(max(d - 1 for d in delays), 0)
+    Phi, target = lagged_regressor(y, U, delays, n_max, t0)
+    e_theta = e_loss = 0.0
+    for n in range(1, n_max + 1):
+        P = Phi[:, : mc * n]
+        s = np.linalg.norm(P, axis=0)
+        ref = np.linalg.lstsq(P / s, target, rcond=None)[0] / s
+        loss = np.sum((target - P @ ref) ** 2) / target.size
+        e_theta = max(e_theta, np.linalg.norm((fits.theta[n - 1] - ref) * s) / np.linalg.norm(ref * s))
+        e_loss = max(e_loss, abs(fits.loss[n - 1] - loss) / loss)
+    return e_theta, e_loss
+
+
+def arx_example(N=10_000, seed=0, noise=0.05):
+    """The ARX example of the benchmark job: A = 1 - 1.5 q^-1 + 0.7 q^-2, B = q^-1 + 0.5 q^-2, white u."""
+    rng = np.random.default_rng(seed)
+    u = rng.standard_normal(N)
+    e = noise * rng.standard_normal(N)
+    return u, scipy.signal.lfilter([0.0, 1.0, 0.5], [1.0, -1.5, 0.7], u) + scipy.signal.lfilter(
+        [1.0], [1.0, -1.5, 0.7], e)
+
+
+def factor_cases():
+    u, y = arx_example()
+    u2 = np.random.default_rng(99).standard_normal(u.size)
+    y2 = y + scipy.signal.lfilter([0.0, 0.0, 0.3, -0.2], [1.0, -0.5], u2)
+    return {
+        "arx": (y, [u], (1,)),
+        "badly scaled": (1e-6 * y, [u], (1,)),  # u ~ 1, y ~ 1e-6, as recorded (no RMS scaling)
+        "two inputs": (y2, [u, u2], (1, 2)),
+    }
+
+
+@pytest.mark.parametrize("case", ["arx", "badly scaled", "two inputs"])
+def test_cholesky_qr2_matches_lstsq_as_closely_as_householder(case):
+    y, U, delays = factor_cases()[case]
+    y, U = y - y.mean(), [u - u.mean() for u in U]
+    n_max = 20
+    fast = _exact_fits(y, np.array(U), n_max, delays, solver="qr")
+    householder = _exact_fits(y, np.array(U), n_max, delays, solver="householder")
+    assert fast.solver == "cholesky-qr2" and householder.solver == "qr"
+    (t_fast, l_fast), (t_hh, l_hh) = (factor_errors(f, y, U, delays, n_max) for f in (fast, householder))
+    print(f"{case}: parameters {t_fast:.2e} (householder {t_hh:.2e}), losses {l_fast:.2e} ({l_hh:.2e})")
+    assert t_fast <= 5 * max(t_hh, 1e-15) and t_fast < 1e-11
+    assert l_fast <= 5 * max(l_hh, 1e-15) and l_fast < 1e-12
+    assert not fast.rank_deficient
+
+
+def test_cholesky_qr2_leaves_the_sweep_and_its_selection_unchanged(monkeypatch):
+    module = importlib.import_module("sysid.order_sweep")  # sysid.order_sweep is also the function
+    u, y = arx_example()
+    for criterion in ("bic", "aic", "ftest"):
+        fast = sysid.order_sweep(u, y, max_order=20, criterion=criterion)
+        with monkeypatch.context() as m:
+            m.setattr(module, "_CHOLQR2_MAX_COND", 0.0)  # every factor by the Householder QR
+            slow = sysid.order_sweep(u, y, max_order=20, criterion=criterion)
+        assert (fast.solver, slow.solver) == ("cholesky-qr2", "qr")
+        assert fast.selected_order == slow.selected_order == 2
+        np.testing.assert_allclose(fast.loss, slow.loss, rtol=1e-12)
+        for key in ("aic", "bic", "fpe"):
+            np.testing.assert_allclose(fast.criteria[key], slow.criteria[key], rtol=1e-12)
+        for mf, ms in zip(fast.models, slow.models, strict=True):
+            np.testing.assert_allclose(mf.a, ms.a, rtol=0, atol=1e-11)
+            np.testing.assert_allclose(mf.b, ms.b, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(fast.model.std_errors["b"], slow.model.std_errors["b"], rtol=1e-10)
+        assert fast.warnings == slow.warnings
+
+
+def ill_conditioned_cases():
+    rng = np.random.default_rng(5)
+    # a very smooth input (4th-order Butterworth at 0.01 of Nyquist): near-collinear lagged columns
+    ul = scipy.signal.lfilter(*scipy.signal.butter(4, 0.01), rng.standard_normal(10_000))
+    yl = scipy.signal.lfilter([0.0, 1.0, 0.5], [1.0, -1.5, 0.7], ul) + 1e-3 * rng.standard_normal(ul.size)
+    # white input, almost no noise: y lies within 1e-7 of the regressors' span
+    u, y = arx_example(noise=1e-7)
+    cases = {"smooth input": (yl, [ul], (1,)), "almost noise-free": (y, [u], (1,))}
+    if FLUTTER_DAT.exists():
+        data = np.loadtxt(FLUTTER_DAT)
+        cases["daisy flutter"] = (data[:, 1], [data[:, 0]], (1,))
+    return cases
+
+
+@pytest.mark.parametrize("case", ["smooth input", "almost noise-free", "daisy flutter"])
+def test_ill_conditioned_regressor_falls_back_to_householder(case):
+    cases = ill_conditioned_cases()
+    if case not in cases:
+        pytest.skip("DaISy flutter record not present")
+    y, U, delays = cases[case]
+    y, U = y - y.mean(), [u - u.mean() for u in U]
+    n_max = 20
+    t0 = n_max + max(max(d - 1 for d in delays), 0)
+    Phi, target = lagged_regressor(y, U, delays, n_max, t0)
+    Z = np.column_stack([Phi, target])
+    assert np.linalg.cond(Z / np.linalg.norm(Z, axis=0)) > 1e8  # beyond CholeskyQR2's kappa <~ u^-1/2
+    fits = _exact_fits(y, np.array(U), n_max, delays, solver="qr")
+    householder = _exact_fits(y, np.array(U), n_max, delays, solver="householder")
+    assert fits.solver == "qr"
+    for th, th_hh in zip(fits.theta, householder.theta, strict=True):
+        np.testing.assert_array_equal(th, th_hh)  # the same factor
+    np.testing.assert_array_equal(fits.loss, householder.loss)
+    t_err, l_err = factor_errors(fits, y, U, delays, n_max)
+    print(f"{case}: parameters {t_err:.2e}, losses {l_err:.2e}")
+    assert t_err < 1e-4 and l_err < 1e-7
+
+
+def test_noise_free_record_takes_householder_and_reaches_the_rounding_floor():
+    # y lies in the regressors' span from the true order on: [Phi y] is singular, CholeskyQR2 cannot apply
+    from sysid.order_sweep import LOSS_ROUNDING_FLOOR
+
+    u, y = arx_example(noise=0.0)  # (no detrend: removing the means leaves an offset no ARX model fits)
+    for max_order in (2, 20):
+        r = sysid.order_sweep(u, y, max_order=max_order, detrend="none")
+        assert r.solver == "qr" and r.selected_order == 2 and r.noise_free
+        assert np.all(r.loss[1:] <= LOSS_ROUNDING_FLOOR * np.mean(y**2))
+        np.testing.assert_allclose(r.model.a, [1.0, -1.5, 0.7], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(r.model.b, [1.0, 0.5], rtol=0, atol=1e-12)
 
 
 def test_levinson_agrees_with_exact_within_one_percent():
