@@ -105,9 +105,14 @@ class JobEvent:
 
     def to_dict(self) -> dict[str, Any]:
         """The event's fields (``log_id`` left out: it is the event's id, not its data)."""
-        d = asdict(self)
-        d.pop("log_id")
-        return d
+        return {
+            "job_id": self.job_id,
+            "status": self.status,
+            "attempt": self.attempt,
+            "progress": dict(self.progress),
+            "tenant": self.tenant,
+            "at": self.at,
+        }
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), separators=(",", ":"))
@@ -162,11 +167,17 @@ def publish(conn: redis.Redis, event: JobEvent, *, pipeline: Any = None) -> None
     ``EVAL`` with the script's text, not ``EVALSHA``: no script-cache check before each pipeline (redis-py
     adds a round trip for that) and nothing to reload after a broker restart; the broker compiles it once.
     """
-    keys = [EVENT_LOG, *event.channels()]
-    pipe = pipeline if pipeline is not None else conn.pipeline(transaction=False)
-    pipe.eval(_PUBLISH, len(keys), *keys, event.to_json(), EVENT_LOG_LEN)
     if pipeline is None:
-        pipe.execute()
+        conn.execute_command(*publish_command(event))
+    else:
+        pipeline.execute_command(*publish_command(event))
+
+
+def publish_command(event: JobEvent) -> tuple[Any, ...]:
+    """The broker command :func:`publish` sends for ``event`` (for a caller that sends it itself, e.g.
+    without waiting for its reply: ``redis.Connection.send_command(*publish_command(event))``)."""
+    keys = [EVENT_LOG, *event.channels()]
+    return ("EVAL", _PUBLISH, len(keys), *keys, event.to_json(), EVENT_LOG_LEN)
 
 
 def report_progress(

@@ -6,7 +6,7 @@ Layout::
     records/<record_id>/data.npz          one float64 array per channel (keys c0, c1, ... in summary order)
     jobs/<job_id>/job.json                the job document (the API's source of truth for status)
     jobs/<job_id>/outcome.zip             a succeeded job's outcome, one uncompressed zip file:
-        job.json                          the job document as it ended
+        job.json                          the job document as it ended (the first member)
         result.json                       the kind's result document
         curves/<name>.npz                 one curve (x, series, labels, units)
         artifacts/<name>                  binary artifacts (e.g. .npz)
@@ -17,11 +17,14 @@ sees half an object and a crash leaves nothing half-written.
 
 A new job is one durable write: its directory is assembled under ``tmp/`` and renamed into ``jobs/``, then
 its ``job.json`` is fsynced once (:func:`make_durable`). A job's outcome is one durable write too: the ending
-job document and all outputs go into ``outcome.zip``, which is renamed into the job's directory and
-fsynced once; ``job.json`` is then rewritten without an fsync. After a crash either both are there, or
-the bundle is and ``job.json`` still shows the job running (then ``load_job`` answers from the bundle),
-or neither is (the job is re-run). Progress is not written here (it is kept in the broker,
-``service/notify.py``).
+job document and all outputs go into ``outcome.zip`` (built in memory, written with one ``writev``),
+which is renamed into the job's directory and fsynced once. ``job.json`` is not rewritten after it: a
+bundle exists only for a job that succeeded, so while ``job.json`` shows a status that is not terminal,
+``load_job`` looks for the bundle (an ``open``) and answers with the document in it (one read of the
+bundle's first page). After a crash the bundle is there (the job succeeded) or it is not (the job is
+re-run). A later change of a succeeded job's document writes ``job.json`` again, from the bundle's
+document; a terminal ``job.json`` is then the truth. Progress is not written here (it is kept in the
+broker, ``service/notify.py``).
 
 One fsync covers the renames before it because the journal of the filesystem commits metadata in order
 (ext4, XFS; NFS renames are synchronous): :func:`make_durable` first touches the file's inode, so the
@@ -37,13 +40,17 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import io
+import itertools
 import json
 import logging
 import os
 import shutil
+import struct
 import threading
+import time
 import uuid
 import zipfile
+import zlib
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,8 +60,13 @@ import numpy as np
 import orjson
 
 from service.index import Key, ListingIndex
+from service.jobs import TERMINAL
 
 OUTCOME = "outcome.zip"
+_ZIP_HEAD = 16384  # what load_job reads of a bundle to find its first member, the job document
+# temporary names in a job's directory: unique per process (pid), host (token) and write (counter)
+_TMP_TOKEN = uuid.uuid4().hex[:8]
+_tmp_counter = itertools.count()
 
 
 class NotFound(KeyError):  # noqa: N818 - reads better at call sites
@@ -70,7 +82,7 @@ def _fsync_dir(path: Path) -> None:
             os.close(fd)
 
 
-def make_durable(path: Path) -> None:
+def make_durable(path: Path | str) -> None:
     """Make the file ``path`` and the renames that put it in place survive a power cut, with one fsync.
 
     The file's inode is touched first (its times set to now): the journal transaction that fsync then
@@ -136,6 +148,155 @@ def read_json(path: Path) -> Any:
         return json.loads(data)  # NaN literals and the like, or a JSONDecodeError as before
 
 
+def _parse_doc(data: bytes) -> Any:
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)  # NaN literals and the like, or a JSONDecodeError
+
+
+def _read_file(path: str) -> bytes:
+    """The bytes of the file ``path`` (``FileNotFoundError`` if there is none): ``os.open``/``os.read``,
+    a quarter of ``Path.read_bytes``'s CPU for a job document."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        chunks = [os.read(fd, 65536)]
+        while len(chunks[-1]) == 65536:
+            chunks.append(os.read(fd, 1 << 20))
+            if not chunks[-1]:
+                break
+        return chunks[0] if len(chunks) == 1 else b"".join(chunks)
+    finally:
+        os.close(fd)
+
+
+def _write_new_doc(path: str, data: bytes, *, fsync: bool) -> tuple[int, int, int]:
+    """Replace the job document ``path`` by ``data`` atomically (a new file renamed over it); returns the
+    new document's (inode, modification time, size), what :meth:`Storage.job_stamp` reports for it."""
+    head, _, tail = path.rpartition(os.sep)
+    tmp = f"{head}{os.sep}.{tail}.{os.getpid()}-{_TMP_TOKEN}-{next(_tmp_counter)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view) :]
+        if fsync:
+            os.fsync(fd)
+        st = os.fstat(fd)  # the rename keeps the inode and its modification time
+    except BaseException:
+        os.close(fd)
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    os.close(fd)
+    try:
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return st.st_ino, st.st_mtime_ns, st.st_size
+
+
+# the stored zip members' headers (version 2.0, no flags, stored): local header, central entry, end
+_LOCAL = struct.Struct("<IHHHHHIIIHH")
+_CENTRAL = struct.Struct("<IHHHHHHIIIHHHHHII")
+_END = struct.Struct("<IHHHHIIH")
+_ZIP64_LIMIT = 0xFFFFFFFF - (1 << 20)  # beyond (about) 4 GiB the plain zip format's fields overflow
+
+
+def _dos_time(t: float) -> tuple[int, int]:
+    y, mo, d, h, mi, sec = time.localtime(t)[:6]
+    return (sec // 2) | (mi << 5) | (h << 11), d | (mo << 5) | ((max(y, 1980) - 1980) << 9)
+
+
+def stored_zip(members: list[tuple[str, bytes]], when: float | None = None) -> list[bytes] | None:
+    """An uncompressed zip of ``members`` ((name, bytes) pairs, in order) as a list of buffers whose
+    concatenation is the file (the data buffers themselves, not copies); ``None`` if it would need the
+    zip64 records (about 4 GiB and more: write it with ``zipfile``).
+
+    The same format ``zipfile`` writes with ``ZIP_STORED`` (sizes and CRC-32 in the local headers, no
+    data descriptors), without its per-member file writes.
+    """
+    dos_time, dos_date = _dos_time(time.time() if when is None else when)
+    parts: list[bytes] = []
+    central: list[bytes] = []
+    offset = 0
+    for name, data in members:
+        raw = name.encode()
+        flags = 0 if raw.isascii() else 0x800  # UTF-8 names are flagged
+        size, crc = len(data), zlib.crc32(data)
+        if offset + size >= _ZIP64_LIMIT:
+            return None
+        parts += [_LOCAL.pack(0x04034B50, 20, flags, 0, dos_time, dos_date, crc, size, size, len(raw), 0),
+                  raw, data]
+        central.append(_CENTRAL.pack(0x02014B50, 20, 20, flags, 0, dos_time, dos_date, crc, size, size,
+                                     len(raw), 0, 0, 0, 0, 0o600 << 16, offset) + raw)
+        offset += _LOCAL.size + len(raw) + size
+    directory = b"".join(central)
+    if len(members) >= 0xFFFF:
+        return None
+    return [*parts, directory, _END.pack(0x06054B50, 0, 0, len(members), len(members), len(directory),
+                                         offset, 0)]
+
+
+def _write_all(fd: int, buffers: list[bytes]) -> int:
+    """Write ``buffers`` to ``fd`` in order with as few ``writev`` calls as the system allows; returns
+    the bytes written."""
+    total = 0
+    views = [memoryview(b) for b in buffers if len(b)]
+    limit = os.sysconf("SC_IOV_MAX") if hasattr(os, "sysconf") else 1024
+    while views:
+        n = os.writev(fd, views[:limit])
+        total += n
+        while views and n >= len(views[0]):
+            n -= len(views[0])
+            views.pop(0)
+        if n:
+            views[0] = views[0][n:]
+    return total
+
+
+def _first_member(head: bytes, name: bytes) -> bytes | None:
+    """The data of the zip member ``name`` if it is the first one and stored whole within ``head`` (the
+    file's first bytes) with its size in its local header; else ``None`` (read it with ``zipfile``)."""
+    if len(head) < _LOCAL.size:
+        return None
+    sig, _, flags, method, _, _, crc, csize, size, nlen, xlen = _LOCAL.unpack_from(head)
+    start = _LOCAL.size + nlen + xlen
+    if (
+        sig != 0x04034B50
+        or method != 0
+        or flags & 0x9  # encrypted, or sizes in a data descriptor
+        or csize != size
+        or head[_LOCAL.size : _LOCAL.size + nlen] != name
+        or start + size > len(head)
+    ):
+        return None
+    data = head[start : start + size]
+    return data if zlib.crc32(data) == crc else None
+
+
+def _bundle_doc(path: str) -> dict[str, Any] | None:
+    """The job document in the outcome bundle ``path``; ``None`` if there is no (readable) bundle."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    try:
+        head = os.read(fd, _ZIP_HEAD)
+    finally:
+        os.close(fd)
+    data = _first_member(head, b"job.json")
+    if data is None:  # not where this module puts it: read it as any zip
+        try:
+            with zipfile.ZipFile(path) as z:
+                data = z.read("job.json")
+        except (FileNotFoundError, KeyError, zipfile.BadZipFile):
+            return None
+    return orjson.loads(data)
+
+
 @dataclass(frozen=True)
 class JobOutputs:
     """What a succeeded job leaves besides its document: the result document and the files to serve.
@@ -157,6 +318,7 @@ class Storage:
 
     def __init__(self, root: Path | str) -> None:
         self.root = Path(root).resolve()
+        self._jobs = f"{self.root}{os.sep}jobs{os.sep}"  # job paths as strings: pathlib costs in hot paths
         for sub in ("records", "jobs", "tmp", "trash"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
         self._locks: dict[str, threading.Lock] = {}
@@ -278,28 +440,29 @@ class Storage:
         """What changes whenever the job document is rewritten (every write replaces the file): its inode,
         modification time and size; ``None`` if it is gone. A cheap "did anyone change this job?"."""
         try:
-            st = os.stat(self.job_dir(job_id) / "job.json")
+            st = os.stat(f"{self._jobs}{job_id}{os.sep}job.json")
         except (FileNotFoundError, NotADirectoryError):
             return None
         return st.st_ino, st.st_mtime_ns, st.st_size
 
     def load_job(self, job_id: str) -> dict[str, Any]:
-        """The job document; a succeeded job's from its outcome if ``job.json`` lost that write in a crash."""
+        """The job document: ``job.json``, or the document in the job's outcome bundle while ``job.json``
+        shows a status that is not terminal (the outcome is not written into it, module docstring)."""
         if not _safe_id(job_id):
             raise NotFound(job_id)
-        d = self.job_dir(job_id)
+        d = f"{self._jobs}{job_id}{os.sep}"
         try:
-            doc = read_json(d / "job.json")
-        except json.JSONDecodeError:
+            doc = _parse_doc(_read_file(d + "job.json"))
+        except (FileNotFoundError, NotADirectoryError) as exc:
+            raise NotFound(job_id) from exc
+        except ValueError:  # not JSON (a crash while it was written, before the journal had its data)
             doc = None
-        # a bundle exists only for a job that succeeded: job.json may still say running (a crash lost its
-        # rewrite, or the worker has not rewritten it yet), never queued
-        if doc is None or doc.get("status") == "running":
-            with (
-                contextlib.suppress(FileNotFoundError, KeyError, zipfile.BadZipFile),
-                zipfile.ZipFile(d / OUTCOME) as z,
-            ):
-                return orjson.loads(z.read("job.json"))
+        # a bundle exists only for a job that succeeded: until a later change writes the terminal
+        # document into job.json, the bundle holds the job's document
+        if not isinstance(doc, dict) or doc.get("status") not in TERMINAL:
+            ended = _bundle_doc(d + OUTCOME)
+            if ended is not None:
+                return ended
         if doc is None:
             raise NotFound(job_id)
         return doc
@@ -346,10 +509,9 @@ class Storage:
         with self._locks_guard:
             tlock = self._locks.setdefault(job_id, threading.Lock())
         with tlock:
-            path = self.job_dir(job_id) / ".lock"
             try:
-                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-            except FileNotFoundError as exc:
+                fd = os.open(f"{self._jobs}{job_id}{os.sep}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+            except (FileNotFoundError, NotADirectoryError) as exc:
                 raise NotFound(job_id) from exc
             try:
                 fcntl.lockf(fd, fcntl.LOCK_EX)
@@ -364,7 +526,7 @@ class Storage:
         *,
         fsync: bool = True,
         outputs: JobOutputs | None = None,
-        stored: Callable[[dict[str, Any]], None] | None = None,
+        stored: Callable[[dict[str, Any], tuple[int, int, int] | None], None] | None = None,
     ) -> dict[str, Any]:
         """Apply ``change`` to the job document under the lock: every status change goes through here.
 
@@ -372,11 +534,12 @@ class Storage:
         unchanged. Returns the document as stored afterwards. ``fsync=False`` for changes that may be
         lost in a power cut (running): the write is still atomic. With ``outputs`` (a job that
         succeeded) the new document and the outputs are installed together in one durable write
-        (``outcome.zip``, see the module docstring).
+        (``outcome.zip``; ``job.json`` is left as it is, see the module docstring).
 
-        ``stored`` (e.g. publishing the change) is called with the new document, still under the lock,
-        as soon as every reader finds the change: with ``outputs`` once the bundle is durable and in the
-        listing index, before ``job.json`` is rewritten (until then ``load_job`` answers from the bundle).
+        ``stored`` (e.g. publishing the change) is called, still under the lock, once every reader finds
+        the change (with ``outputs``: once the bundle is durable and in the listing index), with the new
+        document and the :meth:`job_stamp` of the ``job.json`` written (``None`` with ``outputs``): no
+        other write can come between them.
         """
         with self.job_lock(job_id):
             doc = self.load_job(job_id)
@@ -387,40 +550,50 @@ class Storage:
                 size = self._install_outcome(job_id, new, outputs)
                 self.index.put_job(new, size)
                 if stored is not None:
-                    stored(new)
-                # the bundle holds the durable copy of this document: job.json without an fsync
-                atomic_write_bytes(self.job_dir(job_id) / "job.json", dump_doc(new), fsync=False)
+                    stored(new, None)
                 return new
-            self._write_job_doc(job_id, new, fsync=fsync)
+            stamp = self._write_job_doc(job_id, new, fsync=fsync)
             if stored is not None:
-                stored(new)
+                stored(new, stamp)
             return new
 
-    def _write_job_doc(self, job_id: str, doc: dict[str, Any], *, fsync: bool) -> None:
+    def _write_job_doc(self, job_id: str, doc: dict[str, Any], *, fsync: bool) -> tuple[int, int, int]:
         """Write the job document (with the outcome bundle's, the only writes of a job document after
-        its creation)."""
-        atomic_write_bytes(self.job_dir(job_id) / "job.json", dump_doc(doc), fsync=fsync)
+        its creation); returns the written document's :meth:`job_stamp`."""
+        stamp = _write_new_doc(f"{self._jobs}{job_id}{os.sep}job.json", dump_doc(doc), fsync=fsync)
         self.index.put_job(doc)  # every status change passes here: the listing index follows
+        return stamp
 
     def _install_outcome(self, job_id: str, doc: dict[str, Any], outputs: JobOutputs) -> int:
-        """Write ``outcome.zip`` (document + outputs), rename it into the job's directory and make it
-        durable with one fsync (:func:`make_durable`); returns its size in bytes."""
-        tmp = self.root / "tmp" / f"{uuid.uuid4().hex}.zip"
-        final = self.job_dir(job_id) / OUTCOME
+        """Write ``outcome.zip`` (document first, then the outputs), rename it into the job's directory
+        and make it durable with one fsync (:func:`make_durable`); returns its size in bytes.
+
+        The bundle is built in memory (:func:`stored_zip`) and written with one ``writev``; beyond the
+        plain zip format's 4 GiB it is written by ``zipfile``.
+        """
+        members = [("job.json", dump_doc(doc)), ("result.json", outputs.result)]
+        members += [(f"curves/{name}.npz", data) for name, data in outputs.curves.items()]
+        members += [(f"artifacts/{name}", data) for name, data in outputs.artifacts.items()]
+        buffers = stored_zip(members)
+        tmp = f"{self.root}{os.sep}tmp{os.sep}{uuid.uuid4().hex}.zip"
+        final = f"{self._jobs}{job_id}{os.sep}{OUTCOME}"
         try:
-            with open(tmp, "wb") as f:
-                with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED) as z:
-                    z.writestr("job.json", dump_doc(doc))
-                    z.writestr("result.json", outputs.result)
-                    for name, data in outputs.curves.items():
-                        z.writestr(f"curves/{name}.npz", data)
-                    for name, data in outputs.artifacts.items():
-                        z.writestr(f"artifacts/{name}", data)
-                size = f.tell()
+            if buffers is not None:
+                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+                try:
+                    size = _write_all(fd, buffers)
+                finally:
+                    os.close(fd)
+            else:
+                with open(tmp, "wb") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
+                    for name, data in members:
+                        with z.open(name, "w", force_zip64=True) as member:
+                            member.write(data)
+                size = os.stat(tmp).st_size
             os.replace(tmp, final)
         finally:
             with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
+                os.unlink(tmp)
         make_durable(final)
         return size
 

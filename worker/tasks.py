@@ -175,12 +175,15 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
     """Run attempt ``attempt`` of job ``job_id`` in this process (see the module docstring)."""
     st = storage()
     t_start = time.monotonic()
+    written: list[tuple[int, int, int] | None] = []
     try:
-        doc = st.update_job(job_id, lambda d: _mark_running(d, attempt), fsync=False)
+        doc = st.update_job(
+            job_id, lambda d: _mark_running(d, attempt), fsync=False, stored=lambda d, s: written.append(s)
+        )
     except (_Superseded, NotFound):
         return _outcome(job_id, attempt, "superseded")
-    _announce(doc)
-    report = _ProgressReport(st, doc, attempt)
+    _RUNNING_EVENT.send(notify.JobEvent.from_doc(doc))  # its reply is read before the next broker command
+    report = _ProgressReport(st, doc, attempt, stamp=written[0] if written else None)
     try:
         kind = get_kind(doc["kind"])
         if kind is None:
@@ -246,6 +249,8 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
         )
         _finish(st, job_id, attempt, "failed", error=error, fraction=report.fraction)
         return _outcome(job_id, attempt, "failed")
+    finally:
+        _RUNNING_EVENT.settle()
 
 
 def _outcome(job_id: str, attempt: int, outcome: str) -> dict[str, Any]:
@@ -283,7 +288,9 @@ class _ProgressReport:
     document; the document is read only if it was rewritten since this attempt wrote it.
     """
 
-    def __init__(self, st: Storage, doc: dict[str, Any], attempt: int) -> None:
+    def __init__(
+        self, st: Storage, doc: dict[str, Any], attempt: int, *, stamp: tuple[int, int, int] | None = None
+    ) -> None:
         self.st = st
         self.job_id = doc["id"]
         self.tenant = doc.get("tenant")
@@ -292,7 +299,8 @@ class _ProgressReport:
         self.started = self.last_write = time.monotonic()
         self.last_check = float("-inf")  # the first report checks
         self.last_stage = ""
-        self.stamp: tuple[int, int, int] | None = None  # the version of the document last read
+        # the version of the document last read (or written, by this attempt as it started: ``stamp``)
+        self.stamp = stamp
 
     def __call__(self, fraction: float, stage: str, *, force: bool = False) -> None:
         self.fraction = fraction
@@ -309,6 +317,7 @@ class _ProgressReport:
             return
         self.last_write = now
         self.last_stage = stage
+        _RUNNING_EVENT.settle()  # the running event goes first
         with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
             notify.report_progress(
                 q.connection(), self.job_id, self.attempt, fraction, stage, tenant=self.tenant
@@ -384,15 +393,55 @@ def _result_bytes(document: dict[str, Any]) -> bytes:
         return json.dumps(jsonable(document), allow_nan=False).encode()
 
 
-def _announce(doc: dict[str, Any]) -> None:
-    """Publish the stored state of the job (best effort: waiters fall back to reading the document)."""
-    with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
-        notify.publish(q.connection(), notify.JobEvent.from_doc(doc))
+class _UnansweredCommand:
+    """One broker command sent without waiting for its reply, which is read before the process sends
+    its next command (:meth:`settle`).
+
+    The running event's round trip (about 1 ms of wall clock) then overlaps the job's own work instead
+    of delaying it; reading the reply before anything else goes to the broker keeps the events in the
+    order they were stored (running before progress and the outcome). Best effort, as every event: a
+    broker that cannot be reached loses the event, not the job.
+    """
+
+    def __init__(self) -> None:
+        self._pending: tuple[Any, Any] | None = None  # (connection pool, connection) awaiting a reply
+
+    def send(self, event: notify.JobEvent) -> None:
+        """Publish ``event`` (:func:`service.notify.publish`) without waiting for the broker's reply."""
+        self.settle()
+        with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
+            pool = q.connection().connection_pool
+            conn = pool.get_connection()
+            try:
+                conn.send_command(*notify.publish_command(event))
+            except BaseException:
+                conn.disconnect()
+                pool.release(conn)
+                raise
+            self._pending = (pool, conn)
+
+    def settle(self) -> None:
+        """Read the reply of the command sent, if one is pending (at once if it already came)."""
+        if self._pending is None:
+            return
+        (pool, conn), self._pending = self._pending, None
+        try:
+            conn.read_response()
+        except redis.ResponseError:
+            pass  # the broker answered with an error: the connection is fine
+        except (redis.RedisError, OSError, RuntimeError):
+            conn.disconnect()
+        finally:
+            pool.release(conn)
+
+
+_RUNNING_EVENT = _UnansweredCommand()
 
 
 def _last_fraction(doc: dict[str, Any], fraction: float | None) -> float:
     """The progress an ending attempt reached: as it reported it, else as the broker holds it."""
     if fraction is None:
+        _RUNNING_EVENT.settle()
         with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
             live = notify.live_progress(q.connection(), doc["id"])
             if live is not None and live.get("attempt") == doc["attempt"]:
@@ -434,9 +483,10 @@ def _finish(
         )
         return doc
 
-    def announce(doc: dict[str, Any]) -> None:
-        # as soon as readers find the outcome (for a success: before job.json is rewritten); the
-        # terminal event also queues the webhook delivery (notify.finish; worker/webhooks.py sends it)
+    def announce(doc: dict[str, Any], _stamp: Any) -> None:
+        # as soon as readers find the outcome (for a success: once the bundle is durable and indexed);
+        # the terminal event also queues the webhook delivery (notify.finish; worker/webhooks.py sends it)
+        _RUNNING_EVENT.settle()  # the running event goes first
         with contextlib.suppress(redis.RedisError, OSError, RuntimeError):  # the reaper also deactivates it
             conn = q.connection()
             with conn.pipeline(transaction=False) as pipe:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
+import time
 
 import numpy as np
 import pytest
@@ -89,3 +91,50 @@ def test_job_outputs_are_read_from_the_outcome_bundle_or_an_older_out_tree(tmp_p
     assert st.load_job("job_new")["status"] == "succeeded"
     with pytest.raises(NotFound):
         st.result_bytes("job_missing")
+
+
+def test_the_outcome_bundle_is_a_zip_that_zipfile_reads_member_for_member(tmp_path):
+    """``stored_zip``'s bytes against ``zipfile``'s own reading (names, data, CRC-32 checked by
+    ``testzip``), a non-ASCII name and an empty member included."""
+    import zipfile
+
+    from service.storage import stored_zip
+
+    rng = np.random.default_rng(5)
+    members = [("job.json", b'{"id":"j"}'), ("result.json", rng.bytes(70_000)),
+               ("curves/\u00e9t\u00e9.npz", b""), ("artifacts/model.npz", rng.bytes(300_001))]
+    path = tmp_path / "b.zip"
+    path.write_bytes(b"".join(stored_zip(members, when=1.7e9)))
+    with zipfile.ZipFile(path) as z:
+        assert z.testzip() is None
+        assert [(i.filename, z.read(i)) for i in z.infolist()] == members
+        assert all(i.compress_type == zipfile.ZIP_STORED for i in z.infolist())
+        assert z.getinfo("result.json").date_time[0] == time.localtime(1.7e9).tm_year
+
+
+def test_a_job_document_comes_from_the_bundle_while_job_json_is_not_terminal(tmp_path):
+    """Whatever non-terminal state job.json was left in (or none readable), the bundle's document answers;
+    a bundle written by ``zipfile`` with the document not first (the layout of older data) is read too."""
+    import zipfile
+
+    from service.storage import OUTCOME, JobOutputs
+
+    st = Storage(tmp_path)
+    st.create_job({"id": "job_1", "status": "queued", "attempt": 1})
+    st.update_job("job_1", lambda d: {**d, "status": "running"}, fsync=False)
+    ended = st.update_job("job_1", lambda d: {**d, "status": "succeeded"}, outputs=JobOutputs(b"{}"))
+    path = st.job_dir("job_1") / "job.json"
+    for left in (b'{"id":"job_1","status":"running","attempt":1}', b'{"id":"job_1","status":"queued"}',
+                 b"", b'{"id": "job_1", "st'):
+        path.write_bytes(left)
+        assert st.load_job("job_1") == ended
+    with zipfile.ZipFile(st.job_dir("job_1") / OUTCOME, "w") as z:  # deflated, the document last
+        z.writestr("result.json", b"{}", compress_type=zipfile.ZIP_DEFLATED)
+        z.writestr("job.json", json.dumps({**ended, "older": True}), compress_type=zipfile.ZIP_DEFLATED)
+    assert st.load_job("job_1") == {**ended, "older": True}
+    path.write_bytes(json.dumps({**ended, "status": "canceled"}).encode())  # terminal: job.json is the truth
+    assert st.load_job("job_1")["status"] == "canceled"
+    (st.job_dir("job_1") / OUTCOME).unlink()
+    path.write_bytes(b"")
+    with pytest.raises(NotFound):
+        st.load_job("job_1")

@@ -6,6 +6,7 @@ import errno
 import json
 import os
 import time
+import zipfile
 
 import numpy as np
 import pytest
@@ -66,7 +67,7 @@ def test_success_writes_result_and_curves(st, monkeypatch):
 
 
 def test_the_outcome_is_one_durable_write(st, monkeypatch):
-    """Document and outputs go into one bundle with one fsync; job.json is rewritten without one."""
+    """Document and outputs go into one bundle with one fsync; job.json is not rewritten after it."""
     _kind(monkeypatch, lambda ctx: float(ctx.y.sum()))
     _job(st)
     fsyncs = []
@@ -81,12 +82,80 @@ def test_the_outcome_is_one_durable_write(st, monkeypatch):
     assert len(fsyncs) == 1 and fsyncs[0].endswith(".zip"), fsyncs
     assert sorted(p.name for p in st.job_dir("job_1").iterdir()) == [".lock", "job.json", "outcome.zip"]
     assert not list((st.root / "tmp").iterdir())
-    # a crash that lost the (unsynced) job.json rewrite: the bundle answers
-    doc = st.load_job("job_1")
-    (st.job_dir("job_1") / "job.json").write_text(json.dumps({**doc, "status": "running"}))
-    assert st.load_job("job_1") == doc and st.load_job("job_1")["status"] == "succeeded"
-    (st.job_dir("job_1") / "job.json").write_text("")  # ... or left it empty
+    on_disk = json.loads((st.job_dir("job_1") / "job.json").read_text())
+    doc = st.load_job("job_1")  # from the bundle
+    assert on_disk["status"] == "running" and doc["status"] == "succeeded"
+    assert doc["runner"] == on_disk["runner"] and doc["started_at"] == on_disk["started_at"]
+    with zipfile.ZipFile(st.job_dir("job_1") / "outcome.zip") as z:
+        assert z.testzip() is None and z.namelist()[0] == "job.json"
+        assert json.loads(z.read("job.json")) == doc
+    # job.json damaged or empty (a crash while it was written): the bundle still answers
+    (st.job_dir("job_1") / "job.json").write_text("")
     assert st.load_job("job_1") == doc
+    # a later change of the document is written from the bundle's: job.json is terminal from then on
+    st.update_job("job_1", lambda d: {**d, "note": "kept"})
+    on_disk = json.loads((st.job_dir("job_1") / "job.json").read_text())
+    assert on_disk == {**doc, "note": "kept"} == st.load_job("job_1")
+    # ... and a cancel finds it terminal
+    assert st.update_job("job_1", lambda d: None if d["status"] == "succeeded" else {**d, "status": "x"}) == \
+        {**doc, "note": "kept"}
+
+
+def test_the_running_event_is_published_before_anything_else_goes_to_the_broker(st, monkeypatch):
+    """The running event is sent without waiting for its reply; its reply is read before the next
+    command (progress, the outcome), so the broker sees running first and nothing is left pending."""
+    log = []
+
+    class Conn:
+        def send_command(self, *args):
+            log.append(("send", args[0], json.loads(args[-2])["status"]))
+
+        def read_response(self):
+            log.append(("reply",))
+            return b"1-0"
+
+        def disconnect(self):
+            log.append(("disconnect",))
+
+    class Pool:
+        def get_connection(self):
+            return Conn()
+
+        def release(self, conn):
+            log.append(("release",))
+
+    class Pipe:
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def __getattr__(self, name):
+            return lambda *a, **kw: log.append(("pipeline", name)) if name == "execute" else None
+
+    class Client:
+        connection_pool = Pool()
+
+        def pipeline(self, transaction=True):
+            return Pipe()
+
+    client = Client()
+    monkeypatch.setattr(tasks.q, "connection", lambda: client)
+    monkeypatch.setattr(tasks.notify, "report_progress", lambda *a, **kw: log.append(("progress",)))
+
+    def compute(ctx):
+        assert log == [("send", "EVAL", "running")]  # sent; the reply is not waited for
+        time.sleep(0.25)
+        ctx.progress(0.5, "half")
+        return 1.0
+
+    _kind(monkeypatch, compute)
+    _job(st)
+    assert tasks.run_job("job_1", 1)["outcome"] == "succeeded"
+    assert log[:4] == [("send", "EVAL", "running"), ("reply",), ("release",), ("progress",)], log
+    assert log[-1] == ("pipeline", "execute")  # the outcome's round trip, after the reply was read
+    assert tasks._RUNNING_EVENT._pending is None
 
 
 def test_failed_job_shows_a_problem_with_an_error_id_and_logs_the_traceback(st, monkeypatch, caplog):
