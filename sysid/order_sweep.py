@@ -383,11 +383,13 @@ def _theta_to_model(theta: np.ndarray, n: int, delay, loss: float, dt: float, n_
                     offsets: tuple = (0.0, 0.0)) -> ArxModel:
     """``theta = [-a1, b_1(0), .., b_k(0), -a2, ...]`` (interleaved by lag) as an ``ArxModel``."""
     m = 1 + n_inputs
-    blocks = np.reshape(theta, (n, m))
-    a = np.concatenate([[1.0], -blocks[:, 0]])
-    b = blocks[:, 1:].T.copy()
+    a = np.empty(n + 1)
+    a[0] = 1.0
+    np.negative(theta[0::m], out=a[1:])
     if n_inputs == 1:  # the sweep's own arguments, already checked: no second pass of ArxModel's checks
-        return ArxModel._checked(n, a, b[0].copy(), int(delay), loss, dt, float(offsets[0]), offsets[1])
+        b0 = theta[1::m].copy()
+        return ArxModel._checked(n, a, b0, int(delay), loss, dt, float(offsets[0]), offsets[1])
+    b = np.reshape(theta, (n, m))[:, 1:].T.copy()
     return ArxModel(order=n, a=a, b=b, delay=delay, loss=float(loss), dt=dt, u_offset=offsets[0],
                     y_offset=offsets[1])
 
