@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.linalg
 import scipy.signal
 import scipy.stats
 
@@ -246,6 +247,31 @@ def test_cholesky_qr2_leaves_the_sweep_and_its_selection_unchanged(monkeypatch):
         np.testing.assert_allclose(fast.model.std_errors["b"], slow.model.std_errors["b"], rtol=1e-10)
         assert fast.warnings == slow.warnings
 
+
+
+def test_a_failed_second_pass_falls_back_on_a_fresh_regressor(monkeypatch):
+    # the TRSM has overwritten Z by then: the Householder QR must factor a rebuilt [Phi y], not Q1
+    module = importlib.import_module("sysid.order_sweep")
+    u, y = arx_example()
+    y, U = y - y.mean(), np.array([u - u.mean()])
+    householder = _exact_fits(y, U, 20, (1,), solver="householder")
+    calls = []
+
+    class SecondCholeskyFails:
+        def __getattr__(self, name):
+            return getattr(scipy.linalg.lapack, name)
+
+        def dpotrf(self, a, **kwargs):
+            calls.append(a.shape)
+            c, info = scipy.linalg.lapack.dpotrf(a, **kwargs)
+            return c, (info if len(calls) == 1 else 1)
+
+    monkeypatch.setattr(module, "lapack", SecondCholeskyFails())
+    fits = _exact_fits(y, U, 20, (1,), solver="qr")
+    assert len(calls) == 2 and fits.solver == "qr"
+    for th, th_hh in zip(fits.theta, householder.theta, strict=True):
+        np.testing.assert_array_equal(th, th_hh)
+    np.testing.assert_array_equal(fits.loss, householder.loss)
 
 def ill_conditioned_cases():
     rng = np.random.default_rng(5)
