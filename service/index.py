@@ -14,7 +14,10 @@ start rebuilds it.
 Triggers keep the figures ``GET /metrics`` shows current as rows change (a scrape reads a few small
 tables, never the job rows): jobs by kind and status, bytes stored, and a histogram of the succeeded jobs'
 run times (by kind; it counts every job that succeeded since the index was built, the succeeded jobs stored
-then included).
+then included). They also keep each tenant's count of active (queued or running) jobs, which the
+submission quota and the service-wide queue ceiling read (one row per tenant, not a count of job rows).
+A trigger runs inside the statement that changes the row, so the counters are exact whichever process
+(API or worker) writes.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from typing import Any
 
 log = logging.getLogger("sysid.index")
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 FILE_NAME = "index.sqlite3"
 ACTIVE = ("queued", "running")
 JOB_FILTERS = ("status", "kind", "record_id")
@@ -66,6 +69,25 @@ CREATE TABLE IF NOT EXISTS job_durations (
 CREATE TABLE IF NOT EXISTS job_duration_sums (
     kind TEXT PRIMARY KEY, n INTEGER NOT NULL, total REAL NOT NULL
 );
+-- active (queued or running) jobs by tenant; '' stands for no tenant (open mode), not a tenant name
+CREATE TABLE IF NOT EXISTS active_jobs (tenant TEXT PRIMARY KEY, n INTEGER NOT NULL);
+
+CREATE TRIGGER IF NOT EXISTS jobs_activated AFTER INSERT ON jobs
+WHEN NEW.status IN ('queued', 'running') BEGIN
+    INSERT INTO active_jobs VALUES (COALESCE(NEW.tenant, ''), 1) ON CONFLICT (tenant) DO UPDATE SET n = n + 1;
+END;
+CREATE TRIGGER IF NOT EXISTS jobs_deactivated AFTER DELETE ON jobs
+WHEN OLD.status IN ('queued', 'running') BEGIN
+    UPDATE active_jobs SET n = n - 1 WHERE tenant = COALESCE(OLD.tenant, '');
+END;
+CREATE TRIGGER IF NOT EXISTS jobs_reactivated AFTER UPDATE OF status, tenant ON jobs
+WHEN (OLD.status IN ('queued', 'running')) IS NOT (NEW.status IN ('queued', 'running'))
+    OR OLD.tenant IS NOT NEW.tenant BEGIN
+    UPDATE active_jobs SET n = n - 1
+        WHERE OLD.status IN ('queued', 'running') AND tenant = COALESCE(OLD.tenant, '');
+    INSERT INTO active_jobs SELECT COALESCE(NEW.tenant, ''), 1 WHERE NEW.status IN ('queued', 'running')
+        ON CONFLICT (tenant) DO UPDATE SET n = n + 1;
+END;
 
 CREATE TRIGGER IF NOT EXISTS jobs_counted AFTER INSERT ON jobs BEGIN
     INSERT INTO job_counts VALUES (COALESCE(NEW.kind, ''), NEW.status, 1)
@@ -111,7 +133,7 @@ END;
 """
 # the upper bounds (s) of the job-duration histogram's buckets (GET /metrics adds +Inf)
 DURATION_BUCKETS = (0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 900.0)
-_COUNTERS = ("job_counts", "stored_bytes", "job_durations", "job_duration_sums")
+_COUNTERS = ("job_counts", "stored_bytes", "job_durations", "job_duration_sums", "active_jobs")
 
 Key = tuple[float, str]  # (created_ts, id): the listing order, newest first
 _Q9 = ", ".join("?" * 9)
@@ -368,18 +390,32 @@ class ListingIndex:
         return {"jobs": jobs, "stored_bytes": stored, "durations": durations}
 
     def active_jobs(self, tenant: str | None) -> int:
-        """A tenant's jobs waiting or running (counted on the status index: O(active jobs))."""
-        with self._db() as db:
-            sql = (
-                f"SELECT COUNT(*) FROM jobs INDEXED BY jobs_by_status WHERE status IN {ACTIVE} "
-                "AND tenant IS ?"
-            )
-            return int(db.execute(sql, (tenant,)).fetchone()[0])
+        """A tenant's jobs waiting or running (``None``: the open principal's), from the triggers' counter."""
+        return self.active_counts(tenant)[0]
 
     def queued_total(self) -> int:
-        """Jobs of every tenant waiting or running (the service-wide queue length)."""
+        """Jobs of every tenant waiting or running (the service-wide queue length), from the counters."""
+        return self.active_counts(None)[1]
+
+    def active_counts(self, tenant: str | None) -> tuple[int, int]:
+        """A tenant's active (queued or running) jobs and every tenant's, in one read of the counters.
+
+        Parameters
+        ----------
+        tenant : str or None
+            The tenant (``None``: the jobs without one, open mode).
+
+        Returns
+        -------
+        tuple of (int, int)
+            The tenant's active jobs and the service's; O(tenants), never a count of job rows.
+        """
         with self._db() as db:
-            return int(db.execute(f"SELECT COUNT(*) FROM jobs WHERE status IN {ACTIVE}").fetchone()[0])
+            mine, total = db.execute(
+                "SELECT COALESCE(SUM(n * (tenant = ?)), 0), COALESCE(SUM(n), 0) FROM active_jobs",
+                (tenant if tenant is not None else "",),
+            ).fetchone()
+        return int(mine), int(total)
 
     def has_active_jobs(self, record_id: str) -> bool:
         """Whether a job on ``record_id`` is queued or running."""

@@ -1,7 +1,8 @@
 """Per-tenant quotas, a per-key request rate, and the service-wide queue ceiling (README "Security and
 limits").
 
-``enforce`` is a router dependency of every ``/v1`` router (after the key check):
+``enforce`` runs on every ``/v1`` request, after the key check (``service.dependencies.guard``, the routers'
+one dependency):
 
 - requests per second per key (``SYSID_RATE_LIMIT_RPS``, bursts of ``SYSID_RATE_LIMIT_BURST``): a token
   bucket per key in each API process -> ``429`` with ``Retry-After`` (open mode has no keys and no rate);
@@ -11,7 +12,9 @@ limits").
 - a submission (``POST /v1/jobs``, ``/v1/jobs/batch``) while the tenant has ``SYSID_QUOTA_ACTIVE_JOBS``
   jobs queued or running -> ``429``; while the whole service has ``SYSID_MAX_QUEUE_LENGTH`` -> ``503``.
 
-Counts come from the listing index (service/index.py). A limit of 0 switches that check off.
+Counts come from the listing index (service/index.py): a submission's two checks read the counters its
+triggers keep of the active jobs (one small query, whatever the number of jobs); a record's sums what the
+tenant stores. A limit of 0 switches that check off.
 """
 
 from __future__ import annotations
@@ -23,8 +26,8 @@ import time
 from fastapi import Request
 from fastapi.concurrency import run_in_threadpool
 
-from service.auth import PrincipalDep
 from service.problems import TYPE_BASE, ProblemError
+from service.tenants import Principal
 
 _STORES = frozenset({"/v1/records"})
 _SUBMITS = frozenset({"/v1/jobs", "/v1/jobs/batch"})
@@ -91,11 +94,18 @@ def _stores_a_record(request: Request) -> bool:
     return request.query_params.get("store", "").lower() in ("true", "1", "yes", "on")
 
 
-async def enforce(request: Request, principal: PrincipalDep) -> None:
-    """Router dependency: the rate of the request's key, then the tenant's quotas for what it adds.
+async def enforce(request: Request, principal: Principal) -> None:
+    """The rate of the request's key, then the tenant's quotas for what it adds; raise the problem.
 
-    ``async``: it runs on the event loop (a submission's checks are two indexed counts of the active
-    jobs); only a record's quota, which sums what the tenant stores, goes to the thread pool.
+    ``async``: it runs on the event loop (a submission's checks are one read of the index's active-job
+    counters); only a record's quota, which sums what the tenant stores, goes to the thread pool.
+
+    Parameters
+    ----------
+    request : Request
+        The request (its app's state holds the settings, the rate limiter and the storage).
+    principal : Principal
+        Who sent it (the key check's answer).
     """
     app = request.app
     settings = app.state.settings
@@ -124,17 +134,18 @@ async def enforce(request: Request, principal: PrincipalDep) -> None:
                     quota=setting,
                 )
     elif request.method == "POST" and request.scope["path"] in _SUBMITS:
-        if settings.quota_active_jobs:
-            active = index.active_jobs(principal.tenant)
-            if active >= settings.quota_active_jobs:
-                raise _too_many(
-                    f"quota reached: {active} jobs queued or running, the limit is "
-                    f"{settings.quota_active_jobs} (SYSID_QUOTA_ACTIVE_JOBS); retry when some have finished",
-                    5,
-                    "quota-exceeded",
-                    quota="SYSID_QUOTA_ACTIVE_JOBS",
-                )
-        if settings.max_queue_length and index.queued_total() >= settings.max_queue_length:
+        if not (settings.quota_active_jobs or settings.max_queue_length):
+            return
+        active, total = index.active_counts(principal.tenant)
+        if settings.quota_active_jobs and active >= settings.quota_active_jobs:
+            raise _too_many(
+                f"quota reached: {active} jobs queued or running, the limit is "
+                f"{settings.quota_active_jobs} (SYSID_QUOTA_ACTIVE_JOBS); retry when some have finished",
+                5,
+                "quota-exceeded",
+                quota="SYSID_QUOTA_ACTIVE_JOBS",
+            )
+        if settings.max_queue_length and total >= settings.max_queue_length:
             raise ProblemError(
                 503,
                 "Service unavailable",

@@ -170,3 +170,94 @@ def test_a_metrics_scrape_reads_no_job_rows(tmp_path, monkeypatch):
         assert f'sysid_jobs{{kind="{kind}",status="queued"}} {float(20 - n)}' in text
         assert f'sysid_job_duration_seconds_bucket{{kind="{kind}",le="0.25"}} {float(n)}' in text
         assert f'sysid_job_duration_seconds_bucket{{kind="{kind}",le="0.1"}} 0.0' in text
+
+
+def _active_truth(st: Storage) -> dict[str, int]:
+    """Active jobs by tenant ('' for none) counted on the job rows: what the counters must equal."""
+    with st.index._db() as db:
+        rows = db.execute(
+            "SELECT COALESCE(tenant, ''), COUNT(*) FROM jobs WHERE status IN ('queued', 'running') GROUP BY 1"
+        ).fetchall()
+    return {t: n for t, n in rows}
+
+
+def _active_counters(st: Storage, tenants: list[str | None]) -> dict[str, int]:
+    out = {}
+    for t in tenants:
+        mine, _ = st.index.active_counts(t)
+        if mine:
+            out[t or ""] = mine
+    return out
+
+
+def test_the_active_job_counters_follow_every_change_and_a_rebuild(tmp_path):
+    """The per-tenant active counts the quota reads equal a count of the rows after random creates,
+    status changes and deletes, for every tenant and the open one; and again after a rebuild."""
+    import random
+
+    st = Storage(tmp_path)
+    rng = random.Random(7)
+    tenants: list[str | None] = [None, "acme", "globex"]
+    ids = []
+    for t in tenants:
+        ids += _jobs(st, 15, tenant=t, prefix=f"job_{t or 'open'}_")
+    for step in range(400):
+        job_id = rng.choice(ids)
+        r = rng.random()
+        if r < 0.05:
+            st.delete_job(job_id)
+            ids.remove(job_id)
+        elif r < 0.10:
+            doc = new_job_doc(f"job_new{step:04d}", "sleep", "rec_0", [], [], [], {}, None)
+            doc["tenant"] = rng.choice(tenants)
+            doc["status"] = rng.choice(["queued", "running", "succeeded"])
+            assert st.create_job(doc)
+            ids.append(doc["id"])
+        else:
+            status = rng.choice(["queued", "running", "succeeded", "failed", "canceled"])
+            st.update_job(job_id, lambda d, s=status: {**d, "status": s})
+    truth = _active_truth(st)
+    assert sum(truth.values()) > 0 and len(truth) == 3
+    assert _active_counters(st, tenants) == truth
+    assert st.index.active_counts("nobody") == (0, sum(truth.values()))
+    assert st.index.queued_total() == sum(truth.values())
+    assert st.index.active_jobs("acme") == truth.get("acme", 0)
+    st.rebuild_index()
+    assert _active_counters(st, tenants) == truth == _active_truth(st)
+
+
+def _churn(root: str, prefix: str, seed: int, n: int) -> None:
+    """One process's writes (as an API or a worker process makes them): creates, status changes, deletes."""
+    import random
+
+    st = Storage(root)
+    rng = random.Random(seed)
+    mine: list[str] = []
+    for i in range(n):
+        if not mine or rng.random() < 0.3:
+            doc = new_job_doc(f"{prefix}{i:04d}", "sleep", "rec_0", [], [], [], {}, None)
+            doc["tenant"] = rng.choice([None, "acme"])
+            assert st.create_job(doc)
+            mine.append(doc["id"])
+        elif rng.random() < 0.1:
+            st.delete_job(mine.pop(rng.randrange(len(mine))))
+        else:
+            status = rng.choice(["running", "succeeded", "failed", "queued"])
+            st.update_job(rng.choice(mine), lambda d, s=status: {**d, "status": s})
+
+
+def test_the_active_job_counters_are_exact_with_concurrent_writer_processes(tmp_path):
+    import multiprocessing
+
+    Storage(tmp_path).index.close()  # the index exists before the writers start
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_churn, args=(str(tmp_path), f"job_p{k}_", k, 150)) for k in range(3)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+        assert p.exitcode == 0
+    st = Storage(tmp_path)
+    truth = _active_truth(st)
+    assert sum(truth.values()) > 0
+    assert _active_counters(st, [None, "acme"]) == truth

@@ -88,3 +88,20 @@ def test_token_bucket(rate, burst):
     assert all(b.take() == 0.0 for _ in range(burst))
     wait = b.take()
     assert 0 < wait <= 1 / rate + 1e-6
+
+
+def test_active_jobs_quota_frees_as_jobs_end_or_go(tmp_path):
+    c = _client(tmp_path, SYSID_QUOTA_ACTIVE_JOBS=2)
+    _active(c, "acme", 2)
+    spec = {"kind": "order_sweep", "record_id": "rec_nope", "inputs": ["u"], "outputs": ["y"]}
+    _assert_429(c.post("/v1/jobs", json=spec, headers=_h(KA)), "2 jobs queued or running")
+    st = c.app.state.storage
+    st.update_job("job_acme0000", lambda d: {**d, "status": "running"})
+    _assert_429(c.post("/v1/jobs", json=spec, headers=_h(KA)), "2 jobs queued or running")  # still active
+    st.update_job("job_acme0000", lambda d: {**d, "status": "succeeded"})
+    assert c.post("/v1/jobs", json=spec, headers=_h(KA)).status_code == 422  # under the quota: checked
+    doc = new_job_doc("job_acme_again", "sleep", "rec_x", [], [], [], {}, None)
+    assert st.create_job({**doc, "tenant": "acme"})  # active: 2 again
+    _assert_429(c.post("/v1/jobs", json=spec, headers=_h(KA)), "2 jobs queued or running")
+    st.delete_job("job_acme0001")
+    assert c.post("/v1/jobs", json=spec, headers=_h(KA)).status_code == 422
