@@ -8,12 +8,13 @@ import logging
 from fastapi import Depends, FastAPI
 
 from service import __version__
-from service.auth import is_open, require_api_key
-from service.diskspace import clean_scratch, require_free_space
+from service.auth import is_open
+from service.dependencies import guard
+from service.diskspace import clean_scratch
 from service.headers import SecurityHeaders
 from service.metrics import install_metrics
 from service.problems import install_problem_handlers, patch_openapi
-from service.quotas import RateLimiter, enforce
+from service.quotas import RateLimiter
 from service.routes import routers
 from service.routes.ui import install_pages
 from service.schemas import RecordData
@@ -32,8 +33,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     ``settings`` (default: the process settings from the environment) is the app's only configuration:
     it is kept in ``app.state.settings``, and routes take it as ``SettingsDep`` (data directory, limits,
     broker and queue, test kinds), so two apps in one process with different settings are independent.
-    Every ``/v1`` router gets the ``require_api_key`` dependency (service/auth.py: open unless
-    ``SYSID_API_KEYS`` is set).
+    Every ``/v1`` router gets the ``guard`` dependency (service/dependencies.py: the API key, open unless
+    ``SYSID_API_KEYS`` is set, then the free-space reserve, the rate and the quotas).
     """
     settings = settings or get_settings()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -66,8 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if all(open_routes):
             app.include_router(r)
         else:  # protected by default: a new router is not left open by accident
-            deps = [Depends(require_api_key), Depends(require_free_space), Depends(enforce)]
-            app.include_router(r, dependencies=deps, responses={401: {}, 429: {}})
+            app.include_router(r, dependencies=[Depends(guard)], responses={401: {}, 429: {}})
     keys = app.state.keys
     if keys.configured:
         logging.getLogger("sysid.service").info(

@@ -1,11 +1,12 @@
 """Optional API-key authentication of the ``/v1`` routes (``SYSID_API_KEYS``, ``SYSID_API_KEYS_FILE``).
 
-``require_api_key`` is a router-level dependency (``create_app`` adds it to every ``/v1`` router): with no
-keys configured it lets every request through as the open principal (development, the default); with keys
-it wants one of them as ``Authorization: Bearer <key>`` or ``X-API-Key: <key>`` and answers anything else
-with a ``401`` problem document and ``WWW-Authenticate: Bearer``. Missing and wrong keys get the same
-answer but for the detail text. Keys are compared in constant time and never logged. A valid key names
-its tenant (service/tenants.py); routes take the request's ``Principal`` as ``PrincipalDep``.
+``authenticate`` is the first check of the guard every ``/v1`` router depends on (``create_app``,
+``service.dependencies.guard``): with no keys configured it lets every request through as the open principal
+(development, the default); with keys it wants one of them as ``Authorization: Bearer <key>`` or
+``X-API-Key: <key>`` and answers anything else with a ``401`` problem document and ``WWW-Authenticate:
+Bearer``. Missing and wrong keys get the same answer but for the detail text. Keys are compared in constant
+time and never logged. A valid key names its tenant (service/tenants.py); the request's ``Principal`` is
+kept in ``request.state.principal``, where routes find it (``service.dependencies.PrincipalDep``).
 
 The security schemes are declared in the OpenAPI document whether or not keys are configured, so the
 committed contract does not depend on the deployment.
@@ -82,35 +83,38 @@ def unauthorized(detail: str) -> ProblemError:
     )
 
 
-async def require_api_key(
-    request: Request,
-    bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
-    api_key: Annotated[str | None, Depends(api_key_scheme)],
+BearerDep = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)]
+APIKeyDep = Annotated[str | None, Depends(api_key_scheme)]
+
+
+def authenticate(
+    request: Request, bearer: HTTPAuthorizationCredentials | None, api_key: str | None
 ) -> Principal:
     """The request's principal: the open one if no keys are configured, else the tenant of its key; ``401``.
 
-    ``async`` (it only compares digests): FastAPI runs it on the event loop, not in its thread pool.
+    The principal is kept in ``request.state.principal``; one already there (``routes/body.py`` checks the
+    key before it reads a JSON body, with :func:`check_headers`) is taken as it is.
 
     Parameters
     ----------
     request : Request
         The request (its app's ``state.keys`` is the key ring).
     bearer : HTTPAuthorizationCredentials or None
-        The ``Authorization: Bearer`` credentials, if sent.
+        The ``Authorization: Bearer`` credentials, if sent (``bearer_scheme``).
     api_key : str or None
-        The ``X-API-Key`` header, if sent.
+        The ``X-API-Key`` header, if sent (``api_key_scheme``).
 
     Returns
     -------
     Principal
         Who sent the request.
     """
-    principal = check_key(request.app.state.keys, bearer.credentials if bearer else None, api_key)
-    request.state.principal = principal
+    state = request.state
+    principal = getattr(state, "principal", None)
+    if principal is None:
+        principal = check_key(request.app.state.keys, bearer.credentials if bearer else None, api_key)
+        state.principal = principal
     return principal
-
-
-PrincipalDep = Annotated[Principal, Depends(require_api_key)]
 
 
 def check_key(keys: KeyRing, bearer: str | None, api_key: str | None) -> Principal:

@@ -50,10 +50,9 @@ def insufficient_storage(free: int, minimum: int) -> ProblemError:
     )
 
 
-async def require_free_space(request: Request) -> None:
-    """Router dependency: refuse a write request with ``507`` while free space is below the reserve.
-
-    ``async`` (one ``statvfs``): FastAPI runs it on the event loop, not in its thread pool."""
+def require_free_space(request: Request) -> None:
+    """Refuse a write request with ``507`` while free space is below the reserve (a check of the guard
+    every ``/v1`` router depends on, ``service.dependencies.guard``; one ``statvfs`` a second at most)."""
     if request.method not in _WRITES:
         return
     settings = request.app.state.settings

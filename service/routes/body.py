@@ -130,13 +130,14 @@ class JSONBodyRoute(APIRoute):
         if self.body_field is None:
             return handler
         # FastAPI parses the body before the route's dependencies run: check the API key first here, so
-        # a client without one gets its 401 and not a 413 or 422 about a body it may not send
+        # a client without one gets its 401 and not a 413 or 422 about a body it may not send (the guard,
+        # service/dependencies.py, takes the principal found here from the request's state)
         protected = not is_open(self.path)
 
         async def bounded(request: Request) -> Response:
             settings = request.app.state.settings
             if protected:
-                check_headers(request.app.state.keys, request.headers)
+                request.state.principal = check_headers(request.app.state.keys, request.headers)
             body = await read_body(request, settings.max_json_body_bytes, "SYSID_MAX_JSON_BODY_BYTES")
             return await handler(replayed(request, body))
 

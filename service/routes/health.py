@@ -23,7 +23,8 @@ router = APIRouter(tags=["health"], route_class=JSONBodyRoute)
 
 
 @router.get("/healthz", response_model=Health, summary="The API process is up")
-def healthz() -> dict[str, str]:
+async def healthz() -> dict[str, str]:
+    # async: answered on the event loop (a synchronous route is a hand-off to the thread pool)
     return {"status": "ok"}
 
 

@@ -12,8 +12,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 from fastapi.concurrency import run_in_threadpool
 
-from service.auth import PrincipalDep
-from service.dependencies import BaseStorageDep, SettingsDep
+from service.dependencies import BaseStorageDep, PrincipalDep, SettingsDep
 from service.routes.body import JSONBodyRoute
 from service.schemas import WebhookSecretView
 from service.tenants import WebhookSecret, WebhookSecrets

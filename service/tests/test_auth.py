@@ -180,3 +180,27 @@ def test_keys_are_never_logged_or_shown(tmp_path, caplog):
         assert KEY_A not in text and KEY_B not in text
     assert "wrong-guess" not in caplog.text
     assert "2 keys" in caplog.text
+
+
+def test_a_request_checks_its_key_once(locked, monkeypatch):
+    """The guard's principal is the one the storage and the routes use: one key check a request, with or
+    without a JSON body (the body route checks it first, the guard takes that one)."""
+    import service.auth
+
+    calls = []
+    original = service.auth.check_key
+    monkeypatch.setattr(service.auth, "check_key", lambda *a: calls.append(a) or original(*a))
+    headers = {"Authorization": f"Bearer {KEY_A}"}
+    up = locked.post("/v1/records", json={"dt": 0.1, "channels": {"u": [1, 2, 3], "y": [0, 1, 2]}},
+                     headers=headers)
+    assert up.status_code == 201 and len(calls) == 1
+    calls.clear()
+    assert locked.get(up.headers["location"], headers=headers).status_code == 200
+    assert len(calls) == 1
+    calls.clear()
+    spec = {"kind": "order_sweep", "record_id": up.json()["id"], "inputs": ["nope"], "outputs": ["y"]}
+    assert locked.post("/v1/jobs", json=spec, headers=headers).status_code == 422
+    assert len(calls) == 1
+    calls.clear()
+    assert locked.post("/v1/webhooks/secret/rotate", headers=headers).status_code == 200
+    assert len(calls) == 1
