@@ -206,18 +206,19 @@ def factor_cases():
     u, y = arx_example()
     u2 = np.random.default_rng(99).standard_normal(u.size)
     y2 = y + scipy.signal.lfilter([0.0, 0.0, 0.3, -0.2], [1.0, -0.5], u2)
+    u3, y3 = noisy_record("order2_fmls", required_samples(100, 1) + 200, 9)
     return {
-        "arx": (y, [u], (1,)),
-        "badly scaled": (1e-6 * y, [u], (1,)),  # u ~ 1, y ~ 1e-6, as recorded (no RMS scaling)
-        "two inputs": (y2, [u, u2], (1, 2)),
+        "arx": (y, [u], (1,), 20),
+        "badly scaled": (1e-6 * y, [u], (1,), 20),  # u ~ 1, y ~ 1e-6, as recorded (no RMS scaling)
+        "two inputs": (y2, [u, u2], (1, 2), 20),
+        "max order 100, short record": (y3, [u3], (1,), 100),  # 201 columns, 500 rows
     }
 
 
-@pytest.mark.parametrize("case", ["arx", "badly scaled", "two inputs"])
+@pytest.mark.parametrize("case", ["arx", "badly scaled", "two inputs", "max order 100, short record"])
 def test_cholesky_qr2_matches_lstsq_as_closely_as_householder(case):
-    y, U, delays = factor_cases()[case]
+    y, U, delays, n_max = factor_cases()[case]
     y, U = y - y.mean(), [u - u.mean() for u in U]
-    n_max = 20
     fast = _exact_fits(y, np.array(U), n_max, delays, solver="qr")
     householder = _exact_fits(y, np.array(U), n_max, delays, solver="householder")
     assert fast.solver == "cholesky-qr2" and householder.solver == "qr"
