@@ -211,7 +211,7 @@ def factor_cases():
         "arx": (y, [u], (1,), 20),
         "badly scaled": (1e-6 * y, [u], (1,), 20),  # u ~ 1, y ~ 1e-6, as recorded (no RMS scaling)
         "two inputs": (y2, [u, u2], (1, 2), 20),
-        "max order 100, short record": (y3, [u3], (1,), 100),  # 201 columns, 500 rows
+        "max order 100, short record": (y3, [u3], (1,), 100),  # 601 x 201
     }
 
 
