@@ -120,3 +120,27 @@ def test_the_child_dies_with_its_parent(tmp_path):
     while _alive(child) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not _alive(child)
+
+
+def test_the_worker_packs_broker_commands_as_redis_py_does():
+    """The RQ worker's command packer (hiredis's C packer) gives redis-py's bytes for every argument type
+    RQ sends, and redis-py's errors for what redis-py refuses."""
+    import redis
+    from redis.connection import Connection
+
+    from worker.main import CommandPacker
+
+    ours, theirs = CommandPacker().pack, Connection()._command_packer.pack
+    cases = [
+        ("HSET", "rq:job:j-a1", "status", "started", "ttl", 3600, "score", 1.5, "tiny", 1e-7, "big", 2**70),
+        ("SET", "k\u00e9", "v\u00e9", "PX", -3), ("SET", b"k", b"\x00\xff"), ("SET", "k", bytearray(b"x")),
+        ("SET", "k", memoryview(b"abc")), ("SET", "k", float("inf")), ("SET", "k", 0.1), ("SET", "k", -0.0),
+        ("CLIENT SETNAME", "x"), (b"CLIENT SETNAME", "x"), ("EVAL", "return 1", 0), (b"PING",),
+    ]
+    for args in cases:
+        assert b"".join(bytes(p) for p in ours(*args)) == b"".join(bytes(p) for p in theirs(*args)), args
+    for bad in (True, None, object()):
+        with pytest.raises(redis.DataError):
+            ours("SET", "k", bad)
+        with pytest.raises(redis.DataError):
+            theirs("SET", "k", bad)
