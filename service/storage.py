@@ -380,9 +380,9 @@ class Storage:
         per file, no read. ``NotFound`` if the record does not exist."""
         if not _safe_id(record_id):
             raise NotFound(record_id)
-        d = self.record_dir(record_id)
+        d = f"{self.root}{os.sep}records{os.sep}{record_id}{os.sep}"
         try:
-            a, b = os.stat(d / "summary.json"), os.stat(d / "data.npz")
+            a, b = os.stat(d + "summary.json"), os.stat(d + "data.npz")
         except (FileNotFoundError, NotADirectoryError) as exc:
             raise NotFound(record_id) from exc
         return a.st_ino, a.st_mtime_ns, a.st_size, b.st_ino, b.st_mtime_ns, b.st_size
