@@ -170,19 +170,22 @@ def _read_file(path: str) -> bytes:
         os.close(fd)
 
 
-def _write_new_doc(path: str, data: bytes, *, fsync: bool) -> tuple[int, int, int]:
-    """Replace the job document ``path`` by ``data`` atomically (a new file renamed over it); returns the
-    new document's (inode, modification time, size), what :meth:`Storage.job_stamp` reports for it."""
+def _write_new_doc(path: str, data: bytes, *, fsync: bool) -> None:
+    """Replace the job document ``path`` by ``data`` atomically (a new file renamed over it)."""
     head, _, tail = path.rpartition(os.sep)
-    tmp = f"{head}{os.sep}.{tail}.{os.getpid()}-{_TMP_TOKEN}-{next(_tmp_counter)}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    while True:
+        tmp = f"{head}{os.sep}.{tail}.{os.getpid()}-{_TMP_TOKEN}-{next(_tmp_counter)}.tmp"
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            break
+        except FileExistsError:  # left by a crashed process whose pid this one reuses: the next name
+            continue
     try:
         view = memoryview(data)
         while view:
             view = view[os.write(fd, view) :]
         if fsync:
             os.fsync(fd)
-        st = os.fstat(fd)  # the rename keeps the inode and its modification time
     except BaseException:
         os.close(fd)
         with contextlib.suppress(FileNotFoundError):
@@ -195,7 +198,6 @@ def _write_new_doc(path: str, data: bytes, *, fsync: bool) -> tuple[int, int, in
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
-    return st.st_ino, st.st_mtime_ns, st.st_size
 
 
 # the stored zip members' headers (version 2.0, no flags, stored): local header, central entry, end
@@ -526,7 +528,7 @@ class Storage:
         *,
         fsync: bool = True,
         outputs: JobOutputs | None = None,
-        stored: Callable[[dict[str, Any], tuple[int, int, int] | None], None] | None = None,
+        stored: Callable[[dict[str, Any]], None] | None = None,
     ) -> dict[str, Any]:
         """Apply ``change`` to the job document under the lock: every status change goes through here.
 
@@ -536,10 +538,9 @@ class Storage:
         succeeded) the new document and the outputs are installed together in one durable write
         (``outcome.zip``; ``job.json`` is left as it is, see the module docstring).
 
-        ``stored`` (e.g. publishing the change) is called, still under the lock, once every reader finds
-        the change (with ``outputs``: once the bundle is durable and in the listing index), with the new
-        document and the :meth:`job_stamp` of the ``job.json`` written (``None`` with ``outputs``): no
-        other write can come between them.
+        ``stored`` (e.g. publishing the change, or taking the :meth:`job_stamp` of what was written) is
+        called with the new document, still under the lock, as soon as every reader finds the change
+        (with ``outputs``: once the bundle is durable and in the listing index).
         """
         with self.job_lock(job_id):
             doc = self.load_job(job_id)
@@ -549,20 +550,17 @@ class Storage:
             if outputs is not None:
                 size = self._install_outcome(job_id, new, outputs)
                 self.index.put_job(new, size)
-                if stored is not None:
-                    stored(new, None)
-                return new
-            stamp = self._write_job_doc(job_id, new, fsync=fsync)
+            else:
+                self._write_job_doc(job_id, new, fsync=fsync)
             if stored is not None:
-                stored(new, stamp)
+                stored(new)
             return new
 
-    def _write_job_doc(self, job_id: str, doc: dict[str, Any], *, fsync: bool) -> tuple[int, int, int]:
+    def _write_job_doc(self, job_id: str, doc: dict[str, Any], *, fsync: bool) -> None:
         """Write the job document (with the outcome bundle's, the only writes of a job document after
-        its creation); returns the written document's :meth:`job_stamp`."""
-        stamp = _write_new_doc(f"{self._jobs}{job_id}{os.sep}job.json", dump_doc(doc), fsync=fsync)
+        its creation)."""
+        _write_new_doc(f"{self._jobs}{job_id}{os.sep}job.json", dump_doc(doc), fsync=fsync)
         self.index.put_job(doc)  # every status change passes here: the listing index follows
-        return stamp
 
     def _install_outcome(self, job_id: str, doc: dict[str, Any], outputs: JobOutputs) -> int:
         """Write ``outcome.zip`` (document first, then the outputs), rename it into the job's directory

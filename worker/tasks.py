@@ -175,10 +175,11 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
     """Run attempt ``attempt`` of job ``job_id`` in this process (see the module docstring)."""
     st = storage()
     t_start = time.monotonic()
-    written: list[tuple[int, int, int] | None] = []
+    written: list[tuple[int, int, int] | None] = []  # the running document's stamp, taken under the lock
     try:
         doc = st.update_job(
-            job_id, lambda d: _mark_running(d, attempt), fsync=False, stored=lambda d, s: written.append(s)
+            job_id, lambda d: _mark_running(d, attempt), fsync=False,
+            stored=lambda d: written.append(st.job_stamp(job_id)),
         )
     except (_Superseded, NotFound):
         return _outcome(job_id, attempt, "superseded")
@@ -483,7 +484,7 @@ def _finish(
         )
         return doc
 
-    def announce(doc: dict[str, Any], _stamp: Any) -> None:
+    def announce(doc: dict[str, Any]) -> None:
         # as soon as readers find the outcome (for a success: once the bundle is durable and indexed);
         # the terminal event also queues the webhook delivery (notify.finish; worker/webhooks.py sends it)
         _RUNNING_EVENT.settle()  # the running event goes first

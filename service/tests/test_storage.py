@@ -138,3 +138,18 @@ def test_a_job_document_comes_from_the_bundle_while_job_json_is_not_terminal(tmp
     path.write_bytes(b"")
     with pytest.raises(NotFound):
         st.load_job("job_1")
+
+
+def test_a_job_document_write_steps_over_a_temporary_file_a_crash_left(tmp_path, monkeypatch):
+    import itertools
+    import os
+
+    import service.storage as storage
+
+    st = Storage(tmp_path)
+    st.create_job({"id": "job_1", "status": "queued", "attempt": 1})
+    monkeypatch.setattr(storage, "_tmp_counter", itertools.count(7))
+    left = st.job_dir("job_1") / f".job.json.{os.getpid()}-{storage._TMP_TOKEN}-7.tmp"
+    left.write_bytes(b"half a docu")
+    st.update_job("job_1", lambda d: {**d, "status": "running"})
+    assert st.load_job("job_1")["status"] == "running" and left.read_bytes() == b"half a docu"

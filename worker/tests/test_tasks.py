@@ -251,3 +251,22 @@ def test_a_full_disk_sends_the_attempt_back_not_to_failed(st, monkeypatch):
     doc = st.load_job("job_1")
     assert doc["status"] == "running" and doc["error"] is None  # the reaper's to re-queue
     assert list((st.root / "tmp").iterdir()) == []  # nothing half-written left behind
+
+
+def test_a_short_job_reads_its_document_only_to_mark_it_running_and_to_end_it(st, monkeypatch):
+    """The cancel checks compare the document's stamp with the one taken as the attempt wrote it: a job
+    nobody touched reads its document twice (under the lock, to start and to end), however many steps."""
+    reads = []
+    real = Storage.load_job
+    monkeypatch.setattr(Storage, "load_job", lambda self, job_id: reads.append(job_id) or real(self, job_id))
+
+    def steps(ctx):
+        for i in range(5):
+            time.sleep(0.06)  # past the 0.05 s between checks
+            ctx.progress(i / 5, f"step {i}")
+        return 1.0
+
+    _kind(monkeypatch, steps)
+    _job(st)
+    assert tasks.run_job("job_1", 1)["outcome"] == "succeeded"
+    assert reads == ["job_1", "job_1"]
