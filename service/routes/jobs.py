@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import functools
 import json
 import logging
-from typing import Annotated, Any, Literal
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Annotated, Any, Literal, TypeVar
 
 import orjson
 import redis
@@ -35,6 +39,17 @@ from service.storage import NotFound, Storage
 
 log = logging.getLogger("sysid.jobs")
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], route_class=JSONBodyRoute)
+
+T = TypeVar("T")
+# Submissions run in these threads (their fsync must not block the event loop). The routes hand them
+# over with asyncio's executor: Starlette's run_in_threadpool (anyio), which a synchronous route gets,
+# costs more CPU per hand-off (docs/throughput.md, "API per request").
+_SUBMITTERS = ThreadPoolExecutor(max_workers=8, thread_name_prefix="sysid-submit")
+
+
+async def _in_thread(fn: Callable[..., T], *args: Any) -> T:
+    """``fn(*args)`` in a submission thread, awaited on the event loop."""
+    return await asyncio.get_running_loop().run_in_executor(_SUBMITTERS, functools.partial(fn, *args))
 
 
 def _job_not_found(job_id: str) -> ProblemError:
@@ -77,7 +92,7 @@ def _accepted(doc: dict[str, Any]) -> Response:
     summary="Submit a job",
     responses={404: {}, 409: {}, 422: {}, 503: {}},
 )
-def submit_job(
+async def submit_job(
     storage: StorageDep,
     settings: SettingsDep,
     spec: JobSpec,
@@ -91,7 +106,7 @@ def submit_job(
     ] = None,
 ) -> Response:
     """Validate and queue a job: ``202`` with the job and ``Location: /v1/jobs/{id}``."""
-    return _accepted(submission.submit(storage, settings, spec, idempotency_key))
+    return _accepted(await _in_thread(submission.submit, storage, settings, spec, idempotency_key))
 
 
 @router.post(
@@ -101,9 +116,9 @@ def submit_job(
     summary="Submit several jobs",
     responses={413: {}, 422: {}, 503: {}},
 )
-def submit_batch(storage: StorageDep, settings: SettingsDep, batch: BatchSpec) -> JSONResponse:
+async def submit_batch(storage: StorageDep, settings: SettingsDep, batch: BatchSpec) -> JSONResponse:
     """All-or-nothing: every spec is validated first; if one is refused, none is queued."""
-    docs = submission.submit_batch(storage, settings, batch.jobs)
+    docs = await _in_thread(submission.submit_batch, storage, settings, batch.jobs)
     return JSONResponse({"jobs": [public_view(d) for d in docs]}, status_code=202)
 
 
