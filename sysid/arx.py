@@ -505,6 +505,18 @@ def _freqz(b: np.ndarray, a: np.ndarray, w: np.ndarray) -> np.ndarray:
     return _horner(zm1, b) / _horner(zm1, a)
 
 
+def _unwrap(p: np.ndarray) -> np.ndarray:
+    """``np.unwrap(p, axis=0)`` of a 2-D array (the same operations, without its argument handling)."""
+    dd = np.diff(p, axis=0)
+    ddmod = np.mod(dd + np.pi, 2 * np.pi) - np.pi
+    ddmod[(ddmod == -np.pi) & (dd > 0)] = np.pi
+    correct = ddmod - dd
+    correct[np.abs(dd) < np.pi] = 0
+    up = np.array(p, copy=True, dtype=float)
+    up[1:] += np.cumsum(correct, axis=0)
+    return up
+
+
 def _fir(taps: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``sum_k taps[k] x(t - k)`` with ``x(t < 0) = 0`` (``lfilter(taps, [1], x)``, by ``np.convolve``)."""
     return np.convolve(x, taps)[: x.size] if taps.size else np.zeros_like(x)
@@ -741,7 +753,9 @@ class ArxFit(ArxModel):
         return ArxModel(self.order, self.a, self.b, self.delay, self.loss, self.dt, self.u_offset,
                         self.y_offset)
 
-    def frequency_band(self, freq_hz: np.ndarray, z: float = 2.0) -> dict:
+    def frequency_band(
+        self, freq_hz: np.ndarray, z: float = 2.0, *, response: np.ndarray | None = None
+    ) -> dict:
         """Magnitude and phase of :meth:`frequency_response` with a ``+- z sigma`` band from ``covariance``.
 
         First-order (delta-method) propagation: with ``g = d|H|/d theta`` and ``h = d arg H/d theta``
@@ -754,6 +768,9 @@ class ArxFit(ArxModel):
             Frequencies in Hz.
         z : float
             Band half-width in standard deviations.
+        response : ndarray of complex, optional
+            :meth:`frequency_response` at ``freq_hz`` if already computed (``frequency_data.model`` on its
+            grid), shape ``(F,)`` or ``(F, n_inputs)``.
 
         Returns
         -------
@@ -762,29 +779,34 @@ class ArxFit(ArxModel):
             ``(F, n_inputs)`` (NaN std without a covariance), and ``z``.
         """
         f = np.atleast_1d(np.asarray(freq_hz, dtype=float))
-        w = 2.0 * np.pi * f * self.dt
-        zinv = np.exp(-1j * w)
-        Aw = np.polyval(self.a[::-1], zinv)  # A(e^{-jw}) = sum a_k z^-k
-        H = np.atleast_2d(self.frequency_response(f).T).T.reshape(f.size, self.n_inputs)
+        H = self.frequency_response(f) if response is None else np.asarray(response)
+        H = H.reshape(f.size, self.n_inputs)
         mag = np.abs(H)
-        ph = np.unwrap(np.angle(H), axis=0)
+        ph = _unwrap(np.angle(H))
         s_mag = np.full_like(mag, np.nan)
         s_ph = np.full_like(mag, np.nan)
         P = self.covariance
         if P is not None and np.all(np.isfinite(P)):
             na, nb = self.na, self.nb
-            dA = -(zinv[:, None] ** np.arange(1, na + 1)[None, :]) / Aw[:, None]  # times H below
+            zinv = np.exp(-1j * (2.0 * np.pi * self.dt) * f)
+            Aw = np.polyval(self.a[::-1], zinv)  # A(e^{-jw}) = sum a_k z^-k
+            # e^{-jwk} for k = 1..K by repeated products (complex powers cost 2x more)
+            K = max(na, max(self.delays) + nb - 1, 1)
+            zk = np.cumprod(np.broadcast_to(zinv[:, None], (f.size, K)), axis=1) / Aw[:, None]
+            J = np.empty((f.size, na + nb), dtype=complex)
             for i, d in enumerate(self.delays):
-                J = np.zeros((f.size, na + self.n_inputs * nb), dtype=complex)
-                J[:, :na] = dA * H[:, i : i + 1]
-                cols = na + i * nb + np.arange(nb)
-                J[:, cols] = zinv[:, None] ** (d + np.arange(nb))[None, :] / Aw[:, None]
+                J[:, :na] = zk[:, :na] * -H[:, i : i + 1]  # dH/da_k
+                # dH/db_ij (the other inputs' b do not move H_i: their columns of g and h are zero)
+                J[:, na:] = zk[:, d - 1 : d + nb - 1] if d > 0 else np.column_stack(
+                    [1.0 / Aw, zk[:, : nb - 1]])
                 with np.errstate(divide="ignore", invalid="ignore"):
                     g = np.real(np.conj(H[:, i : i + 1]) / mag[:, i : i + 1] * J)
                     h = np.imag(J / H[:, i : i + 1])
+                cols = np.r_[0:na, na + i * nb : na + (i + 1) * nb]
+                Pi = P[np.ix_(cols, cols)]
                 # g^T P g per frequency: one matrix product (a three-operand einsum took ms at order 20)
-                s_mag[:, i] = np.sqrt(np.clip(np.einsum("fi,fi->f", g @ P, g), 0, None))
-                s_ph[:, i] = np.sqrt(np.clip(np.einsum("fi,fi->f", h @ P, h), 0, None))
+                s_mag[:, i] = np.sqrt(np.clip(np.einsum("fi,fi->f", g @ Pi, g), 0, None))
+                s_ph[:, i] = np.sqrt(np.clip(np.einsum("fi,fi->f", h @ Pi, h), 0, None))
         one = self.b.ndim == 1
         pick = (lambda x: x[:, 0]) if one else (lambda x: x)
         return {"magnitude": pick(mag), "magnitude_std": pick(s_mag), "phase_rad": pick(ph),
@@ -839,7 +861,7 @@ class ArxFit(ArxModel):
         names = [""] if self.n_inputs == 1 else [f"_u{i}" for i in range(self.n_inputs)]
         freq: dict = {}
         units = {"frequency_hz": "Hz"}
-        b = self.frequency_band(fr.frequency_hz)
+        b = self.frequency_band(fr.frequency_hz, response=fr.model)
         with np.errstate(divide="ignore", invalid="ignore"):
             for i, s in enumerate(names):
                 def col(x: np.ndarray, i: int = i) -> np.ndarray:

@@ -213,7 +213,12 @@ def cross_correlation_test(
         u = np.asarray(u, dtype=float)
         products = lagged_products(np.vstack([e - e.mean(), u - u.mean()]), lags)
     c = products[:, :, : lags + 1]
-    ree, ruu, reu = c[0, 0], c[1, 1], c[0, 1]
+    return _cross_test(n, c[0, 0], c[1, 1], c[0, 1], lags, alpha)
+
+
+def _cross_test(n: int, ree: np.ndarray, ruu: np.ndarray, reu: np.ndarray, lags: int,
+                alpha: float) -> tuple[dict, np.ndarray]:
+    """:func:`cross_correlation_test` from the lagged sums ``ree``, ``ruu``, ``reu`` (lags ``0..lags``)."""
     if ree[0] <= 0 or ruu[0] <= 0:
         rho = np.zeros(lags + 1)
         return ({"statistic": 0.0, "p_value": 1.0, "lags": int(lags), "df": int(lags + 1),
@@ -229,6 +234,20 @@ def cross_correlation_test(
     p = _chi2_sf(stat, df)
     return ({"statistic": stat, "p_value": p, "lags": int(lags), "df": int(df), "alpha": float(alpha),
              "passed": bool(p >= alpha), "max_abs_correlation": float(np.max(np.abs(rho)))}, rho)
+
+
+def _lagged_dot(a: np.ndarray, b: np.ndarray, K: int) -> np.ndarray:
+    """``sum_{s=k}^{L-1} a(s) b(s - k)`` for ``k = 0..K`` (zero beyond the record), one dot product per lag.
+
+    For a record in cache and a few lags this is the cheapest form: each lag is one BLAS ``ddot`` of two
+    contiguous slices, and a test needs only the sums it reads (``lagged_products`` forms every pair).
+    """
+    L = a.size
+    out = np.zeros(K + 1)
+    dot = np.dot
+    for k in range(min(K, L - 1) + 1):
+        out[k] = dot(a[k:], b[: L - k])
+    return out
 
 
 def residual_tests(e: np.ndarray, u: np.ndarray, lags: int, *, alpha: float = 0.01) -> dict:
@@ -251,14 +270,7 @@ def residual_tests(e: np.ndarray, u: np.ndarray, lags: int, *, alpha: float = 0.
         ``acf`` (``rho_e(0..lags)``), ``whiteness`` (see :func:`ljung_box`), ``cross_correlation`` and ``ccf``
         (see :func:`cross_correlation_test`).
     """
-    e = np.asarray(e, dtype=float)
-    u = np.asarray(u, dtype=float)
-    c = lagged_products(np.vstack([e - e.mean(), u - u.mean()]), lags)
-    ree = c[0, 0]
-    acf = ree / ree[0] if ree[0] > 0 else np.zeros_like(ree)
-    cc, ccf = cross_correlation_test(e, u, lags, alpha=alpha, products=c)
-    return {"acf": acf, "whiteness": ljung_box(acf, e.size, lags, alpha=alpha), "cross_correlation": cc,
-            "ccf": ccf}
+    return residual_tests_inputs(e, u, lags, alpha=alpha)
 
 
 def residual_tests_inputs(e: np.ndarray, U: np.ndarray, lags: int, *, alpha: float = 0.01) -> dict:
@@ -282,15 +294,33 @@ def residual_tests_inputs(e: np.ndarray, U: np.ndarray, lags: int, *, alpha: flo
         As :func:`residual_tests`; with several inputs ``cross_correlation`` also has ``input`` (the index of
         that input) and ``passed`` is true only if every input's test passed.
     """
+    e = np.asarray(e, dtype=float)
     U = np.atleast_2d(np.asarray(U, dtype=float))
-    tests = [residual_tests(e, U[i], lags, alpha=alpha) for i in range(U.shape[0])]
-    worst = int(np.argmin([t["cross_correlation"]["p_value"] for t in tests]))
-    cc = dict(tests[worst]["cross_correlation"])
+    n = e.size
+    ec = e - e.mean()
+    # the residual's own sums once; per input its autocorrelation and the residual/input sums
+    direct = 2 * n <= _DIRECT_MAX_SAMPLES and lags <= _FFT_MIN_LAG
+    ree = _lagged_dot(ec, ec, lags) if direct else None
+    ccs, ccfs = [], []
+    for u in U:
+        uc = u - u.mean()
+        if direct:
+            ruu, reu = _lagged_dot(uc, uc, lags), _lagged_dot(ec, uc, lags)
+        else:
+            c = lagged_products(np.vstack([ec, uc]), lags)
+            ree = c[0, 0] if ree is None else ree
+            ruu, reu = c[1, 1], c[0, 1]
+        cc, ccf = _cross_test(n, ree, ruu, reu, lags, alpha)
+        ccs.append(cc)
+        ccfs.append(ccf)
+    acf = ree / ree[0] if ree[0] > 0 else np.zeros_like(ree)
+    worst = int(np.argmin([cc["p_value"] for cc in ccs]))
+    cc = dict(ccs[worst])
     if U.shape[0] > 1:
         cc["input"] = worst
-        cc["passed"] = all(t["cross_correlation"]["passed"] for t in tests)
-    return {"acf": tests[0]["acf"], "whiteness": tests[0]["whiteness"], "cross_correlation": cc,
-            "ccf": tests[worst]["ccf"]}
+        cc["passed"] = all(c["passed"] for c in ccs)
+    return {"acf": acf, "whiteness": ljung_box(acf, n, lags, alpha=alpha), "cross_correlation": cc,
+            "ccf": ccfs[worst]}
 
 
 def welch_spectra(u: np.ndarray, y: np.ndarray, nperseg: int, dt: float) -> tuple[np.ndarray, ...]:

@@ -83,14 +83,15 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     ``np.load``), without ``zipfile``'s per-entry cost: a job stores a few dozen small arrays."""
     parts, central, offset = [], [], 0
     for key, a in arrays.items():
-        data = _npy_header(a.dtype.str, a.shape) + np.ascontiguousarray(a).tobytes()
+        # the header and the array's own buffer go into the one final join (no per-entry copies)
+        header, data = _npy_header(a.dtype.str, a.shape), np.ascontiguousarray(a)
         name = f"{key}.npy".encode()
-        crc, size = zlib.crc32(data), len(data)
+        crc, size = zlib.crc32(data, zlib.crc32(header)), len(header) + data.nbytes
         # local header: version 2.0, no flags, stored, 1980-01-01 00:00, crc, sizes, name length, no extra
         local = struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, 0, 0, 0x21, crc, size, size, len(name), 0)
         central.append(struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, 0, 0, 0x21, crc, size, size,
                                    len(name), 0, 0, 0, 0, 0, offset) + name)
-        parts += [local, name, data]
+        parts += [local, name, header, data]
         offset += len(local) + len(name) + size
     if offset >= 0xFFFFFFFF:  # beyond the plain zip format's 4 GiB: zipfile writes the zip64 records
         buf = io.BytesIO()

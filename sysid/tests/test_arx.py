@@ -14,6 +14,7 @@ from sysid.correlation import (
     cross_correlation_test,
     lagged_products,
     ljung_box,
+    residual_tests_inputs,
     welch_spectra,
 )
 
@@ -139,6 +140,45 @@ def test_residual_tests_have_their_nominal_size_and_detect_dependence():
     assert not ljung_box(autocorrelation(ar, 25), n, 25)["passed"]
 
 
+@pytest.mark.parametrize("n", [3000, 70_001])  # lags by dot products (record in cache) / blocked products
+def test_residual_tests_match_a_direct_computation(n):
+    import scipy.linalg
+    import scipy.stats
+
+    rng = np.random.default_rng(16)
+    U = np.vstack([rng.standard_normal(n), scipy.signal.lfilter([1.0], [1, -0.8], rng.standard_normal(n))])
+    e = rng.standard_normal(n) + 0.05 * np.r_[0.0, U[1, :-1]] + 0.3
+    L = 12
+    t = residual_tests_inputs(e, U, L, alpha=0.05)
+
+    def sums(a, b):  # sum_{s >= k} a(s) b(s - k) of the centred records
+        a, b = a - a.mean(), b - b.mean()
+        return np.array([np.sum(a[k:] * b[: n - k]) for k in range(L + 1)])
+
+    ree = sums(e, e)
+    acf = ree / ree[0]
+    np.testing.assert_allclose(t["acf"], acf, rtol=1e-12, atol=1e-14)
+    q = n * (n + 2) * np.sum(acf[1:] ** 2 / (n - np.arange(1, L + 1)))
+    assert t["whiteness"]["statistic"] == pytest.approx(q, rel=1e-11)
+    assert t["whiteness"]["p_value"] == pytest.approx(scipy.stats.chi2.sf(q, L), rel=1e-10)
+    stats, rhos = [], []
+    for u in U:
+        ruu = sums(u, u)
+        rho = sums(e, u) / np.sqrt(ree[0] * ruu[0])
+        rhos.append(rho)
+        stats.append(n * rho @ scipy.linalg.solve(scipy.linalg.toeplitz(ruu / ruu[0]), rho))
+    worst = int(np.argmin([scipy.stats.chi2.sf(s, L + 1) for s in stats]))
+    cc = t["cross_correlation"]
+    assert worst == 1 and cc["input"] == 1 and not cc["passed"]
+    assert cc["statistic"] == pytest.approx(stats[worst], rel=1e-10)
+    assert cc["p_value"] == pytest.approx(scipy.stats.chi2.sf(stats[worst], L + 1), rel=1e-8, abs=1e-300)
+    assert cc["max_abs_correlation"] == pytest.approx(np.max(np.abs(rhos[worst])), rel=1e-12)
+    np.testing.assert_allclose(t["ccf"], rhos[worst], rtol=1e-10, atol=1e-14)
+    one = residual_tests_inputs(e, U[0], L)  # a single input: no "input" key
+    assert "input" not in one["cross_correlation"]
+    assert one["cross_correlation"]["statistic"] == pytest.approx(stats[0], rel=1e-10)
+
+
 def test_fit_diagnostics_of_the_true_model():
     rng = np.random.default_rng(7)
     m = ArxModel(order=2, a=[1.0, -1.5, 0.7], b=[1.0, 0.5], delay=1, dt=0.1)
@@ -247,6 +287,40 @@ def test_frequency_band_matches_monte_carlo_of_the_parameters():
     np.testing.assert_allclose(band["magnitude_std"], mags.std(axis=0), rtol=0.1)
     assert set(fit.curves()) >= {"step_response", "impulse_response", "frequency_response"}
     assert "model_magnitude_db_upper" in fit.curves()["frequency_response"]["series"]
+
+
+def test_frequency_band_of_two_inputs_matches_a_numerical_jacobian():
+    # delays 0 and 2: the band's derivatives of B_i start at e^{-jw nk_i}; H_i does not depend on B_j
+    m = ArxModel(order=2, a=np.array([1.0, -1.2, 0.5]), b=np.array([[0.8, 0.3], [-0.4, 0.6]]), delay=(0, 2),
+                 dt=0.05)
+    rng = np.random.default_rng(17)
+    u = rng.standard_normal((3000, 2))
+    y = m.simulate(u) + 0.1 * rng.standard_normal(3000)
+    Araw = rng.standard_normal((6, 6))
+    P = 1e-4 * (Araw @ Araw.T + np.eye(6))
+    fit = fit_diagnostics(m, u, y, covariance=P)
+    f = np.linspace(0.0, 10.0, 41)
+    band = fit.frequency_band(f)
+    H = m.frequency_response(f)
+    theta = np.r_[m.a[1:], m.b.ravel()]
+
+    def response(th):
+        return ArxModel(order=2, a=np.r_[1.0, th[:2]], b=th[2:].reshape(2, 2), delay=(0, 2),
+                        dt=0.05).frequency_response(f)
+
+    h = 1e-6  # central differences; dH is (parameter, frequency, input)
+    dH = np.array([(response(theta + h * d) - response(theta - h * d)) / (2 * h) for d in np.eye(6)])
+    g = np.real(np.conj(H)[None] / np.abs(H)[None] * dH)
+    ph = np.imag(dH / H[None])
+    np.testing.assert_allclose(band["magnitude"], np.abs(H), rtol=1e-13)
+    np.testing.assert_allclose(band["phase_rad"], np.unwrap(np.angle(H), axis=0), rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(band["magnitude_std"], np.sqrt(np.einsum("pfi,pq,qfi->fi", g, P, g)),
+                               rtol=1e-6)
+    np.testing.assert_allclose(band["phase_std_rad"], np.sqrt(np.einsum("pfi,pq,qfi->fi", ph, P, ph)),
+                               rtol=1e-6)
+    given = fit.frequency_band(f, response=H)  # the response passed in: the same band
+    for k in ("magnitude", "magnitude_std", "phase_rad", "phase_std_rad"):
+        np.testing.assert_allclose(given[k], band[k], rtol=1e-13, atol=1e-15)
 
 
 def test_diverging_simulation_gives_no_fit_number():
