@@ -24,6 +24,8 @@ def jsonable(value: Any) -> Any:
     kind = type(value)
     if kind is int:
         return value
+    if kind is complex or kind is np.complex128:  # poles and zeros
+        return {"real": jsonable(value.real), "imag": jsonable(value.imag)}
     if kind is dict:  # plain containers before the to_dict lookup
         return {str(k): jsonable(v) for k, v in value.items()}
     if kind is list or kind is tuple:

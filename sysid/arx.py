@@ -20,6 +20,7 @@ k-step prediction, free-run simulation, step/impulse and frequency response, exp
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -396,9 +397,9 @@ class ArxModel:
         """
         f = np.atleast_1d(np.asarray(freq_hz, dtype=float))
         w = 2.0 * np.pi * f * self.dt
-        hs = [_freqz(r, self.a, w) for r in np.atleast_2d(self.b_delayed)]
-        h = np.column_stack(hs).astype(complex)
-        return h[:, 0] if self.b.ndim == 1 else h
+        if self.b.ndim == 1:
+            return _freqz(self.b_delayed, self.a, w)
+        return np.column_stack([_freqz(r, self.a, w) for r in self.b_delayed])
 
     # ----------------------------------------------------------------------------------------------
     # export
@@ -455,11 +456,11 @@ class ArxModel:
             "a": jsonable(self.a),
             "b": jsonable(self.b),
             "delay": [int(d) for d in self.delay] if isinstance(self.delay, tuple) else int(self.delay),
-            "loss": jsonable(self.loss),
-            "dt": jsonable(self.dt),
+            "loss": _finite_or_none(self.loss),
+            "dt": _finite_or_none(self.dt),
             "n_inputs": self.n_inputs,
             "u_offset": jsonable(self.u_offset),
-            "y_offset": jsonable(self.y_offset),
+            "y_offset": _finite_or_none(self.y_offset),
         }
 
     @classmethod
@@ -486,6 +487,11 @@ class ArxModel:
             u_offset=d.get("u_offset", 0.0),
             y_offset=float(d.get("y_offset", 0.0)),
         )
+
+
+def _finite_or_none(x: float) -> float | None:
+    """A float field as JSON (``jsonable`` of a float): ``None`` for NaN or an infinity."""
+    return x if math.isfinite(x) else None
 
 
 def _horner(x: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -559,6 +565,10 @@ class FrequencyResponse:
             mm = mm.max(axis=1)
             me = np.where(np.all(np.isnan(me), axis=1), np.nan,
                           np.nanmax(np.nan_to_num(me, nan=-1.0), axis=1))
+        # np.nanmean's own operations (the sum of the array with its NaNs as 0, over their count)
+        seen = ~np.isnan(self.coherence)
+        n_seen = np.count_nonzero(seen)
+        mean_coherence = np.sum(np.where(seen, self.coherence, 0.0)) / n_seen if n_seen else np.nan
         return jsonable(
             {
                 "n_points": int(f.size),
@@ -569,7 +579,7 @@ class FrequencyResponse:
                 "empirical_peak_frequency_hz": (
                     float(f[np.nanargmax(me)]) if np.any(np.isfinite(me)) else None
                 ),
-                "mean_coherence": float(np.nanmean(self.coherence)) if f.size else None,
+                "mean_coherence": float(mean_coherence) if f.size else None,
             }
         )
 
@@ -802,11 +812,14 @@ class ArxFit(ArxModel):
                 with np.errstate(divide="ignore", invalid="ignore"):
                     g = np.real(np.conj(H[:, i : i + 1]) / mag[:, i : i + 1] * J)
                     h = np.imag(J / H[:, i : i + 1])
-                cols = np.r_[0:na, na + i * nb : na + (i + 1) * nb]
-                Pi = P[np.ix_(cols, cols)]
+                if self.n_inputs == 1:
+                    Pi = P
+                else:
+                    cols = np.concatenate([np.arange(na), na + i * nb + np.arange(nb)])
+                    Pi = P[np.ix_(cols, cols)]
                 # g^T P g per frequency: one matrix product (a three-operand einsum took ms at order 20)
-                s_mag[:, i] = np.sqrt(np.clip(np.einsum("fi,fi->f", g @ Pi, g), 0, None))
-                s_ph[:, i] = np.sqrt(np.clip(np.einsum("fi,fi->f", h @ Pi, h), 0, None))
+                s_mag[:, i] = np.sqrt(np.maximum(np.einsum("fi,fi->f", g @ Pi, g), 0.0))
+                s_ph[:, i] = np.sqrt(np.maximum(np.einsum("fi,fi->f", h @ Pi, h), 0.0))
         one = self.b.ndim == 1
         pick = (lambda x: x[:, 0]) if one else (lambda x: x)
         return {"magnitude": pick(mag), "magnitude_std": pick(s_mag), "phase_rad": pick(ph),
@@ -843,7 +856,7 @@ class ArxFit(ArxModel):
         """Samples of the step/impulse curves: about 8 time constants of the slowest pole (50..4096)."""
         r = float(np.max(np.abs(self.poles))) if self.na else 0.0
         tau = -1.0 / np.log(r) if 0.0 < r < 1.0 else (1.0 if r == 0.0 else 25.0)
-        return int(np.clip(8.0 * tau + max(self.delays) + self.nb, 50, 4096))
+        return int(min(max(8.0 * tau + max(self.delays) + self.nb, 50), 4096))
 
     def curves(self) -> dict:
         """The model's curves in the service's shape (``name``, ``x_label``, ``x``, ``series``, ``units``).
@@ -872,7 +885,7 @@ class ArxFit(ArxModel):
                 freq.update({
                     f"model_magnitude_db{s}": 20 * np.log10(mag),
                     f"model_magnitude_db_upper{s}": 20 * np.log10(mag + 2 * sd),
-                    f"model_magnitude_db_lower{s}": 20 * np.log10(np.clip(mag - 2 * sd, 0, None)),
+                    f"model_magnitude_db_lower{s}": 20 * np.log10(np.maximum(mag - 2 * sd, 0.0)),
                     f"empirical_magnitude_db{s}": 20 * np.log10(np.abs(col(fr.empirical))),
                     f"model_phase_deg{s}": ph,
                     f"model_phase_deg_upper{s}": ph + 2 * sp,

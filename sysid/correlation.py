@@ -10,6 +10,7 @@ costs less than the blocks' copies (a third of the time at N = 10^4).
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 import scipy.fft
@@ -226,7 +227,10 @@ def _cross_test(n: int, ree: np.ndarray, ruu: np.ndarray, reu: np.ndarray, lags:
     rho = reu / np.sqrt(ree[0] * ruu[0])
     rho_u = ruu / ruu[0]
     try:
-        w = scipy.linalg.solve_toeplitz(rho_u, rho)
+        # |rho|, |rho_u| <= 1: a finite sum means finite values (what the finiteness check would refuse)
+        if not math.isfinite(float(np.sum(rho)) + float(np.sum(rho_u))):
+            raise ValueError("non-finite correlations")
+        w = scipy.linalg.solve_toeplitz(rho_u, rho, check_finite=False)
         stat = float(n * rho @ w)
     except (np.linalg.LinAlgError, ValueError):
         stat = float(n * rho @ np.linalg.lstsq(scipy.linalg.toeplitz(rho_u), rho, rcond=None)[0])
