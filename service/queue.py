@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from functools import lru_cache
+from typing import Any
 
 import redis
 from rq import Queue
@@ -33,9 +34,45 @@ def redis_url(settings: Settings | None = None) -> str:
     return settings.redis_url
 
 
+class CommandPacker:
+    """Packs broker commands with hiredis's C packer directly (redis-py's ``command_packer``).
+
+    redis-py's own packer for hiredis walks every argument in Python first (a check for memoryviews,
+    then its encoder): about 24 us for one of RQ's ``HSET`` commands against 3 us for
+    ``hiredis.pack_command`` alone; an RQ job is 33 commands of its worker, a submission's enqueue 7.
+    The bytes are the same (UTF-8 strings, ``repr`` of numbers); what hiredis does not take (bytearrays,
+    ``None``, booleans: a ``TypeError``) and a command name of several words (``"CLIENT SETNAME"``, which
+    redis-py splits) go to redis-py's packer, which packs or raises as before.
+    """
+
+    def __init__(self) -> None:
+        import hiredis
+        from redis.connection import Encoder, PythonRespSerializer
+
+        self._pack = hiredis.pack_command
+        # redis-py's packer with the client's default encoding (UTF-8, strict)
+        self._fallback = PythonRespSerializer(6000, Encoder("utf-8", "strict", False).encode).pack
+
+    def pack(self, *args: Any) -> list[bytes]:
+        """The command ``args`` (name first) in the broker's protocol, as redis-py packs it."""
+        name = args[0]
+        if (" " not in name) if isinstance(name, str) else (b" " not in name):
+            try:
+                return [self._pack(args)]
+            except TypeError:
+                pass
+        return self._fallback(*args)
+
+
 @lru_cache(maxsize=8)
 def _connection(url: str) -> redis.Redis:
-    return redis.Redis.from_url(url, socket_timeout=5, socket_connect_timeout=2, health_check_interval=30)
+    return redis.Redis.from_url(
+        url,
+        socket_timeout=5,
+        socket_connect_timeout=2,
+        health_check_interval=30,
+        command_packer=CommandPacker(),
+    )
 
 
 def connection(settings: Settings | None = None) -> redis.Redis:

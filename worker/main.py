@@ -50,36 +50,6 @@ def refusal(job: Any) -> str | None:
     return None
 
 
-class CommandPacker:
-    """Packs the worker's broker commands with hiredis's C packer directly (redis-py's ``command_packer``).
-
-    redis-py's own packer for hiredis walks every argument in Python first (a check for memoryviews,
-    then its encoder): about 24 us for one of RQ's ``HSET`` commands against 3 us for
-    ``hiredis.pack_command`` alone, and an RQ job is 33 commands. The bytes are the same (UTF-8 strings,
-    ``repr`` of numbers); what hiredis does not take (bytearrays, ``None``, booleans: a ``TypeError``) and
-    a command name of several words (``"CLIENT SETNAME"``, which redis-py splits) go to redis-py's packer,
-    which packs or raises as before.
-    """
-
-    def __init__(self) -> None:
-        import hiredis
-        from redis.connection import Encoder, PythonRespSerializer
-
-        self._pack = hiredis.pack_command
-        # redis-py's packer with the client's default encoding (UTF-8, strict)
-        self._fallback = PythonRespSerializer(6000, Encoder("utf-8", "strict", False).encode).pack
-
-    def pack(self, *args: Any) -> list[bytes]:
-        """The command ``args`` (name first) in the broker's protocol, as redis-py packs it."""
-        name = args[0]
-        if (" " not in name) if isinstance(name, str) else (b" " not in name):
-            try:
-                return [self._pack(args)]
-            except TypeError:
-                pass
-        return self._fallback(*args)
-
-
 def make_worker_class() -> type:
     from rq.executions import Execution
     from rq.job import Job, JobStatus
@@ -275,7 +245,7 @@ def main() -> int:
         q.redis_url(settings),
         socket_connect_timeout=5,
         health_check_interval=15,
-        command_packer=CommandPacker(),
+        command_packer=q.CommandPacker(),
     )
     name = f"sysid-{socket.gethostname()}-{os.getpid()}"
     os.environ["RQ_WORKER_ID"] = name  # the executor's runner record names its RQ worker

@@ -123,12 +123,12 @@ def test_the_child_dies_with_its_parent(tmp_path):
 
 
 def test_the_worker_packs_broker_commands_as_redis_py_does():
-    """The RQ worker's command packer (hiredis's C packer) gives redis-py's bytes for every argument type
+    """The broker clients' command packer (hiredis's C packer) gives redis-py's bytes for every argument type
     RQ sends, and redis-py's errors for what redis-py refuses."""
     import redis
     from redis.connection import Connection
 
-    from worker.main import CommandPacker
+    from service.queue import CommandPacker
 
     ours, theirs = CommandPacker().pack, Connection()._command_packer.pack
     cases = [
