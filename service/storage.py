@@ -439,8 +439,10 @@ class Storage:
         return True
 
     def job_stamp(self, job_id: str) -> tuple[int, int, int] | None:
-        """What changes whenever the job document is rewritten (every write replaces the file): its inode,
-        modification time and size; ``None`` if it is gone. A cheap "did anyone change this job?"."""
+        """What changes whenever ``job.json`` is rewritten (every write replaces the file): its inode,
+        modification time and size; ``None`` if it is gone. A cheap "did anyone change this job?" for a
+        job that has not succeeded: the outcome bundle is installed without a rewrite of ``job.json``
+        (module docstring), so a stamp does not show that a job succeeded."""
         try:
             st = os.stat(f"{self._jobs}{job_id}{os.sep}job.json")
         except (FileNotFoundError, NotADirectoryError):
