@@ -187,7 +187,8 @@ class ArxModel:
         if "zeros" not in self._cache:
             out = []
             for r in self.b_rows:
-                bt = np.trim_zeros(np.trim_zeros(r, "f"), "b")
+                nz = np.flatnonzero(r)  # np.trim_zeros of both ends, without its argument handling
+                bt = r[nz[0] : nz[-1] + 1] if nz.size else r[:0]
                 out.append(np.roots(bt) if bt.size > 1 else np.zeros(0, complex))
             self._cache["zeros"] = out
         z = [x.astype(complex) for x in self._cache["zeros"]]

@@ -70,12 +70,20 @@ class RecordInfo:
 
 
 @functools.lru_cache(maxsize=256)
-def _npy_header(dtype: str, shape: tuple[int, ...]) -> bytes:
-    """The ``.npy`` (format 1.0) header ``np.save`` writes for a C-ordered array of this dtype and shape."""
+def _npy_header(dtype: str, shape: tuple[int, ...]) -> tuple[bytes, int]:
+    """The ``.npy`` (format 1.0) header ``np.save`` writes for a C-ordered array of this dtype and shape,
+    and its CRC-32."""
     buf = io.BytesIO()
     npy_format.write_array_header_1_0(
         buf, {"descr": npy_format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False, "shape": shape})
-    return buf.getvalue()
+    header = buf.getvalue()
+    return header, zlib.crc32(header)
+
+
+# zip records of a stored entry: local header (version 2.0, no flags, stored, 1980-01-01 00:00, crc, sizes,
+# name length, no extra) and its central directory entry (the same plus the local header's offset)
+_LOCAL = struct.Struct("<IHHHHHIIIHH")
+_CENTRAL = struct.Struct("<IHHHHHHIIIHHHHHII")
 
 
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
@@ -84,13 +92,13 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     parts, central, offset = [], [], 0
     for key, a in arrays.items():
         # the header and the array's own buffer go into the one final join (no per-entry copies)
-        header, data = _npy_header(a.dtype.str, a.shape), np.ascontiguousarray(a)
+        header, header_crc = _npy_header(a.dtype.str, a.shape)
+        data = np.ascontiguousarray(a)  # a 0-d array comes back 1-d: the header keeps its own shape
         name = f"{key}.npy".encode()
-        crc, size = zlib.crc32(data, zlib.crc32(header)), len(header) + data.nbytes
-        # local header: version 2.0, no flags, stored, 1980-01-01 00:00, crc, sizes, name length, no extra
-        local = struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, 0, 0, 0x21, crc, size, size, len(name), 0)
-        central.append(struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, 0, 0, 0x21, crc, size, size,
-                                   len(name), 0, 0, 0, 0, 0, offset) + name)
+        crc, size = zlib.crc32(data, header_crc), len(header) + data.nbytes
+        local = _LOCAL.pack(0x04034B50, 20, 0, 0, 0, 0x21, crc, size, size, len(name), 0)
+        central.append(_CENTRAL.pack(0x02014B50, 20, 20, 0, 0, 0, 0x21, crc, size, size, len(name), 0, 0, 0,
+                                     0, 0, offset) + name)
         parts += [local, name, header, data]
         offset += len(local) + len(name) + size
     if offset >= 0xFFFFFFFF:  # beyond the plain zip format's 4 GiB: zipfile writes the zip64 records
