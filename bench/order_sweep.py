@@ -118,6 +118,7 @@ def job_parts(repeat: int) -> None:
     print(f"in-process order_sweep job, 10^4 samples, max_order {n_max}: CPU ms, median of {repeat}")
     for name, col in zip(names, runs.T, strict=True):
         print(f"  {name:38s} {np.median(col):7.2f}")
+    print(f"  {'job: diagnostics (compute - library)':38s} {np.median(runs[:, 1] - runs[:, 0]):7.2f}")
     whole = np.median(runs[:, 1:].sum(axis=1))
     print(f"  {'whole job (compute .. npz bytes)':38s} {whole:7.2f}   target <= 8 ms: {whole <= 8.0}")
 

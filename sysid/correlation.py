@@ -365,15 +365,20 @@ def welch_spectra(u: np.ndarray, y: np.ndarray, nperseg: int, dt: float) -> tupl
     for s0 in range(0, nseg, per):
         s1 = min(nseg, s0 + per)
         idx = s0 * step
-        su = np.lib.stride_tricks.as_strided(
-            u[idx:], shape=(s1 - s0, nperseg), strides=(step * u.strides[0], u.strides[0]), writeable=False)
-        sy = np.lib.stride_tricks.as_strided(
-            y[idx:], shape=(s1 - s0, nperseg), strides=(step * y.strides[0], y.strides[0]), writeable=False)
-        U = np.fft.rfft((su - su.mean(axis=1, keepdims=True)) * win, axis=1)
-        Y = np.fft.rfft((sy - sy.mean(axis=1, keepdims=True)) * win, axis=1)
-        Puu += np.sum(U.real**2 + U.imag**2, axis=0)
-        Pyy += np.sum(Y.real**2 + Y.imag**2, axis=0)
-        Puy += np.sum(U.conj() * Y, axis=0)
+        # both records' segments, mean removed and windowed, in one array: one FFT call, one |.|^2 pass
+        seg = np.empty((2, s1 - s0, nperseg))
+        for x, out in ((u, seg[0]), (y, seg[1])):
+            sx = np.lib.stride_tricks.as_strided(x[idx:], shape=(s1 - s0, nperseg),
+                                                 strides=(step * x.strides[0], x.strides[0]), writeable=False)
+            np.subtract(sx, np.add.reduce(sx, axis=1, keepdims=True) / nperseg, out=out)  # ndarray.mean's ops
+        seg *= win
+        F = np.fft.rfft(seg, axis=2)
+        power = F.real**2
+        power += F.imag**2
+        auto = np.sum(power, axis=1)
+        Puu += auto[0]
+        Pyy += auto[1]
+        Puy += np.sum(F[0].conj() * F[1], axis=0)
     norm = scale / nseg
     Puu *= norm
     Pyy *= norm

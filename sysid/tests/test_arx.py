@@ -105,14 +105,15 @@ def test_lagged_products_match_plain_dot_products():
                 np.testing.assert_allclose(C[p, q], ref, rtol=1e-12, atol=1e-9)
 
 
-def test_welch_spectra_match_scipy():
+@pytest.mark.parametrize(("n", "nperseg"), [(20_000, 512), (300_001, 16)])  # one batch / three batches
+def test_welch_spectra_match_scipy(n, nperseg):
     rng = np.random.default_rng(5)
-    u = rng.standard_normal(20_000)
+    u = rng.standard_normal(n) + 0.5
     y = scipy.signal.lfilter([0, 1, 0.5], [1, -1.5, 0.7], u) + rng.standard_normal(u.size)
-    f, Puu, Pyy, Puy = welch_spectra(u, y, 512, 0.01)
-    f2, Puy2 = scipy.signal.csd(u, y, fs=100.0, nperseg=512)
-    _, Puu2 = scipy.signal.welch(u, fs=100.0, nperseg=512)
-    _, Pyy2 = scipy.signal.welch(y, fs=100.0, nperseg=512)
+    f, Puu, Pyy, Puy = welch_spectra(u, y, nperseg, 0.01)
+    f2, Puy2 = scipy.signal.csd(u, y, fs=100.0, nperseg=nperseg)
+    _, Puu2 = scipy.signal.welch(u, fs=100.0, nperseg=nperseg)
+    _, Pyy2 = scipy.signal.welch(y, fs=100.0, nperseg=nperseg)
     np.testing.assert_allclose(f, f2)
     np.testing.assert_allclose(Puy, Puy2, rtol=1e-10, atol=1e-14)
     np.testing.assert_allclose(Puu, Puu2, rtol=1e-10)
