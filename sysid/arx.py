@@ -339,7 +339,7 @@ class ArxModel:
             sims = np.zeros(N - k)
             for i in range(du.shape[0]):
                 u_past = du[i, :k][::-1][: max(bd.shape[1] - 1, 0)]
-                zi = scipy.signal.lfiltic(bd[i], self.a, y_past if i == 0 else np.zeros(0), u_past)
+                zi = _initial_state(bd[i], self.a, y_past if i == 0 else np.zeros(0), u_past)
                 sims += scipy.signal.lfilter(bd[i], self.a, du[i, k:], zi=zi)[0]
             out[k:] = sims
         return out + self.y_offset
@@ -522,6 +522,21 @@ def _unwrap(p: np.ndarray) -> np.ndarray:
     up = np.array(p, copy=True, dtype=float)
     up[1:] += np.cumsum(correct, axis=0)
     return up
+
+
+def _initial_state(b: np.ndarray, a: np.ndarray, y_past: np.ndarray, u_past: np.ndarray) -> np.ndarray:
+    """``scipy.signal.lfiltic(b, a, y_past, u_past)`` for float coefficients with ``a[0] == 1``: the same
+    sums in the same order, without its array-API dispatch (past values most recent first)."""
+    N, M = a.size - 1, b.size - 1
+    x = u_past if u_past.size >= M else np.concatenate((u_past, np.zeros(M - u_past.size)))
+    y = y_past if y_past.size >= N else np.concatenate((y_past, np.zeros(N - y_past.size)))
+    zi = np.zeros(max(M, N))
+    total = np.add.reduce  # what np.sum(..., axis=0) calls
+    for m in range(M):
+        zi[m] = total(b[m + 1 :] * x[: M - m], axis=0)
+    for m in range(N):
+        zi[m] -= total(a[m + 1 :] * y[: N - m], axis=0)
+    return zi
 
 
 def _fir(taps: np.ndarray, x: np.ndarray) -> np.ndarray:

@@ -69,6 +69,18 @@ def test_simulate_from_rest_and_from_initial_outputs():
     np.testing.assert_allclose(m.simulate(u[100:], y0=y[100:102]), y[100:], atol=1e-9)
 
 
+def test_initial_state_is_lfiltic():
+    from sysid.arx import _initial_state
+
+    rng = np.random.default_rng(18)
+    for n in (1, 2, 7, 20):
+        # as simulate calls it: b with the delay's zeros, one input's or no past outputs, short past inputs
+        for M, N, n_y, n_u in ((n + 1, n, n, n), (n, n, 0, n), (n + 3, n, n, 1), (0, n, n, 0)):
+            b, a = rng.standard_normal(M + 1), np.r_[1.0, rng.standard_normal(N)]
+            y, u = rng.standard_normal(n_y), rng.standard_normal(n_u)
+            np.testing.assert_array_equal(_initial_state(b, a, y, u), scipy.signal.lfiltic(b, a, y, u))
+
+
 def test_frequency_response_matches_direct_evaluation():
     m = ArxModel(order=2, a=[1.0, -1.5, 0.7], b=[1.0, 0.5], delay=3, dt=0.5)
     f = np.linspace(0, 1.0, 7)  # up to Nyquist 1 Hz
