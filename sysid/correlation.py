@@ -241,17 +241,15 @@ def _cross_test(n: int, ree: np.ndarray, ruu: np.ndarray, reu: np.ndarray, lags:
 
 
 def _lagged_dot(a: np.ndarray, b: np.ndarray, K: int) -> np.ndarray:
-    """``sum_{s=k}^{L-1} a(s) b(s - k)`` for ``k = 0..K`` (zero beyond the record), one dot product per lag.
+    """``sum_{s=k}^{L-1} a(s) b(s - k)`` for ``k = 0..K`` (zero beyond the record): one dot product per lag.
 
-    For a record in cache and a few lags this is the cheapest form: each lag is one BLAS ``ddot`` of two
-    contiguous slices, and a test needs only the sums it reads (``lagged_products`` forms every pair).
+    For a record in cache and a few lags this is the cheapest form, and a test needs only the sums it reads
+    (``lagged_products`` forms every pair). With ``b`` behind ``K`` zeros, lag ``k`` is the dot product of
+    ``a`` with the window starting at ``K - k``: ``np.correlate``'s "valid" outputs, all lags in one call.
     """
-    L = a.size
-    out = np.zeros(K + 1)
-    dot = np.dot
-    for k in range(min(K, L - 1) + 1):
-        out[k] = dot(a[k:], b[: L - k])
-    return out
+    if a.size == 0:
+        return np.zeros(K + 1)
+    return np.correlate(np.concatenate((np.zeros(K), b)), a, "valid")[::-1]
 
 
 def residual_tests(e: np.ndarray, u: np.ndarray, lags: int, *, alpha: float = 0.01) -> dict:
