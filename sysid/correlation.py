@@ -241,7 +241,7 @@ def _cross_test(n: int, ree: np.ndarray, ruu: np.ndarray, reu: np.ndarray, lags:
 
 
 def _lagged_dot(a: np.ndarray, b: np.ndarray, K: int) -> np.ndarray:
-    """``sum_{s=k}^{L-1} a(s) b(s - k)`` for ``k = 0..K`` (zero beyond the record): one dot product per lag.
+    """``sum_{s=k}^{L-1} a(s) b(s - k)`` for ``k = 0..K`` (zero beyond the record), one dot product per lag.
 
     For a record in cache and a few lags this is the cheapest form, and a test needs only the sums it reads
     (``lagged_products`` forms every pair). With ``b`` behind ``K`` zeros, lag ``k`` is the dot product of
