@@ -34,6 +34,8 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
+import orjson
+
 log = logging.getLogger("sysid.index")
 
 SCHEMA_VERSION = 4
@@ -148,7 +150,9 @@ def _iso_ts(iso: str | None) -> float | None:
 
 
 def _json(doc: dict[str, Any]) -> str:
-    return json.dumps(doc, separators=(",", ":"), allow_nan=False)
+    # orjson (a sixth of json.dumps' time for a job document; NaN as null, as the stored job.json has
+    # it); decoded: the column is TEXT, which SQLite's JSON functions in the triggers read
+    return orjson.dumps(doc, option=orjson.OPT_NON_STR_KEYS).decode()
 
 
 def job_row(doc: dict[str, Any], size: int = 0) -> tuple[Any, ...]:
