@@ -50,6 +50,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+import orjson
 import redis
 import redis.asyncio as aioredis
 
@@ -119,7 +120,7 @@ class JobEvent:
 
     @classmethod
     def from_json(cls, data: bytes | str) -> JobEvent:
-        d = json.loads(data)
+        d = orjson.loads(data)
         return cls(
             job_id=d["job_id"],
             status=d["status"],
@@ -360,6 +361,7 @@ class _Hub:
     def __init__(self, client: aioredis.Redis) -> None:
         self.client = client
         self.queues: dict[str, set[asyncio.Queue]] = {}
+        self.terminal_only: set[asyncio.Queue] = set()  # queues that take only terminal events
         self.ready = asyncio.Event()
         self.task: asyncio.Task | None = None
 
@@ -397,6 +399,8 @@ class _Hub:
             return
         for ch in event.channels():
             for q in self.queues.get(ch, ()):
+                if not event.terminal and q in self.terminal_only:
+                    continue
                 with contextlib.suppress(asyncio.QueueFull):
                     q.put_nowait(event)
 
@@ -417,12 +421,14 @@ async def subscription(
     jobs: Iterable[str] = (),
     tenants: Iterable[str] = (),
     everything: bool = False,
+    terminal_only: bool = False,
 ) -> AsyncIterator[Subscription]:
     """Subscribe to the events of ``jobs``, of ``tenants``' jobs, and (``everything``) of all jobs.
 
-    Once entered, every event published afterwards is delivered. All subscriptions of a client share
-    one broker subscription (the first one starts it). Raises ``redis.RedisError`` if the broker cannot
-    be reached.
+    Once entered, every event published afterwards is delivered (``terminal_only``: only the events of
+    jobs reaching a terminal state, and a lost broker; a waiter is then not woken by the others). All
+    subscriptions of a client share one broker subscription (the first one starts it). Raises
+    ``redis.RedisError`` if the broker cannot be reached.
     """
     channels = [job_channel(j) for j in jobs] + [tenant_channel(t) for t in tenants]
     if everything:
@@ -436,9 +442,12 @@ async def subscription(
     queue: asyncio.Queue = asyncio.Queue(QUEUE_LIMIT)
     for ch in channels:
         hub.queues.setdefault(ch, set()).add(queue)
+    if terminal_only:
+        hub.terminal_only.add(queue)
     try:
         yield Subscription(queue)
     finally:
+        hub.terminal_only.discard(queue)
         for ch in channels:
             qs = hub.queues.get(ch)
             if qs is not None:
@@ -462,14 +471,13 @@ async def wait_for_job(
     deadline = time.monotonic() + timeout
     if client is not None:
         try:
-            async with subscription(client, jobs=[job_id]) as sub:
+            async with subscription(client, jobs=[job_id], terminal_only=True) as sub:
                 doc = await load()
                 while doc["status"] not in TERMINAL:
                     event = await sub.next_event(deadline - time.monotonic())
                     if event is None:
                         return await load()
-                    if event.terminal:
-                        doc = await load()
+                    doc = await load()  # a terminal event (terminal_only): the document says which
                 return doc
         except (redis.RedisError, OSError):
             pass

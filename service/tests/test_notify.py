@@ -106,6 +106,28 @@ def test_wait_for_job_answers_at_the_terminal_event_not_at_the_timeout(broker):
     assert len(loads) == 2  # once after subscribing, once at the terminal event: no polling
 
 
+def test_a_terminal_only_subscription_is_not_woken_by_the_other_events(broker):
+    """A waiter (``terminal_only``) gets the terminal event alone; a plain subscription gets every one."""
+    conn = redis.Redis.from_url(broker)
+
+    async def scenario() -> tuple[list[str], list[str]]:
+        client = notify.async_client(broker)
+        async with (
+            notify.subscription(client, jobs=["job_o"]) as every,
+            notify.subscription(client, jobs=["job_o"], terminal_only=True) as waiter,
+        ):
+            for status in ("running", "succeeded"):
+                await asyncio.to_thread(notify.publish, conn, notify.JobEvent.from_doc(_doc("job_o", status)))
+            seen_every = [(await every.next_event(2.0)).status for _ in range(2)]
+            seen_waiter = [(await waiter.next_event(2.0)).status]
+            assert await waiter.next_event(0.2) is None
+        return seen_every, seen_waiter
+
+    seen_every, seen_waiter = asyncio.run(scenario())
+    assert seen_every == ["running", "succeeded"]
+    assert seen_waiter == ["succeeded"]
+
+
 def test_wait_for_job_times_out_with_the_current_document_and_polls_without_a_broker(broker):
     async def load() -> dict:
         return _doc("job_t", "queued")
