@@ -25,19 +25,15 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import statistics
 import sys
-import tempfile
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.service import PARAMS, LeanClient, arx, run_job  # noqa: E402
-from service.run import child_env, free_port, start_api, start_broker, start_workers, stop  # noqa: E402
+from bench.service import LeanClient, arx, run_job, stack, sweep_spec  # noqa: E402
 
 BATCH = 16  # submissions between two clean-ups (the queued jobs of 16 clients at most)
 
@@ -71,26 +67,15 @@ def main() -> int:
     ap.add_argument("--end-to-end", action="store_true", help="also POST + GET ?wait= with a worker")
     args = ap.parse_args()
 
-    tmp = Path(tempfile.mkdtemp(prefix="sysid-bench-api-"))
-    broker, url = start_broker(tmp)
-    port = free_port()
-    env = child_env({"REDIS_URL": url, "SYSID_DATA_DIR": str(tmp), "SYSID_WORKERS": "1"})
-    api = start_api(env, "127.0.0.1", port, log_file=tmp / "api.log")
-    workers = None
-    try:
-        c = LeanClient(f"http://127.0.0.1:{port}")
-        while c.get("/readyz").status_code != 200:
-            time.sleep(0.1)
-        u, y = arx(10_000)
-        rec = c.post("/v1/records", json={"dt": 0.01, "channels": {"u": u.tolist(), "y": y.tolist()}}).json()
-        spec = {"kind": "order_sweep", "record_id": rec["id"], "inputs": ["u"], "outputs": ["y"]}
-        spec["params"] = PARAMS
-        workers = start_workers(env, log_file=tmp / "workers.log")
+    with stack(1, prefix="sysid-bench-api-") as st:
+        api = st.api
+        c = LeanClient(st.base)
+        spec = sweep_spec(c, *arx(10_000))
+        st.start_workers()
         run_job(c, spec)
         job_id = c.post("/v1/jobs", json=spec).json()["id"]
         run_job(c, spec)  # the first job has ended too
-        stop(workers, 30)
-        workers = None
+        st.stop_workers()
 
         submitted: list[str] = []
 
@@ -124,7 +109,7 @@ def main() -> int:
             for kind, (request, between) in kinds.items():
                 figures[kind].append(measured_ms(api.pid, args.requests, request, between))
         if args.end_to_end:
-            workers = start_workers(env, log_file=tmp / "workers.log")
+            st.start_workers()
             run_job(c, spec)
             n = max(args.requests // 4, 20)
             figures["POST + GET ?wait=30 (job runs, 1 worker)"] = [
@@ -136,11 +121,6 @@ def main() -> int:
         for kind, values in figures.items():
             low, mid = min(values), statistics.median(values)
             print(f"  {kind:42s} min {low:6.3f}  median {mid:6.3f}  ({low / floor:4.1f}x GET /healthz min)")
-    finally:
-        stop(workers, 30)
-        stop(api)
-        stop(broker)
-        shutil.rmtree(tmp, ignore_errors=True)
     return 0
 
 

@@ -6,7 +6,8 @@ data directory, uploads a 10^4-sample ARX record and runs ``order_sweep`` jobs (
 1. baseline, in this process: the library call ``sysid.order_sweep`` and the whole job as a worker runs
    it (``compute`` + result document + curves), the median of 30 runs each;
 2. latency: one client, one job at a time, ``POST /v1/jobs`` then ``GET /v1/jobs/{id}?wait=30`` (the
-   answer comes when the job ends, no polling); p50 / p95 end to end;
+   answer comes when the job ends, no polling); p50 / p95 end to end, then the median of its parts
+   (the POST, to the job's start, the job, to the client's answer) over as many jobs again;
 3. throughput: 16 clients, each submitting a job and waiting for it (``?wait=``), again and again until
    ``--jobs`` jobs have succeeded; jobs/s and the latency under that load.
 
@@ -19,6 +20,7 @@ Targets (issue 17): 2 workers and 16 clients >= 60 jobs/s; one client p50 <= 25 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import http.client
 import io
 import json
@@ -29,6 +31,9 @@ import tempfile
 import threading
 import time
 import urllib.parse
+from collections.abc import Iterator
+from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -173,6 +178,73 @@ def client(url: str) -> Any:
     return httpx.Client(base_url=url, timeout=60) if CLIENT == "httpx" else LeanClient(url)
 
 
+@dataclass
+class Stack:
+    """A broker, uvicorn and (when started) the workers on a temporary data directory."""
+
+    tmp: Path
+    env: dict[str, str]
+    base: str
+    broker: Any
+    api: Any
+    workers: Any = None
+
+    def start_workers(self) -> None:
+        self.workers = start_workers(self.env, log_file=self.tmp / "workers.log")
+
+    def stop_workers(self) -> None:
+        stop(self.workers, 30)
+        self.workers = None
+
+
+@contextlib.contextmanager
+def stack(n_workers: int, prefix: str = "sysid-bench-") -> Iterator[Stack]:
+    """Start a broker (free port) and uvicorn on a new data directory, answering ``/readyz``; on exit
+    stop them (and the workers, if started) and remove the directory."""
+    tmp = Path(tempfile.mkdtemp(prefix=prefix))
+    broker, url = start_broker(tmp)
+    port = free_port()
+    env = child_env({"REDIS_URL": url, "SYSID_DATA_DIR": str(tmp), "SYSID_WORKERS": str(n_workers)})
+    api = start_api(env, "127.0.0.1", port, log_file=tmp / "api.log")
+    s = Stack(tmp, env, f"http://127.0.0.1:{port}", broker, api)
+    try:
+        with LeanClient(s.base) as c:
+            while c.get("/readyz").status_code != 200:
+                time.sleep(0.1)
+        yield s
+    finally:
+        stop(s.workers, 30)
+        stop(api)
+        stop(broker)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def sweep_spec(c: Any, u: np.ndarray, y: np.ndarray) -> dict:
+    """Upload the record ``(u, y)`` and return the benchmark job's spec on it."""
+    rec = c.post("/v1/records", json={"dt": 0.01, "channels": {"u": u.tolist(), "y": y.tolist()}}).json()
+    spec = {"kind": "order_sweep", "record_id": rec["id"], "inputs": ["u"], "outputs": ["y"]}
+    return {**spec, "params": PARAMS}
+
+
+def _ts(iso: str) -> float:
+    return datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
+
+
+def job_phases(c: Any, spec: dict) -> tuple[float, float, float, float]:
+    """One job, one client, in seconds: the ``POST``, its answer to the job's start (``started_at``), the
+    start to its end (``finished_at``), the end to the client's answer. The job document's times have
+    millisecond resolution and come from the same clock (one machine)."""
+    t0 = time.time()
+    r = c.post("/v1/jobs", json=spec)
+    t1 = time.time()
+    assert r.status_code == 202, r.text
+    j = c.get(f"/v1/jobs/{r.json()['id']}", params={"wait": 30}).json()
+    t2 = time.time()
+    assert j["status"] == "succeeded", j
+    started, finished = _ts(j["started_at"]), _ts(j["finished_at"])
+    return t1 - t0, started - t1, finished - started, t2 - finished
+
+
 def run_job(c: Any, spec: dict) -> float:
     """Submit one job and wait for it (``?wait=``, or polling with ``--poll``); seconds end to end."""
     t = time.perf_counter()
@@ -287,23 +359,15 @@ def main() -> int:
     u, y = arx(args.samples)
     lib_ms, job_ms, job_cpu_ms = baseline_ms(u, y)
 
-    tmp = Path(tempfile.mkdtemp(prefix="sysid-bench-"))
-    broker, url = start_broker(tmp)
-    port = free_port()
-    env = child_env({"REDIS_URL": url, "SYSID_DATA_DIR": str(tmp), "SYSID_WORKERS": str(args.workers)})
-    api = start_api(env, "127.0.0.1", port, log_file=tmp / "api.log")
-    workers = start_workers(env, log_file=tmp / "workers.log")
-    base = f"http://127.0.0.1:{port}"
-    try:
+    with stack(args.workers) as st:
+        st.start_workers()
+        base, api, workers, broker = st.base, st.api, st.workers, st.broker
         c = httpx.Client(base_url=base, timeout=60)
-        while c.get("/readyz").status_code != 200:
-            time.sleep(0.1)
-        rec = c.post("/v1/records", json={"dt": 0.01, "channels": {"u": u.tolist(), "y": y.tolist()}}).json()
-        spec = {"kind": "order_sweep", "record_id": rec["id"], "inputs": ["u"], "outputs": ["y"]}
-        spec["params"] = PARAMS
+        spec = sweep_spec(c, u, y)
         load(base, spec, 4 * args.workers, args.workers)  # every worker up and warm
         with client(base) as one:
             lat = np.array([run_job(one, spec) for _ in range(args.latency_jobs)]) * 1e3
+            phases = np.median([job_phases(one, spec) for _ in range(args.latency_jobs)], axis=0) * 1e3
         procs = {"api": api.pid, "workers": workers.pid, "broker": broker.pid}
         cpu0 = {k: cpu_seconds(p) for k, p in procs.items()}
         clients0 = time.process_time()
@@ -323,6 +387,11 @@ def main() -> int:
             f"  1 client, end to end ({args.latency_jobs} jobs): p50 {np.percentile(lat, 50):6.1f} ms, "
             f"p95 {np.percentile(lat, 95):6.1f} ms  (target p50 <= 25; "
             f"{np.percentile(lat, 50) / job_ms:.1f}x the in-process job)"
+        )
+        print(
+            f"    its parts ({args.latency_jobs} more jobs, medians): POST {phases[0]:.1f} ms, POST answered "
+            f"to the job's start {phases[1]:.1f}, start to end {phases[2]:.1f}, end to the client's answer "
+            f"{phases[3]:.1f} ms"
         )
         print(
             f"  {args.clients} clients ({args.jobs} jobs): {thr:6.1f} jobs/s (target >= 60; in-process job "
@@ -352,11 +421,6 @@ def main() -> int:
         )
         if args.uploads:
             uploads(c, 1_000_000)
-    finally:
-        stop(workers, 30)
-        stop(api)
-        stop(broker)
-        shutil.rmtree(tmp, ignore_errors=True)
     return 0
 
 
