@@ -477,3 +477,35 @@ def test_a_failed_job_shows_an_error_id_not_a_traceback(api, stack, good_record)
         time.sleep(0.1)
     after = log[log.index(err["error_id"]) :]
     assert "Traceback" in after and "LinAlgError" in after
+
+
+def test_rq_records_each_attempt_as_its_own_workers_do(api, stack, good_record):
+    """The worker sends RQ's start of a job without waiting for the reply (worker/main.py); RQ's own
+    view of every attempt is still complete: finished with a successful result, out of the started
+    registry, and the workers idle again."""
+    from rq import Queue, Worker
+    from rq.job import Job
+    from rq.serializers import JSONSerializer
+
+    from service.queue import rq_id
+
+    jobs = [submit(api, good_record["id"], params={"max_order": 3}) for _ in range(4)]
+    for job in jobs:
+        assert wait_for(api, job["id"])["status"] == "succeeded"
+    conn = redis.Redis.from_url(stack.redis_url)
+    rq_queue = Queue("sysid", connection=conn, serializer=JSONSerializer)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:  # RQ's bookkeeping follows the job document's outcome
+        rq_jobs = [Job.fetch(rq_id(j["id"], 1), connection=conn, serializer=JSONSerializer) for j in jobs]
+        if all(j.get_status(refresh=True).value == "finished" for j in rq_jobs):
+            break
+        time.sleep(0.05)
+    for rq_job in rq_jobs:
+        assert rq_job.get_status().value == "finished"
+        assert rq_job.latest_result().type.name == "SUCCESSFUL"
+        assert rq_job.started_at is not None and rq_job.ended_at is not None
+        assert rq_job.id not in rq_queue.started_job_registry.get_job_ids()
+        assert rq_job.id in rq_queue.finished_job_registry.get_job_ids()
+    while time.monotonic() < deadline and any(w.get_state() != "idle" for w in Worker.all(connection=conn)):
+        time.sleep(0.05)
+    assert {w.get_state() for w in Worker.all(connection=conn)} == {"idle"}

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+from collections.abc import Sequence
 from functools import lru_cache
 from typing import Any
 
@@ -62,6 +63,79 @@ class CommandPacker:
             except TypeError:
                 pass
         return self._fallback(*args)
+
+
+class UnansweredCommands:
+    """Broker commands sent without waiting for their replies; the replies are read (:meth:`settle`)
+    before the process sends its next command.
+
+    The round trip (about 1 ms of wall clock here) then overlaps the work that follows instead of
+    delaying it, and reading the replies before anything else goes to the broker keeps the process's
+    commands in the order they were sent. One batch is pending at a time (sending settles the one
+    before).
+    """
+
+    def __init__(self) -> None:
+        self._pending: tuple[Any, Any, int] | None = None  # (connection pool, connection, replies due)
+
+    def send(self, client: redis.Redis, commands: Sequence[tuple[Any, ...]]) -> None:
+        """Send ``commands`` (each a command's arguments, name first) on one of ``client``'s connections."""
+        self.settle()
+        pool = client.connection_pool
+        conn = pool.get_connection()
+        try:
+            conn.send_packed_command(conn.pack_commands(commands))
+        except BaseException:
+            conn.disconnect()
+            pool.release(conn)
+            raise
+        self._pending = (pool, conn, len(commands))
+
+    def settle(self) -> list[Any]:
+        """The replies of the commands sent, as the broker sent them (no redis-py response callbacks;
+        ``[]`` if none are pending); a command the broker refused has its ``redis.ResponseError`` as its
+        reply. A lost connection raises (the connection is
+        dropped)."""
+        if self._pending is None:
+            return []
+        (pool, conn, due), self._pending = self._pending, None
+        replies: list[Any] = []
+        try:
+            for _ in range(due):
+                try:
+                    replies.append(conn.read_response())
+                except redis.ResponseError as exc:
+                    replies.append(exc)
+        except BaseException:
+            conn.disconnect()
+            raise
+        finally:
+            pool.release(conn)
+        return replies
+
+
+def transaction_commands(pipeline: Any) -> list[tuple[Any, ...]]:
+    """A transactional pipeline's queued commands as the broker receives them (``MULTI`` ... ``EXEC``)."""
+    return [("MULTI",), *(args for args, _options in pipeline.command_stack), ("EXEC",)]
+
+
+def raise_transaction_error(replies: list[Any]) -> None:
+    """Raise what ``Pipeline.execute()`` would have raised for the replies of
+    :func:`transaction_commands` (a refused command, an aborted transaction); nothing for ``[]`` (no
+    transaction was pending)."""
+    if not replies:
+        return
+    for reply in replies[:-1]:
+        if isinstance(reply, Exception):
+            raise reply
+    result = replies[-1]
+    if isinstance(result, Exception):
+        raise result
+    if result is None:
+        raise redis.WatchError("the transaction was aborted")
+    for reply in result:
+        if isinstance(reply, Exception):
+            raise reply
 
 
 @lru_cache(maxsize=8)

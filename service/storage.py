@@ -415,12 +415,14 @@ class Storage:
     def job_dir(self, job_id: str) -> Path:
         return self.root / "jobs" / job_id
 
-    def create_job(self, doc: dict[str, Any]) -> bool:
+    def create_job(self, doc: dict[str, Any], *, durable: bool = True) -> bool:
         """Create a job document; False if a job with this id already exists (atomic).
 
         One durable write: the directory (document and lock file) is assembled under ``tmp/``, renamed
         into ``jobs/`` in one step, and the document is then made durable with the rename
-        (:func:`make_durable`).
+        (:func:`make_durable`). With ``durable=False`` the caller does that later with
+        :meth:`make_job_durable` (a submission queues the job first, so that a worker starts it while
+        the fsync runs); readers find the job at once either way.
         """
         tmp = self._tmpdir()
         with open(tmp / "job.json", "wb") as f:
@@ -434,9 +436,18 @@ class Storage:
             if final.exists():
                 return False
             raise
-        make_durable(final / "job.json")
         self.index.put_job(doc)
+        if durable:
+            self.make_job_durable(doc["id"])
         return True
+
+    def make_job_durable(self, job_id: str) -> None:
+        """Make a job created with ``create_job(..., durable=False)`` survive a power cut (one fsync).
+
+        A worker may have rewritten ``job.json`` meanwhile (the job is running): the fsync of that
+        document covers the creation's renames as well (module docstring).
+        """
+        make_durable(f"{self._jobs}{job_id}{os.sep}job.json")
 
     def job_stamp(self, job_id: str) -> tuple[int, int, int] | None:
         """What changes whenever ``job.json`` is rewritten (every write replaces the file): its inode,

@@ -6,6 +6,7 @@ for what the client must change (422, 400, 413) and for an unreachable broker (5
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -295,14 +296,31 @@ def _job_doc(
 
 
 def _queue_or_withdraw(storage: Storage, settings: Settings, docs: list[dict[str, Any]]) -> None:
-    """Queue the first attempt of every job; if the broker fails, delete them all (503)."""
+    """Queue the first attempt of every job (created with ``durable=False``), then make the documents
+    durable; if the broker fails, delete them all (503), and if the fsync fails, delete them and raise.
+
+    The fsync comes after the enqueue so that a worker picks the job up while it runs: the submission
+    is answered (``202``) only once both are done, and an attempt whose document is gone does nothing.
+    """
     try:
         for doc in docs:
             q.enqueue(doc["id"], 1, settings)
     except redis.RedisError as exc:
-        for doc in docs:  # attempts already queued find no document and do nothing
-            storage.delete_job(doc["id"])
+        _withdraw(storage, docs)
         raise _broker_down(exc) from None
+    try:
+        for doc in docs:
+            storage.make_job_durable(doc["id"])
+    except OSError:
+        _withdraw(storage, docs)
+        raise
+
+
+def _withdraw(storage: Storage, docs: list[dict[str, Any]]) -> None:
+    """Delete the jobs of a submission that failed (attempts already queued find no document)."""
+    for doc in docs:
+        with contextlib.suppress(NotFound):
+            storage.delete_job(doc["id"])
 
 
 def submit(
@@ -317,7 +335,7 @@ def submit(
     tenant = getattr(storage, "tenant", None)  # a TenantStorage's (service/tenants.py)
     job_id = _new_id() if idempotency_key is None else _idempotent_id(idempotency_key, tenant)
     doc = _job_doc(job_id, spec, params, plan)
-    if not storage.create_job(doc):
+    if not storage.create_job(doc, durable=False):
         first = storage.load_job(job_id)
         if first.get("fingerprint") != doc["fingerprint"]:
             raise ProblemError(
@@ -347,6 +365,6 @@ def submit_batch(storage: Storage, settings: Settings, specs: list[JobSpec]) -> 
     docs = [_job_doc(_new_id(), spec, params, plan)
             for spec, (params, plan) in zip(specs, checked, strict=True)]
     for doc in docs:
-        storage.create_job(doc)
+        storage.create_job(doc, durable=False)
     _queue_or_withdraw(storage, settings, docs)
     return docs

@@ -333,9 +333,12 @@ class TenantStorage:
     def load_job(self, job_id: str) -> dict[str, Any]:
         return self._visible(self.base.load_job(job_id), job_id)
 
-    def create_job(self, doc: dict[str, Any]) -> bool:
+    def create_job(self, doc: dict[str, Any], *, durable: bool = True) -> bool:
         doc["tenant"] = self.tenant
-        return self.base.create_job(doc)
+        return self.base.create_job(doc, durable=durable)
+
+    def make_job_durable(self, job_id: str) -> None:
+        self.base.make_job_durable(job_id)
 
     def list_jobs(self) -> list[dict[str, Any]]:
         return [d for d in self.base.list_jobs() if self.principal.sees(d.get("tenant"))]

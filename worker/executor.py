@@ -75,6 +75,7 @@ class Executor:
         self._conn: mpc.Connection | None = None
         self.busy = False
         self.tick: Callable[[], None] | None = None  # called every ``tick_every`` s while an attempt runs
+        self.dispatched: Callable[[], None] | None = None  # called once an attempt is handed to the child
         self.tick_every = 5.0
         self.forks = 0
 
@@ -159,6 +160,8 @@ class Executor:
         self.busy = True
         try:
             conn.send((job_id, attempt))
+            if self.dispatched is not None:
+                self.dispatched()
             while not conn.poll(self.tick_every):
                 if self.tick is not None:
                     self.tick()

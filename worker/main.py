@@ -51,12 +51,14 @@ def refusal(job: Any) -> str | None:
 
 
 def make_worker_class() -> type:
+    import redis
     from rq.executions import Execution
     from rq.job import Job, JobStatus
     from rq.suspension import is_suspended
     from rq.utils import now
     from rq.worker import BaseWorker, SimpleWorker, WorkerStatus
 
+    from service import queue as q
     from worker.executor import active
 
     class SysidJob(Job):
@@ -78,6 +80,10 @@ def make_worker_class() -> type:
 
         job_class = SysidJob
 
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            self._start_reply = q.UnansweredCommands()  # a job's start, sent by prepare_job_execution
+
         def execute_job(self, job: Any, queue: Any) -> None:
             why = refusal(job)
             if why is not None:
@@ -86,11 +92,25 @@ def make_worker_class() -> type:
             executor = active()
             if executor is not None:
                 executor.tick = lambda: self.maintain_heartbeats(job)
+                executor.dispatched = self._started
             try:
                 super().execute_job(job, queue)
             finally:
                 if executor is not None:
-                    executor.tick = None
+                    executor.tick = executor.dispatched = None
+
+        def handle_job_failure(
+            self, job: Any, queue: Any, started_job_registry: Any = None, exc_string: str = ""
+        ) -> None:
+            try:
+                self._started()  # the start's reply first (its error may be the failure handled here)
+            except (redis.RedisError, OSError) as exc:
+                log.warning("job %s: the broker did not record its start: %s", job.id, exc)
+            super().handle_job_failure(job, queue, started_job_registry, exc_string)
+
+        def maintain_heartbeats(self, job: Any) -> None:
+            self._started()
+            super().maintain_heartbeats(job)
 
         def _refuse(self, job: Any, queue: Any, why: str) -> None:
             log.error("refused RQ job %s from queue %s: %s; nothing was run", job.id, queue.name, why)
@@ -137,7 +157,9 @@ def make_worker_class() -> type:
 
         def prepare_job_execution(self, job: Any, remove_from_intermediate_queue: bool = False) -> None:
             """RQ's ``prepare_execution`` and ``prepare_job_execution`` (and the job's ``PERSIST``) in one
-            round trip."""
+            transaction, sent without waiting for its reply: the reply is read (:meth:`_started`) once
+            the attempt is handed to the executor, or before this worker's next broker command, so the
+            round trip overlaps the executor's start."""
             with self.connection.pipeline() as pipeline:
                 heartbeat_ttl = self.get_heartbeat_ttl(job)
                 if getattr(self, "_execution_pending", True):
@@ -154,7 +176,12 @@ def make_worker_class() -> type:
                 if remove_from_intermediate_queue:
                     pipeline.lrem(queue_intermediate_key(job.origin), 1, job.id)
                 pipeline.persist(job.key)
-                pipeline.execute()
+                self._start_reply.send(self.connection, q.transaction_commands(pipeline))
+
+        def _started(self) -> None:
+            """Read the reply of the job's start (:meth:`prepare_job_execution`); raise what RQ's
+            ``pipeline.execute()`` would have raised."""
+            q.raise_transaction_error(self._start_reply.settle())
 
         def handle_job_success(self, job: Any, queue: Any, started_job_registry: Any) -> None:
             """RQ's success bookkeeping in one transaction, with the worker back to idle.
@@ -162,6 +189,7 @@ def make_worker_class() -> type:
             RQ watches the job's dependents key and reads it first (two more round trips): the service
             never enqueues a job that depends on another (``service.queue.enqueue``), so there are none.
             """
+            self._started()
             with self.connection.pipeline() as pipeline:
                 self.increment_successful_job_count(pipeline=pipeline)
                 self.increment_total_working_time(job.ended_at - job.started_at, pipeline)

@@ -394,49 +394,28 @@ def _result_bytes(document: dict[str, Any]) -> bytes:
         return json.dumps(jsonable(document), allow_nan=False).encode()
 
 
-class _UnansweredCommand:
-    """One broker command sent without waiting for its reply, which is read before the process sends
-    its next command (:meth:`settle`).
-
-    The running event's round trip (about 1 ms of wall clock) then overlaps the job's own work instead
-    of delaying it; reading the reply before anything else goes to the broker keeps the events in the
-    order they were stored (running before progress and the outcome). Best effort, as every event: a
-    broker that cannot be reached loses the event, not the job.
+class _RunningEvent:
+    """The running event, published without waiting for the broker's reply (``q.UnansweredCommands``):
+    its round trip overlaps the job's own work, and the reply is read before the process's next broker
+    command, so the events stay in the order they were stored (running before progress and the
+    outcome). Best effort, as every event: a broker that cannot be reached loses the event, not the job.
     """
 
     def __init__(self) -> None:
-        self._pending: tuple[Any, Any] | None = None  # (connection pool, connection) awaiting a reply
+        self._commands = q.UnansweredCommands()
 
     def send(self, event: notify.JobEvent) -> None:
-        """Publish ``event`` (:func:`service.notify.publish`) without waiting for the broker's reply."""
-        self.settle()
+        """Publish ``event`` (:func:`service.notify.publish`) without waiting for the reply."""
         with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
-            pool = q.connection().connection_pool
-            conn = pool.get_connection()
-            try:
-                conn.send_command(*notify.publish_command(event))
-            except BaseException:
-                conn.disconnect()
-                pool.release(conn)
-                raise
-            self._pending = (pool, conn)
+            self._commands.send(q.connection(), [notify.publish_command(event)])
 
     def settle(self) -> None:
-        """Read the reply of the command sent, if one is pending (at once if it already came)."""
-        if self._pending is None:
-            return
-        (pool, conn), self._pending = self._pending, None
-        try:
-            conn.read_response()
-        except redis.ResponseError:
-            pass  # the broker answered with an error: the connection is fine
-        except (redis.RedisError, OSError, RuntimeError):
-            conn.disconnect()
-        finally:
-            pool.release(conn)
+        """Read the reply of the event sent, if one is pending (at once if it already came)."""
+        with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
+            self._commands.settle()
 
 
-_RUNNING_EVENT = _UnansweredCommand()
+_RUNNING_EVENT = _RunningEvent()
 
 
 def _last_fraction(doc: dict[str, Any], fraction: float | None) -> float:

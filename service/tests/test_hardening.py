@@ -9,11 +9,12 @@ import shutil
 import stat
 import time
 
+import numpy as np
 import pytest
 import redis
 from fastapi.testclient import TestClient
 
-from service import diskspace
+from service import diskspace, queue
 from service.app import create_app
 from service.run import broker_password, free_port, start_broker, stop
 from service.settings import Settings
@@ -130,3 +131,47 @@ def test_broker_requires_its_password(tmp_path):
     finally:
         redis.Redis.from_url(url).shutdown(save=False)
         stop(proc)
+
+
+def _submittable(c: TestClient) -> dict:
+    rng = np.random.default_rng(0)
+    rec = c.post("/v1/records", json={"dt": 0.1, "channels": {"u": rng.standard_normal(200).tolist(),
+                                                             "y": rng.standard_normal(200).tolist()}})
+    assert rec.status_code == 201, rec.text
+    return {"kind": "order_sweep", "record_id": rec.json()["id"], "inputs": ["u"], "outputs": ["y"],
+            "params": {"max_order": 2}}
+
+
+def test_a_submission_is_queued_before_its_fsync_and_answered_after_both(tmp_path, monkeypatch):
+    c = _client(tmp_path)
+    spec = _submittable(c)
+    steps: list[str] = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(queue, "enqueue", lambda *a, **kw: steps.append("enqueue"))
+
+    def fsync(fd: int) -> None:
+        steps.append("fsync " + os.path.basename(os.readlink(f"/proc/self/fd/{fd}")))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    r = c.post("/v1/jobs", json=spec)
+    assert r.status_code == 202, r.text
+    assert steps == ["enqueue", "fsync job.json"]  # the worker may start while the document's fsync runs
+
+
+def test_a_failed_fsync_withdraws_the_queued_job(tmp_path, monkeypatch):
+    c = _client(tmp_path)
+    spec = _submittable(c)
+    queued: list[str] = []
+    monkeypatch.setattr(queue, "enqueue", lambda job_id, *a, **kw: queued.append(job_id))
+
+    def failing_fsync(fd: int) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", failing_fsync)
+    r = c.post("/v1/jobs", json=spec)
+    assert r.status_code == 507, r.text
+    assert len(queued) == 1  # the queued attempt finds no document and does nothing (worker/tasks.py)
+    assert not (tmp_path / "jobs" / queued[0]).exists()
+    monkeypatch.setattr(os, "fsync", lambda fd: None)
+    assert c.get("/v1/jobs").json()["items"] == []

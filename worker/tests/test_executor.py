@@ -144,3 +144,39 @@ def test_the_worker_packs_broker_commands_as_redis_py_does():
             ours("SET", "k", bad)
         with pytest.raises(redis.DataError):
             theirs("SET", "k", bad)
+
+
+def test_unanswered_commands_replies_and_transaction_errors(tmp_path):
+    """Commands sent without waiting (the running event, RQ's start of a job) get their replies read later,
+    in order; a transaction's refused command raises as ``Pipeline.execute()`` would."""
+    import redis
+
+    from service.queue import UnansweredCommands, raise_transaction_error, transaction_commands
+    from service.run import start_broker, stop
+
+    proc, url = start_broker(tmp_path)
+    try:
+        client = redis.Redis.from_url(url)
+        pending = UnansweredCommands()
+        assert pending.settle() == []
+        raise_transaction_error([])  # nothing was pending: nothing to raise
+        with client.pipeline() as pipe:
+            pipe.set("a", 1)
+            pipe.incr("a")
+            pending.send(client, transaction_commands(pipe))
+        assert client.connection_pool._in_use_connections  # the reply is not read yet
+        replies = pending.settle()
+        assert replies == [b"OK", b"QUEUED", b"QUEUED", [b"OK", 2]]  # as sent: no redis-py callbacks
+        raise_transaction_error(replies)
+        assert client.get("a") == b"2" and not client.connection_pool._in_use_connections
+
+        pending.send(client, [("SET", "b", "x")])
+        pending.send(client, [("INCR", "b")])  # sending reads the replies of the commands before
+        assert isinstance(pending.settle()[0], redis.ResponseError)
+        with client.pipeline() as pipe:
+            pipe.incr("b")  # refused when the transaction runs
+            pending.send(client, transaction_commands(pipe))
+        with pytest.raises(redis.ResponseError):
+            raise_transaction_error(pending.settle())
+    finally:
+        stop(proc)

@@ -107,8 +107,12 @@ def test_the_running_event_is_published_before_anything_else_goes_to_the_broker(
     log = []
 
     class Conn:
-        def send_command(self, *args):
-            log.append(("send", args[0], json.loads(args[-2])["status"]))
+        def pack_commands(self, commands):
+            return list(commands)
+
+        def send_packed_command(self, packed):
+            for args in packed:
+                log.append(("send", args[0], json.loads(args[-2])["status"]))
 
         def read_response(self):
             log.append(("reply",))
@@ -155,7 +159,7 @@ def test_the_running_event_is_published_before_anything_else_goes_to_the_broker(
     assert tasks.run_job("job_1", 1)["outcome"] == "succeeded"
     assert log[:4] == [("send", "EVAL", "running"), ("reply",), ("release",), ("progress",)], log
     assert log[-1] == ("pipeline", "execute")  # the outcome's round trip, after the reply was read
-    assert tasks._RUNNING_EVENT._pending is None
+    assert tasks._RUNNING_EVENT._commands._pending is None
 
 
 def test_failed_job_shows_a_problem_with_an_error_id_and_logs_the_traceback(st, monkeypatch, caplog):
