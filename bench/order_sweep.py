@@ -86,6 +86,7 @@ def job_parts(repeat: int) -> None:
 
     spec = importlib.util.spec_from_file_location("bench_service", Path(__file__).with_name("service.py"))
     bench_service = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = bench_service  # its dataclasses look their module up there
     spec.loader.exec_module(bench_service)
     u, y = bench_service.arx(10_000)
     params_dict = bench_service.PARAMS

@@ -90,6 +90,7 @@ record looks noise-free (the residual whiteness tests, run on rounding noise, ar
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -103,7 +104,7 @@ from scipy.linalg import blas, lapack
 from sysid._jsonable import jsonable
 from sysid._validation import choice, integer, number, signal, signal_2d, siso_record, varying
 from sysid.arx import ArxFit, ArxModel, rms_scale, scaled_fit
-from sysid.correlation import lagged_products
+from sysid.correlation import _lagged_dot, lagged_products
 from sysid.delay import DelayEstimate, estimate_delay
 from sysid.fmls import FmlsModel, fmls_orders
 from sysid.fmls import required_samples as fmls_required_samples
@@ -546,8 +547,12 @@ def _regressor(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, t0: int)
     """
     U, delays = _as_inputs(U, delays)
     X, s_off = _channels(y, U, delays, pad_last=True)
+    return _lagged_columns(X, n_max, t0 - s_off)
+
+
+def _lagged_columns(X: np.ndarray, n_max: int, s0: int) -> np.ndarray:
+    """:func:`_regressor` from the channels ``X`` (:func:`_channels`), ``s0`` the channel sample of row 0."""
     mc, L = X.shape
-    s0 = t0 - s_off  # channel sample of the first row
     M, p = L - s0, mc * n_max
     Z = np.empty((M, p + 1), order="F")
     for k in range(1, n_max + 1):  # column (k-1) mc + c is channel c delayed by k: one contiguous copy each
@@ -557,23 +562,82 @@ def _regressor(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, t0: int)
     return Z
 
 
+@functools.lru_cache(maxsize=16)
+def _gram_layout(n_max: int, mc: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the window sums ``W[c, c2, j, k]`` of :func:`_regressor_gram` go in ``Z^T Z``.
+
+    ``W[c, c2, j, k]`` is the product of the columns ``x_c(s - j)`` and ``x_c2(s - j - k)``
+    (``j + k <= n_max``); ``Z`` holds ``x_c(s - j)`` for ``j = 1..n_max`` (column ``(j - 1) mc + c``) and
+    ``y(s) = x_0(s)`` (the last column). Returns the flat indices into ``W`` and the row and column in
+    ``Z^T Z`` of each entry.
+    """
+    column = np.full((n_max + 1, mc), -1)  # Z's column of x_c(s - j); -1: not a column of Z
+    column[1:] = np.arange(mc * n_max).reshape(n_max, mc)
+    column[0, 0] = mc * n_max
+    c, c2, j, k = np.meshgrid(np.arange(mc), np.arange(mc), np.arange(n_max + 1), np.arange(n_max + 1),
+                              indexing="ij")
+    rows, cols = column[j, c], column[np.minimum(j + k, n_max), c2]
+    keep = (j + k <= n_max) & (rows >= 0) & (cols >= 0)
+    src = np.ravel_multi_index((c[keep], c2[keep], j[keep], k[keep]), c.shape)
+    return src, rows[keep], cols[keep]
+
+
+def _regressor_gram(X: np.ndarray, n_max: int, s0: int) -> np.ndarray:
+    """``Z^T Z`` of ``Z = _lagged_columns(X, n_max, s0)`` from the channels' lagged sums, without ``Z``.
+
+    The product of the columns ``x_c(s - j)`` and ``x_c2(s - j - k)`` over the rows ``s = s0..L-1`` is the
+    full-range lagged sum ``sum_r x_c(r) x_c2(r - k)`` minus its terms before ``r = s0 - j`` and after
+    ``r = L - 1 - j`` (at most ``n_max`` each): ``(1 + k)^2`` lagged sums of ``n_max + 1`` lags and two small
+    cumulative sums, instead of a GEMM of ``Z`` with itself (about 3x faster at 10^4 x 41). The entries
+    equal the GEMM's up to rounding (the order of the sums differs).
+    """
+    n = n_max
+    X = X[:, s0 - n :]  # the samples the rows reach: rows from s = n on
+    mc, L = X.shape
+    full = np.empty((mc, mc, n + 1))  # full[c, c2, k] = sum_{r=k}^{L-1} x_c(r) x_c2(r - k)
+    for c in range(mc):
+        for c2 in range(mc):
+            full[c, c2] = _lagged_dot(X[c], X[c2], n)
+    r, k = np.arange(n)[:, None], np.arange(n + 1)[None, :]
+    # head: x_c(r) x_c2(r - k) for r = 0..n-1 (zero for r < k); the rows of block j leave out r < n - j
+    early = np.concatenate((np.zeros((mc, n)), X[:, :n]), axis=1)[:, n + r - k]  # x(r - k), zero before 0
+    head = np.zeros((mc, mc, n + 2, n + 1))
+    np.cumsum(X[:, None, :n, None] * early[None], axis=2, out=head[:, :, 1 : n + 1])
+    # tail: x_c(L-1-i) x_c2(L-1-i-k) for i = 0..n-1; the rows of block j leave out i < j
+    late = X[:, ::-1][:, : 2 * n]  # late[:, i] = x(L - 1 - i)
+    tail = np.zeros((mc, mc, n + 1, n + 1))
+    np.cumsum(late[:, None, :n, None] * late[None, :, r + k], axis=2, out=tail[:, :, 1:])
+    window = full[:, :, None, :] - head[:, :, n::-1] - tail  # head[:, :, n - j]: the sum over r < n - j
+    src, rows, cols = _gram_layout(n, mc)
+    values = window.ravel()[src]
+    G = np.empty((mc * n + 1, mc * n + 1))
+    G[rows, cols] = values
+    G[cols, rows] = values
+    return G
+
+
 def _regressor_r(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, t0: int,
                  cholesky: bool = True) -> tuple[np.ndarray, str]:
     """The ``(c, c)`` upper-triangular factor ``R`` of ``Z = [Phi_{n_max}, y]`` (``Z = Q R``), and how.
 
     CholeskyQR2 ("cholesky-qr2") with matrix-matrix BLAS, about 1.5x faster than the Householder QR at
-    10^4 x 41 (docs/throughput.md): ``G = Z^T Z`` (GEMM); ``R1`` the Cholesky factor of ``G`` equilibrated
-    to a unit diagonal, columns scaled back; ``Q1 = Z R1^-1`` (TRSM, in place); ``R2`` the Cholesky factor
-    of ``Q1^T Q1``; ``R = R2 R1``. The second pass makes ``Q = Q1 R2^-1`` orthogonal to rounding, so ``R``
-    is as accurate as Householder's whenever the first factor is conditioned well enough
-    (``_CHOLQR2_MAX_COND``). Otherwise (a Cholesky factor that fails, an estimate above the limit, a
-    non-finite value: near-collinear regressors, a noise-free record whose ``y`` lies in their span) the
-    Householder QR of ``Z`` ("qr"); ``cholesky=False`` asks for that one directly (tests, bench).
+    10^4 x 41 (docs/throughput.md): ``G = Z^T Z`` (from the channels' lagged sums, :func:`_regressor_gram`);
+    ``R1`` the Cholesky factor of ``G`` equilibrated to a unit diagonal, columns scaled back;
+    ``Q1 = Z R1^-1`` (TRSM, in place); ``R2`` the Cholesky factor of ``Q1^T Q1`` (GEMM); ``R = R2 R1``. The
+    second pass makes ``Q = Q1 R2^-1`` orthogonal to rounding, so ``R`` is as accurate as Householder's
+    whenever the first factor is conditioned well enough (``_CHOLQR2_MAX_COND``): ``R1`` only needs to make
+    ``Q1`` well conditioned, so how ``G`` was summed does not matter beyond rounding. Otherwise (a Cholesky
+    factor that fails, an estimate above the limit, a non-finite value: near-collinear regressors, a
+    noise-free record whose ``y`` lies in their span) the Householder QR of ``Z`` ("qr"); ``cholesky=False``
+    asks for that one directly (tests, bench).
     """
-    Z = _regressor(y, U, n_max, delays, t0)
+    U, delays = _as_inputs(U, delays)
+    X, s_off = _channels(y, U, delays, pad_last=True)
+    s0 = t0 - s_off  # channel sample of the first row
+    Z = _lagged_columns(X, n_max, s0)
     if not cholesky:
         return _householder_r(Z), "qr"
-    G = Z.T @ Z  # GEMM: faster than SYRK here
+    G = _regressor_gram(X, n_max, s0)
     d = np.sqrt(np.diag(G))
     if np.all(np.isfinite(G)) and np.all(d > 0):
         R1, info = lapack.dpotrf(G / d[:, None] / d[None, :], lower=0, clean=1)
@@ -586,7 +650,7 @@ def _regressor_r(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, t0: in
                 R = R2 @ R1
                 if np.all(np.isfinite(R)):
                     return R, "cholesky-qr2"
-            Z = _regressor(y, U, n_max, delays, t0)  # overwritten by Q1: built again
+            Z = _lagged_columns(X, n_max, s0)  # overwritten by Q1: built again
     return _householder_r(Z), "qr"
 
 

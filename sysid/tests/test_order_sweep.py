@@ -14,7 +14,7 @@ import scipy.signal
 import scipy.stats
 
 import sysid
-from sysid.order_sweep import _exact_fits, _regressor, required_samples
+from sysid.order_sweep import _exact_fits, _regressor, _regressor_gram, required_samples
 
 FLUTTER_DAT = Path(__file__).resolve().parents[3] / "shared" / "data" / "daisy" / "flutter.dat"
 
@@ -136,6 +136,23 @@ def test_qr_regressor_is_the_interleaved_regressor_row_by_row(delays):
         ref.append(row + [y[t]])
     assert Z.flags.f_contiguous
     np.testing.assert_array_equal(Z, np.array(ref))
+
+
+@pytest.mark.parametrize("delays", [(0,), (1,), (3,), (1, 1), (0, 2), (2, 0, 1)])
+@pytest.mark.parametrize("later_start", [0, 3])
+def test_regressor_gram_from_lagged_sums_is_the_regressors_product(delays, later_start):
+    # CholeskyQR2's first Gram comes from the channels' lagged sums minus the terms outside the rows;
+    # it must be Z^T Z of the regressor itself, whichever row the range starts at
+    module = importlib.import_module("sysid.order_sweep")
+    rng = np.random.default_rng(7 + len(delays))
+    for N, n in ((60, 4), (400, 9), (300, 1)):
+        y, U = rng.standard_normal(N), rng.standard_normal((len(delays), N))
+        t0 = n + max(max(d - 1 for d in delays), 0) + later_start
+        X, s_off = module._channels(y, U, delays, pad_last=True)
+        Z = _regressor(y, U, n, delays, t0)
+        G = _regressor_gram(X, n, t0 - s_off)
+        np.testing.assert_allclose(G, Z.T @ Z, rtol=0, atol=1e-13 * np.abs(Z.T @ Z).max())
+        np.testing.assert_array_equal(G, G.T)
 
 
 @pytest.mark.parametrize("delay", [0, 1, 3])
