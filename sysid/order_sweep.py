@@ -542,8 +542,8 @@ def _regressor(y: np.ndarray, U: np.ndarray, n_max: int, delays: tuple, t0: int)
     """``[Phi_{n_max}, y]`` on rows ``t0..N-1`` (interleaved columns), for the QR path and the tests.
 
     Returned in Fortran order (what the Householder QR works on): row ``t`` is
-    ``[x(t-1), .., x(t-n_max), y(t)]`` with ``x = [y, v_1, .., v_k]`` (see :func:`_channels`), and each
-    column, one channel delayed by one lag, is a single contiguous copy into the factor's work array.
+    ``[x(t-1), .., x(t-n_max), y(t)]`` with ``x = [y, v_1, .., v_k]`` (see :func:`_channels`); each
+    channel's ``n_max`` delayed columns are one copy from a view of its sliding windows.
     """
     U, delays = _as_inputs(U, delays)
     X, s_off = _channels(y, U, delays, pad_last=True)
@@ -555,9 +555,15 @@ def _lagged_columns(X: np.ndarray, n_max: int, s0: int) -> np.ndarray:
     mc, L = X.shape
     M, p = L - s0, mc * n_max
     Z = np.empty((M, p + 1), order="F")
-    for k in range(1, n_max + 1):  # column (k-1) mc + c is channel c delayed by k: one contiguous copy each
-        for c in range(mc):
-            Z[:, (k - 1) * mc + c] = X[c, s0 - k : L - k]
+    step = X.strides[1]
+    for c in range(mc):
+        # columns c, c + mc, ..: channel c delayed by 1..n_max, one copy from a read-only view of its
+        # sliding windows (window i holds x_c(s0 - n_max + i .. s0 - 1 + i), the last sample it reaches is
+        # x_c(L - 2); reversed, lags 1..n_max of row i). np.lib.stride_tricks.sliding_window_view makes the
+        # same view with ~25 us of argument handling per call.
+        windows = np.lib.stride_tricks.as_strided(X[c, s0 - n_max :], shape=(M, n_max), strides=(step, step),
+                                                  writeable=False)
+        Z[:, c:p:mc] = windows[:, ::-1]
     Z[:, p] = X[0, s0:]
     return Z
 
