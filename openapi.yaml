@@ -507,12 +507,28 @@ paths:
       tags:
       - jobs
       summary: Submit a job
-      description: 'Validate and queue a job: ``202`` with the job and ``Location: /v1/jobs/{id}``.'
+      description: 'Validate and queue a job: ``202`` with the job and ``Location: /v1/jobs/{id}`` (with ``wait``, the
+
+        job as it is when it ends or the time is up).'
       operationId: submit_job_v1_jobs_post
       security:
       - HTTPBearer: []
       - APIKeyHeader: []
       parameters:
+      - name: wait
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: number
+            maximum: 60
+            minimum: 0
+          - type: 'null'
+          description: 'Answer as soon as the job is terminal (succeeded, failed, canceled), or after this many seconds with
+            the job as it is then: submit and wait in one request.'
+          title: Wait
+        description: 'Answer as soon as the job is terminal (succeeded, failed, canceled), or after this many seconds with
+          the job as it is then: submit and wait in one request.'
       - name: idempotency-key
         in: header
         required: false

@@ -68,6 +68,8 @@ def test_client_upload_submit_wait_result_curves_delete(client: Client):
     for a in client.artifacts(job["id"]):
         assert len(client.artifact(job["id"], a["name"])) == a["size"]
     assert any(j["id"] == job["id"] for j in client.jobs(record_id=rec["id"]))
+    waited = client.submit("order_sweep", rec["id"], ["u"], ["y"], params={"max_order": 6}, wait=30)
+    assert waited["status"] == "succeeded" and client.result(waited["id"])["selected_order"] == 2
     client.delete_job(job["id"])
     with pytest.raises(ApiError) as err:
         client.job(job["id"])

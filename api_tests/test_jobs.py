@@ -435,6 +435,25 @@ def test_wait_answers_when_the_job_ends_or_the_time_is_up(api, stack, good_recor
     assert_problem(api.get("/v1/jobs/job_nothere", params={"wait": 1}), 404)
 
 
+def test_a_submission_can_wait_for_its_job(api, good_record):
+    """``POST /v1/jobs?wait=S``: submit and wait in one request (answered when the job ends or S passed)."""
+    spec = {"kind": "order_sweep", "record_id": good_record["id"], "inputs": ["u"], "outputs": ["y"],
+            "params": {"max_order": 4}}
+    r = api.post("/v1/jobs", params={"wait": 30}, json=spec)
+    assert r.status_code == 202 and r.headers["location"] == f"/v1/jobs/{r.json()['id']}", r.text
+    done = r.json()
+    assert done["status"] == "succeeded" and done["links"]["result"] == f"/v1/jobs/{done['id']}/result"
+    assert api.get(f"/v1/jobs/{done['id']}").json()["status"] == "succeeded"
+    sleep = {"kind": "sleep", "record_id": good_record["id"], "inputs": ["u"], "outputs": ["y"],
+             "params": {"seconds": 30, "steps": 300}}
+    t = time.monotonic()
+    r = api.post("/v1/jobs", params={"wait": 0.5}, json=sleep)
+    assert r.status_code == 202 and r.json()["status"] in ("queued", "running"), r.text
+    assert 0.4 < time.monotonic() - t < 10  # the time was up: the job as it is then
+    assert api.post(f"/v1/jobs/{r.json()['id']}/cancel").status_code == 202
+    assert_problem(api.post("/v1/jobs", params={"wait": 61}, json=spec), 422, "wait")
+
+
 def test_the_worker_runs_only_the_service_task(api, stack, good_record, tmp_path):
     """A job put on the queue directly through RQ naming another callable is refused; nothing runs."""
     import redis

@@ -6,8 +6,9 @@ data directory, uploads a 10^4-sample ARX record and runs ``order_sweep`` jobs (
 1. baseline, in this process: the library call ``sysid.order_sweep`` and the whole job as a worker runs
    it (``compute`` + result document + curves), the median of 30 runs each;
 2. latency: one client, one job at a time, ``POST /v1/jobs`` then ``GET /v1/jobs/{id}?wait=30`` (the
-   answer comes when the job ends, no polling); p50 / p95 end to end, then the median of its parts
-   (the POST, to the job's start, the job, to the client's answer) over as many jobs again;
+   answer comes when the job ends, no polling; ``--wait-in-post``: ``POST /v1/jobs?wait=30``, one
+   request); p50 / p95 end to end, then the median of its parts (the POST, to the job's start, the job,
+   to the client's answer; always with the two requests) over as many jobs again;
 3. throughput: 16 clients, each submitting a job and waiting for it (``?wait=``), again and again until
    ``--jobs`` jobs have succeeded; jobs/s and the latency under that load.
 
@@ -115,6 +116,7 @@ def cpu_seconds(root: int) -> float:
 
 
 POLL_S: float | None = None  # --poll: poll every POLL_S s instead of ?wait= (servers without it)
+WAIT_IN_POST = False  # --wait-in-post: submit and wait in one request (POST /v1/jobs?wait=)
 CLIENT = "http.client"  # --client: the HTTP client of the load (see LeanClient)
 
 
@@ -246,11 +248,14 @@ def job_phases(c: Any, spec: dict) -> tuple[float, float, float, float]:
 
 
 def run_job(c: Any, spec: dict) -> float:
-    """Submit one job and wait for it (``?wait=``, or polling with ``--poll``); seconds end to end."""
+    """Submit one job and wait for it (``GET ?wait=``, the submission's own ``?wait=`` with
+    ``--wait-in-post``, or polling with ``--poll``); seconds end to end."""
     t = time.perf_counter()
-    r = c.post("/v1/jobs", json=spec)
+    r = c.post("/v1/jobs?wait=30" if WAIT_IN_POST else "/v1/jobs", json=spec)
     assert r.status_code == 202, r.text
     job_id = r.json()["id"]
+    if WAIT_IN_POST and r.json()["status"] == "succeeded":
+        return time.perf_counter() - t
     while True:
         j = c.get(f"/v1/jobs/{job_id}", params={} if POLL_S else {"wait": 30}).json()
         if j["status"] in ("succeeded", "failed", "canceled"):
@@ -346,6 +351,8 @@ def main() -> int:
     ap.add_argument("--samples", type=int, default=10_000)
     ap.add_argument("--uploads", action="store_true", help="also time 10^6 x 4 CSV and MCAP uploads")
     ap.add_argument("--poll", type=float, default=None, help="poll every POLL s instead of ?wait=")
+    ap.add_argument("--wait-in-post", action="store_true",
+                    help="submit and wait in one request (POST /v1/jobs?wait=), not POST then GET ?wait=")
     ap.add_argument(
         "--client",
         choices=("http.client", "httpx"),
@@ -353,8 +360,8 @@ def main() -> int:
         help="the load's HTTP client (the standard library's costs the shared cores least)",
     )
     args = ap.parse_args()
-    global POLL_S, CLIENT
-    POLL_S, CLIENT = args.poll, args.client
+    global POLL_S, CLIENT, WAIT_IN_POST
+    POLL_S, CLIENT, WAIT_IN_POST = args.poll, args.client, args.wait_in_post
 
     u, y = arx(args.samples)
     lib_ms, job_ms, job_cpu_ms = baseline_ms(u, y)
@@ -380,7 +387,9 @@ def main() -> int:
         job_cpu_before = job_cpu_ms
         job_cpu_ms = (job_cpu_ms + baseline_ms(u, y)[2]) / 2
 
-        print(f"order_sweep, {args.samples} samples, max_order {PARAMS['max_order']}; {args.workers} workers")
+        how = "POST ?wait=" if WAIT_IN_POST else "POST, GET ?wait="
+        print(f"order_sweep, {args.samples} samples, max_order {PARAMS['max_order']}; "
+              f"{args.workers} workers; each client: {how}")
         print(f"  in-process, sysid.order_sweep:              {lib_ms:7.1f} ms")
         print(f"  in-process, whole job (compute+doc+curves):  {job_ms:7.1f} ms")
         print(

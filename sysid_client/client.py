@@ -232,15 +232,21 @@ class Client:
         *,
         idempotency_key: str | None = None,
         callback_url: str | None = None,
+        wait: float | None = None,
     ) -> dict[str, Any]:
-        """Submit one job; returns the job (``status`` ``queued``).
+        """Submit one job; returns the job (``status`` ``queued``, or with ``wait``, the job once it is
+        terminal or as it is after ``wait`` seconds, at most 60: submit and wait in one request).
 
         Every submission carries an ``Idempotency-Key`` (a random one unless given), so a retry after a
         lost answer returns the job the first try created instead of a second job.
         """
         spec = _spec(kind, record_id, inputs, outputs, references, params, callback_url)
         key = idempotency_key or f"client-{uuid.uuid4().hex}"
-        return self._json("POST", "/v1/jobs", json=spec, headers={"Idempotency-Key": key}, retry=True)
+        waiting: dict[str, Any] = {}
+        if wait is not None:  # the answer may take ``wait`` seconds longer than any other
+            waiting = {"params": {"wait": wait}, "timeout": (self._http.timeout.read or 30.0) + wait}
+        headers = {"Idempotency-Key": key}
+        return self._json("POST", "/v1/jobs", json=spec, headers=headers, retry=True, **waiting)
 
     def submit_batch(
         self, specs: Sequence[Mapping[str, Any]], *, callback_url: str | None = None

@@ -85,6 +85,29 @@ def _accepted(doc: dict[str, Any]) -> Response:
     return _json(public_view(doc), 202, {"Location": f"/v1/jobs/{doc['id']}", "Retry-After": "1"})
 
 
+async def _waited(
+    storage: Storage, settings: Settings, doc: dict[str, Any], wait: float | None
+) -> dict[str, Any]:
+    """The job document once the job is terminal or ``wait`` seconds passed (at once without ``wait``),
+    with the broker's live progress if it is running.
+
+    On the event loop throughout: the document is a small file read, the wait an event of the process's
+    one broker subscription (service/notify.py).
+    """
+    client = notify.async_client(settings.redis_url) if settings.redis_url else None
+    job_id = doc["id"]
+    if wait and not is_terminal(doc):
+
+        async def load() -> dict[str, Any]:
+            return load_job(storage, job_id)
+
+        doc = await notify.wait_for_job(client, job_id, wait, load)
+    if client is not None and doc["status"] == "running":
+        with contextlib.suppress(redis.RedisError, OSError):
+            doc = notify.with_live_progress(doc, await notify.async_live_progress(client, job_id))
+    return doc
+
+
 @router.post(
     "",
     status_code=202,
@@ -104,9 +127,22 @@ async def submit_job(
             "(as long as that job exists); the same key with a different body is refused (422).",
         ),
     ] = None,
+    wait: Annotated[
+        float | None,
+        Query(
+            ge=0,
+            le=60,
+            description="Answer as soon as the job is terminal (succeeded, failed, canceled), or after "
+            "this many seconds with the job as it is then: submit and wait in one request.",
+        ),
+    ] = None,
 ) -> Response:
-    """Validate and queue a job: ``202`` with the job and ``Location: /v1/jobs/{id}``."""
-    return _accepted(await _in_thread(submission.submit, storage, settings, spec, idempotency_key))
+    """Validate and queue a job: ``202`` with the job and ``Location: /v1/jobs/{id}`` (with ``wait``, the
+    job as it is when it ends or the time is up)."""
+    doc = await _in_thread(submission.submit, storage, settings, spec, idempotency_key)
+    if wait:
+        doc = await _waited(storage, settings, doc, wait)
+    return _accepted(doc)
 
 
 @router.post(
@@ -165,20 +201,7 @@ async def get_job(
         ),
     ] = None,
 ) -> Response:
-    # on the event loop throughout: the document is a small file read, the wait an event of the
-    # process's one broker subscription (service/notify.py)
-    client = notify.async_client(settings.redis_url) if settings.redis_url else None
-    job_id = doc["id"]
-    if wait and not is_terminal(doc):
-
-        async def load() -> dict[str, Any]:
-            return load_job(storage, job_id)
-
-        doc = await notify.wait_for_job(client, job_id, wait, load)
-    if client is not None and doc["status"] == "running":
-        with contextlib.suppress(redis.RedisError, OSError):
-            doc = notify.with_live_progress(doc, await notify.async_live_progress(client, job_id))
-    view = public_view(doc)
+    view = public_view(await _waited(storage, settings, doc, wait))
     view.setdefault("callback_url", None)  # as JobView serialises them (this answer skips its validation)
     view.setdefault("deliveries", None)
     return _json(view)
