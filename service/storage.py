@@ -18,8 +18,9 @@ sees half an object and a crash leaves nothing half-written.
 A new job is one durable write: its directory is assembled under ``tmp/`` and renamed into ``jobs/``, then
 its ``job.json`` is fsynced once (:func:`make_durable`). A job's outcome is one durable write too: the ending
 job document and all outputs go into ``outcome.zip`` (built in memory, written with one ``writev``),
-which is renamed into the job's directory and fsynced once. ``job.json`` is not rewritten after it: a
-bundle exists only for a job that succeeded, so while ``job.json`` shows a status that is not terminal,
+which is renamed into the job's directory and fsynced once (the listing index is written meanwhile).
+``job.json`` is not rewritten after it: a bundle exists only for a job that succeeded, so while
+``job.json`` shows a status that is not terminal,
 ``load_job`` looks for the bundle (an ``open``) and answers with the document in it (one read of the
 bundle's first page). After a crash the bundle is there (the job succeeded) or it is not (the job is
 re-run). A later change of a succeeded job's document writes ``job.json`` again, from the bundle's
@@ -52,6 +53,7 @@ import uuid
 import zipfile
 import zlib
 from collections.abc import Callable, Iterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -95,6 +97,23 @@ def make_durable(path: Path | str) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+_fsyncer: tuple[int, ThreadPoolExecutor] | None = None  # (pid, this process's fsync thread)
+
+
+@contextlib.contextmanager
+def _fsync_meanwhile(path: str) -> Iterator[None]:
+    """Make ``path`` durable (:func:`make_durable`) on this process's fsync thread while the body runs;
+    the exit waits for it and raises its error, if any (after the body's own)."""
+    global _fsyncer
+    if _fsyncer is None or _fsyncer[0] != os.getpid():  # a forked child starts its own thread
+        _fsyncer = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="sysid-fsync"))
+    done = _fsyncer[1].submit(make_durable, path)
+    try:
+        yield
+    finally:
+        done.result()
 
 
 def dump_doc(doc: Any) -> bytes:
@@ -561,8 +580,11 @@ class Storage:
             if new is None:
                 return doc
             if outputs is not None:
-                size = self._install_outcome(job_id, new, outputs)
-                self.index.put_job(new, size)
+                final, size = self._install_outcome(job_id, new, outputs)
+                # the listing index is written while the bundle's fsync runs: readers find the bundle
+                # already (load_job), and the index waits for no disk itself (WAL, synchronous=NORMAL)
+                with _fsync_meanwhile(final):
+                    self.index.put_job(new, size)
             else:
                 self._write_job_doc(job_id, new, fsync=fsync)
             if stored is not None:
@@ -575,9 +597,9 @@ class Storage:
         _write_new_doc(f"{self._jobs}{job_id}{os.sep}job.json", dump_doc(doc), fsync=fsync)
         self.index.put_job(doc)  # every status change passes here: the listing index follows
 
-    def _install_outcome(self, job_id: str, doc: dict[str, Any], outputs: JobOutputs) -> int:
-        """Write ``outcome.zip`` (document first, then the outputs), rename it into the job's directory
-        and make it durable with one fsync (:func:`make_durable`); returns its size in bytes.
+    def _install_outcome(self, job_id: str, doc: dict[str, Any], outputs: JobOutputs) -> tuple[str, int]:
+        """Write ``outcome.zip`` (document first, then the outputs) and rename it into the job's directory;
+        returns its path (for the caller to make durable with one fsync, :func:`make_durable`) and size.
 
         The bundle is built in memory (:func:`stored_zip`) and written with one ``writev``; beyond the
         plain zip format's 4 GiB it is written by ``zipfile``.
@@ -605,8 +627,7 @@ class Storage:
         finally:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
-        make_durable(final)
-        return size
+        return final, size
 
     def delete_job(self, job_id: str) -> None:
         if not _safe_id(job_id) or not self.job_dir(job_id).exists():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import time
 
 import numpy as np
@@ -153,3 +154,33 @@ def test_a_job_document_write_steps_over_a_temporary_file_a_crash_left(tmp_path,
     left.write_bytes(b"half a docu")
     st.update_job("job_1", lambda d: {**d, "status": "running"})
     assert st.load_job("job_1")["status"] == "running" and left.read_bytes() == b"half a docu"
+
+
+def test_an_outcome_is_indexed_while_its_fsync_runs(tmp_path, monkeypatch):
+    """The bundle's one fsync and the listing-index write overlap; ``stored`` runs once both are done."""
+    import threading
+
+    from service.storage import JobOutputs
+
+    st = Storage(tmp_path)
+    st.create_job({"id": "job_1", "status": "running", "attempt": 1})
+    indexed, fsynced = threading.Event(), threading.Event()
+    index_put = st.index.put_job
+
+    def put_job(doc, *args):
+        index_put(doc, *args)
+        indexed.set()
+
+    real_fsync = os.fsync
+
+    def fsync(fd: int) -> None:
+        assert indexed.wait(10), "the index write waited for the fsync"
+        real_fsync(fd)
+        fsynced.set()
+
+    monkeypatch.setattr(st.index, "put_job", put_job)
+    monkeypatch.setattr(os, "fsync", fsync)
+    seen = []
+    st.update_job("job_1", lambda d: {**d, "status": "succeeded"}, outputs=JobOutputs(b"{}"),
+                  stored=lambda d: seen.append(fsynced.is_set()))
+    assert seen == [True] and st.load_job("job_1")["status"] == "succeeded"
