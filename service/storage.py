@@ -99,6 +99,10 @@ def make_durable(path: Path | str) -> None:
         os.close(fd)
 
 
+# the job locks' thread locks (Storage.job_lock), by the job's directory
+_THREAD_LOCKS: dict[str, threading.Lock] = {}
+_THREAD_LOCKS_GUARD = threading.Lock()
+
 _fsyncer: tuple[int, ThreadPoolExecutor] | None = None  # (pid, this process's fsync thread)
 
 
@@ -342,8 +346,6 @@ class Storage:
         self._jobs = f"{self.root}{os.sep}jobs{os.sep}"  # job paths as strings: pathlib costs in hot paths
         for sub in ("records", "jobs", "tmp", "trash"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
-        self._locks: dict[str, threading.Lock] = {}
-        self._locks_guard = threading.Lock()
         self.index = ListingIndex(self.root)
         if self.index.needs_rebuild():
             self.rebuild_index()
@@ -539,9 +541,13 @@ class Storage:
 
     @contextlib.contextmanager
     def job_lock(self, job_id: str) -> Iterator[None]:
-        """Exclusive lock on one job document, across threads and processes (and NFS hosts)."""
-        with self._locks_guard:
-            tlock = self._locks.setdefault(job_id, threading.Lock())
+        """Exclusive lock on one job document, across threads and processes (and NFS hosts).
+
+        The thread lock is the process's, whatever ``Storage`` object asks for it: POSIX record locks do
+        not exclude the threads of one process (and closing any descriptor of the lock file drops them).
+        """
+        with _THREAD_LOCKS_GUARD:
+            tlock = _THREAD_LOCKS.setdefault(self._jobs + job_id, threading.Lock())
         with tlock:
             try:
                 fd = os.open(f"{self._jobs}{job_id}{os.sep}.lock", os.O_RDWR | os.O_CREAT, 0o644)

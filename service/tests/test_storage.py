@@ -184,3 +184,23 @@ def test_an_outcome_is_indexed_while_its_fsync_runs(tmp_path, monkeypatch):
     st.update_job("job_1", lambda d: {**d, "status": "succeeded"}, outputs=JobOutputs(b"{}"),
                   stored=lambda d: seen.append(fsynced.is_set()))
     assert seen == [True] and st.load_job("job_1")["status"] == "succeeded"
+
+
+def test_two_storage_objects_of_one_process_exclude_each_other(tmp_path):
+    """POSIX record locks do not exclude the threads of one process: the job lock's thread lock is the
+    process's, so updates through two ``Storage`` objects on one directory are not lost."""
+    import threading
+
+    a, b = Storage(tmp_path), Storage(tmp_path)
+    a.create_job({"id": "job_1", "status": "queued", "attempt": 1, "count": 0})
+
+    def bump(st: Storage) -> None:
+        for _ in range(200):
+            st.update_job("job_1", lambda d: {**d, "count": d["count"] + 1}, fsync=False)
+
+    threads = [threading.Thread(target=bump, args=(s,)) for s in (a, b)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert a.load_job("job_1")["count"] == 400
