@@ -94,8 +94,7 @@ class UnansweredCommands:
     def settle(self) -> list[Any]:
         """The replies of the commands sent, as the broker sent them (no redis-py response callbacks;
         ``[]`` if none are pending); a command the broker refused has its ``redis.ResponseError`` as its
-        reply. A lost connection raises (the connection is
-        dropped)."""
+        reply. A lost connection raises (and the connection is dropped)."""
         if self._pending is None:
             return []
         (pool, conn, due), self._pending = self._pending, None

@@ -20,12 +20,11 @@ its ``job.json`` is fsynced once (:func:`make_durable`). A job's outcome is one 
 job document and all outputs go into ``outcome.zip`` (built in memory, written with one ``writev``),
 which is renamed into the job's directory and fsynced once (the listing index is written meanwhile).
 ``job.json`` is not rewritten after it: a bundle exists only for a job that succeeded, so while
-``job.json`` shows a status that is not terminal,
-``load_job`` looks for the bundle (an ``open``) and answers with the document in it (one read of the
-bundle's first page). After a crash the bundle is there (the job succeeded) or it is not (the job is
-re-run). A later change of a succeeded job's document writes ``job.json`` again, from the bundle's
-document; a terminal ``job.json`` is then the truth. Progress is not written here (it is kept in the
-broker, ``service/notify.py``).
+``job.json`` shows a status that is not terminal, ``load_job`` looks for the bundle (an ``open``) and
+answers with the document in it (one read of the bundle's first page). After a crash the bundle is
+there (the job succeeded) or it is not (the job is re-run). A later change of a succeeded job's document
+writes ``job.json`` again, from the bundle's document; a terminal ``job.json`` is then the truth.
+Progress is not written here (it is kept in the broker, ``service/notify.py``).
 
 One fsync covers the renames before it because the journal of the filesystem commits metadata in order
 (ext4, XFS; NFS renames are synchronous): :func:`make_durable` first touches the file's inode, so the
