@@ -240,7 +240,7 @@ def _cross_test(n: int, ree: np.ndarray, ruu: np.ndarray, reu: np.ndarray, lags:
              "passed": bool(p >= alpha), "max_abs_correlation": float(np.max(np.abs(rho)))}, rho)
 
 
-def _lagged_dot(a: np.ndarray, b: np.ndarray, K: int) -> np.ndarray:
+def lagged_dot(a: np.ndarray, b: np.ndarray, K: int) -> np.ndarray:
     """``sum_{s=k}^{L-1} a(s) b(s - k)`` for ``k = 0..K`` (zero beyond the record), one dot product per lag.
 
     For a record in cache and a few lags this is the cheapest form, and a test needs only the sums it reads
@@ -302,12 +302,12 @@ def residual_tests_inputs(e: np.ndarray, U: np.ndarray, lags: int, *, alpha: flo
     ec = e - e.mean()
     # the residual's own sums once; per input its autocorrelation and the residual/input sums
     direct = 2 * n <= _DIRECT_MAX_SAMPLES and lags <= _FFT_MIN_LAG
-    ree = _lagged_dot(ec, ec, lags) if direct else None
+    ree = lagged_dot(ec, ec, lags) if direct else None
     ccs, ccfs = [], []
     for u in U:
         uc = u - u.mean()
         if direct:
-            ruu, reu = _lagged_dot(uc, uc, lags), _lagged_dot(ec, uc, lags)
+            ruu, reu = lagged_dot(uc, uc, lags), lagged_dot(ec, uc, lags)
         else:
             c = lagged_products(np.vstack([ec, uc]), lags)
             ree = c[0, 0] if ree is None else ree

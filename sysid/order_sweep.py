@@ -104,7 +104,7 @@ from scipy.linalg import blas, lapack
 from sysid._jsonable import jsonable
 from sysid._validation import choice, integer, number, signal, signal_2d, siso_record, varying
 from sysid.arx import ArxFit, ArxModel, rms_scale, scaled_fit
-from sysid.correlation import _lagged_dot, lagged_products
+from sysid.correlation import lagged_dot, lagged_products
 from sysid.delay import DelayEstimate, estimate_delay
 from sysid.fmls import FmlsModel, fmls_orders
 from sysid.fmls import required_samples as fmls_required_samples
@@ -603,7 +603,7 @@ def _regressor_gram(X: np.ndarray, n_max: int, s0: int) -> np.ndarray:
     full = np.empty((mc, mc, n + 1))  # full[c, c2, k] = sum_{r=k}^{L-1} x_c(r) x_c2(r - k)
     for c in range(mc):
         for c2 in range(mc):
-            full[c, c2] = _lagged_dot(X[c], X[c2], n)
+            full[c, c2] = lagged_dot(X[c], X[c2], n)
     r, k = np.arange(n)[:, None], np.arange(n + 1)[None, :]
     # head: x_c(r) x_c2(r - k) for r = 0..n-1 (zero for r < k); the rows of block j leave out r < n - j
     early = np.concatenate((np.zeros((mc, n)), X[:, :n]), axis=1)[:, n + r - k]  # x(r - k), zero before 0
