@@ -52,8 +52,11 @@ def test_client_upload_submit_wait_result_curves_delete(client: Client):
     rec = client.upload(arx_record()["channels"], dt=0.01, name="arrays")
     assert rec["n_samples"] == 2000 and rec["name"] == "arrays"
     job = client.submit("order_sweep", rec["id"], ["u"], ["y"], params={"max_order": 6})
+    assert client.wait(job["id"], timeout=60)["status"] == "succeeded"
+    # a job long enough to be seen running (a short one may have ended before the submission's answer)
+    slow = client.submit("sleep", rec["id"], ["u"], ["y"], params={"seconds": 1.0, "steps": 5})
     seen = []
-    done = client.wait(job["id"], timeout=60, progress=lambda j: seen.append(j["progress"]["fraction"]))
+    done = client.wait(slow["id"], timeout=60, progress=lambda j: seen.append(j["progress"]["fraction"]))
     assert done["status"] == "succeeded", done
     assert seen[-1] == 1.0 and seen == sorted(seen) and len(seen) >= 2
     result = client.result(job["id"])
