@@ -524,11 +524,11 @@ paths:
             maximum: 60
             minimum: 0
           - type: 'null'
-          description: 'Answer as soon as the job is terminal (succeeded, failed, canceled), or after this many seconds with
-            the job as it is then: submit and wait in one request.'
+          description: Answer as soon as the job is terminal (succeeded, failed, canceled), or after this many seconds with
+            the job as it is then (no polling needed).
           title: Wait
-        description: 'Answer as soon as the job is terminal (succeeded, failed, canceled), or after this many seconds with
-          the job as it is then: submit and wait in one request.'
+        description: Answer as soon as the job is terminal (succeeded, failed, canceled), or after this many seconds with
+          the job as it is then (no polling needed).
       - name: idempotency-key
         in: header
         required: false

@@ -117,6 +117,7 @@ def cpu_seconds(root: int) -> float:
 
 POLL_S: float | None = None  # --poll: poll every POLL_S s instead of ?wait= (servers without it)
 WAIT_IN_POST = False  # --wait-in-post: submit and wait in one request (POST /v1/jobs?wait=)
+TERMINAL = ("succeeded", "failed", "canceled")
 CLIENT = "http.client"  # --client: the HTTP client of the load (see LeanClient)
 
 
@@ -253,14 +254,10 @@ def run_job(c: Any, spec: dict) -> float:
     t = time.perf_counter()
     r = c.post("/v1/jobs?wait=30" if WAIT_IN_POST else "/v1/jobs", json=spec)
     assert r.status_code == 202, r.text
-    job_id = r.json()["id"]
-    if WAIT_IN_POST and r.json()["status"] == "succeeded":
-        return time.perf_counter() - t
-    while True:
-        j = c.get(f"/v1/jobs/{job_id}", params={} if POLL_S else {"wait": 30}).json()
-        if j["status"] in ("succeeded", "failed", "canceled"):
-            break
-        if POLL_S:
+    j = r.json()  # terminal already if the submission waited (--wait-in-post)
+    while j["status"] not in TERMINAL:
+        j = c.get(f"/v1/jobs/{j['id']}", params={} if POLL_S else {"wait": 30}).json()
+        if POLL_S and j["status"] not in TERMINAL:
             time.sleep(POLL_S)
     assert j["status"] == "succeeded", j
     return time.perf_counter() - t

@@ -73,6 +73,17 @@ async def _job_doc(storage: StorageDep, job_id: str) -> dict[str, Any]:
 
 JobDoc = Annotated[dict[str, Any], Depends(_job_doc)]
 
+# ``?wait=S`` of a job's GET and of a submission: answer once the job is terminal or S seconds passed
+Wait = Annotated[
+    float | None,
+    Query(
+        ge=0,
+        le=60,
+        description="Answer as soon as the job is terminal (succeeded, failed, canceled), or after "
+        "this many seconds with the job as it is then (no polling needed).",
+    ),
+]
+
 
 def _json(body: Any, status_code: int = 200, headers: dict[str, str] | None = None) -> Response:
     """A JSON answer serialised by orjson (the route's ``response_model`` documents it)."""
@@ -127,15 +138,7 @@ async def submit_job(
             "(as long as that job exists); the same key with a different body is refused (422).",
         ),
     ] = None,
-    wait: Annotated[
-        float | None,
-        Query(
-            ge=0,
-            le=60,
-            description="Answer as soon as the job is terminal (succeeded, failed, canceled), or after "
-            "this many seconds with the job as it is then: submit and wait in one request.",
-        ),
-    ] = None,
+    wait: Wait = None,
 ) -> Response:
     """Validate and queue a job: ``202`` with the job and ``Location: /v1/jobs/{id}`` (with ``wait``, the
     job as it is when it ends or the time is up)."""
@@ -191,15 +194,7 @@ async def get_job(
     storage: StorageDep,
     settings: SettingsDep,
     doc: JobDoc,
-    wait: Annotated[
-        float | None,
-        Query(
-            ge=0,
-            le=60,
-            description="Answer as soon as the job is terminal (succeeded, failed, canceled), or after "
-            "this many seconds with the job as it is then (no polling needed).",
-        ),
-    ] = None,
+    wait: Wait = None,
 ) -> Response:
     view = public_view(await _waited(storage, settings, doc, wait))
     view.setdefault("callback_url", None)  # as JobView serialises them (this answer skips its validation)
