@@ -6,12 +6,15 @@ One process, its own broker (free port) and a temporary data directory: a 10^4-s
 - the job's kind calls as the executor makes them: ``compute``, ``document``, ``curves``, ``artifacts``,
   the result document's bytes and the curves' ``.npz`` bytes (what run_attempt does besides the service's
   own work);
-- ``run_attempt`` inline on submitted jobs: the running mark, the running event, the record from the
-  executor's cache, the same kind calls, the outcome bundle with its fsync, the listing index and the
-  terminal event;
+- ``run_attempt`` inline on submitted jobs: the record from the executor's cache, the same kind calls,
+  the outcome bundle with its fsync, the listing index and the terminal event (a job this short is not
+  marked running: ``worker.tasks.RUNNING_AFTER_S``);
+- ``run_attempt`` on jobs marked running as they start (``RUNNING_AFTER_S = 0``): what a job that runs
+  longer also pays, the running document, its index row and the running event;
 
-and prints, per job, the minimum and median over the rounds of each, and of their difference: the
-executor's overhead beyond the job (the RQ worker's bookkeeping and the pipe hop are not in it).
+and prints, per job, the minimum and median over the rounds of each, and of their difference with the
+kind calls: the executor's overhead beyond the job (the RQ worker's bookkeeping and the pipe hop are not
+in it). CPU time of the whole process (the running mark is written by a thread of its own).
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/attempt.py [--rounds 15] [--jobs 20]
 """
@@ -25,6 +28,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -78,33 +82,41 @@ def _run(rounds: int, per_round: int) -> int:
         for c in curves:
             c.to_npz_bytes()
 
-    def attempts() -> None:
+    def attempts(running_after_s: float = tasks.RUNNING_AFTER_S) -> None:
+        tasks.RUNNING_AFTER_S = running_after_s
         for job_id in ids.pop():
             outcome = tasks.run_attempt(job_id, 1)
             assert outcome["outcome"] == "succeeded", outcome
+        tasks.RUNNING_AFTER_S = short
 
-    ids = [[submission.submit(st, settings, spec)["id"] for _ in range(per_round)] for _ in range(rounds + 1)]
+    short = tasks.RUNNING_AFTER_S
+    ids = [[submission.submit(st, settings, spec)["id"] for _ in range(per_round)]
+           for _ in range(2 * rounds + 2)]
     attempts()  # warm: imports, the record cache, the broker connection
+    attempts(0.0)
     for _ in range(3):
         kind_calls()
 
+    def per_job_ms(run: Callable[[], None]) -> float:
+        t = time.process_time()
+        run()
+        return (time.process_time() - t) / per_round * 1e3
+
     job_ms: list[float] = []
     attempt_ms: list[float] = []
+    marked_ms: list[float] = []
     for _ in range(rounds):
-        t = time.thread_time()
-        for _ in range(per_round):
-            kind_calls()
-        job_ms.append((time.thread_time() - t) / per_round * 1e3)
-        t = time.thread_time()
-        attempts()
-        attempt_ms.append((time.thread_time() - t) / per_round * 1e3)
+        job_ms.append(per_job_ms(lambda: [kind_calls() for _ in range(per_round)]))
+        attempt_ms.append(per_job_ms(attempts))
+        marked_ms.append(per_job_ms(lambda: attempts(0.0)))
 
-    overhead = [a - j for a, j in zip(attempt_ms, job_ms, strict=True)]
     print(f"order_sweep on 10^4 samples, max order {PARAMS['max_order']}: {rounds} rounds of {per_round} "
           "jobs each way, CPU ms per job (min / median over rounds)")
-    for label, values in (("the job's kind calls", job_ms), ("run_attempt", attempt_ms),
-                          ("run_attempt beyond the job", overhead)):
-        print(f"  {label:28s} {min(values):6.2f} / {statistics.median(values):6.2f}")
+    rows = [("the job's kind calls", job_ms), ("run_attempt", attempt_ms),
+            ("run_attempt beyond the job", [a - j for a, j in zip(attempt_ms, job_ms, strict=True)]),
+            ("  marked running at its start", [a - j for a, j in zip(marked_ms, job_ms, strict=True)])]
+    for label, values in rows:
+        print(f"  {label:30s} {min(values):6.2f} / {statistics.median(values):6.2f}")
     return 0
 
 

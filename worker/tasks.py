@@ -1,14 +1,15 @@
 """The RQ job function: ``run_job(job_id, attempt)`` runs one attempt of one job of any kind.
 
 In an RQ worker, ``run_job`` hands the attempt to the worker's executor process and waits
-(``worker/executor.py``); the executor runs :func:`run_attempt`: mark the job running (a document write
-without fsync), load the record, call the kind's ``compute``, turn the result into the result document,
-curves and artifacts, and install them with the ``succeeded`` document in one durable write
-(``Storage.update_job(..., outputs=...)``). Progress goes to the broker (``service/notify.py``), not to
-the document. A failure inside the kind ends the job ``failed`` with a problem document (``title``,
-``detail`` without file paths, ``error_id``; the traceback goes to the worker log under that id); the
-worker lives on. RQ's ``JobTimeoutException`` is recorded and re-raised, never swallowed. Attempts are
-fenced: an attempt that is no longer the job's current one writes nothing.
+(``worker/executor.py``); the executor runs :func:`run_attempt`: load the record, call the kind's
+``compute``, turn the result into the result document, curves and artifacts, and install them with the
+``succeeded`` document in one durable write (``Storage.update_job(..., outputs=...)``). A job that runs
+longer than ``RUNNING_AFTER_S`` is marked running on the way (a document write without fsync, and the
+running event); progress goes to the broker (``service/notify.py``), not to the document. A failure
+inside the kind ends the job ``failed`` with a problem document (``title``, ``detail`` without file
+paths, ``error_id``; the traceback goes to the worker log under that id); the worker lives on. RQ's
+``JobTimeoutException`` is recorded and re-raised, never swallowed. Attempts are fenced: an attempt that is
+no longer the job's current one writes nothing.
 
 The executor keeps the records it loaded (:class:`RecordCache`, bounded by ``SYSID_RECORD_CACHE_BYTES``):
 a stored record never changes, so a stat of its files tells whether the copy in memory is still the
@@ -175,16 +176,16 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
     """Run attempt ``attempt`` of job ``job_id`` in this process (see the module docstring)."""
     st = storage()
     t_start = time.monotonic()
-    written: list[tuple[int, int, int] | None] = []  # the running document's stamp, taken under the lock
+    stamp = st.job_stamp(job_id)  # before the read: a later write shows at the first cancel check
     try:
-        doc = st.update_job(
-            job_id, lambda d: _mark_running(d, attempt), fsync=False,
-            stored=lambda d: written.append(st.job_stamp(job_id)),
-        )
-    except (_Superseded, NotFound):
+        doc = st.load_job(job_id)
+    except NotFound:
         return _outcome(job_id, attempt, "superseded")
-    _RUNNING_EVENT.send(notify.JobEvent.from_doc(doc))  # its reply is read before the next broker command
-    report = _ProgressReport(st, doc, attempt, stamp=written[0] if written else None)
+    if not is_current(doc, attempt):
+        return _outcome(job_id, attempt, "superseded")
+    report = _ProgressReport(st, doc, attempt, stamp=stamp)
+    started = {"started_at": now_iso(), "runner": _runner()}
+    _RUNNING_MARK.arm(lambda: _mark_running(st, job_id, attempt, started, report), RUNNING_AFTER_S)
     try:
         kind = get_kind(doc["kind"])
         if kind is None:
@@ -213,11 +214,12 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
             elapsed=elapsed,
             curves=[c.name for c in curves],
             artifacts=sorted(artifacts),
+            started=started,
         )
         return _outcome(job_id, attempt, "succeeded")
     except JobTimeoutException:
         error = timeout_problem(get_settings().job_timeout_s)
-        _finish(st, job_id, attempt, "failed", error=error, fraction=report.fraction)
+        _finish(st, job_id, attempt, "failed", error=error, fraction=report.fraction, started=started)
         raise  # RQ must see its own timeout (never swallowed)
     except JobCanceled:
         return _outcome(job_id, attempt, "canceled")
@@ -231,7 +233,7 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
             status=410,
             record_id=str(exc),
         )
-        _finish(st, job_id, attempt, "failed", error=error, fraction=report.fraction)
+        _finish(st, job_id, attempt, "failed", error=error, fraction=report.fraction, started=started)
         return _outcome(job_id, attempt, "failed")
     except Exception as exc:  # the kind failed: the job fails, the worker lives on
         if is_disk_full(exc):  # not the job's fault: RQ marks the attempt failed, the reaper re-queues it
@@ -248,10 +250,10 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
             exception=type(exc).__name__,
             error_id=error_id,
         )
-        _finish(st, job_id, attempt, "failed", error=error, fraction=report.fraction)
+        _finish(st, job_id, attempt, "failed", error=error, fraction=report.fraction, started=started)
         return _outcome(job_id, attempt, "failed")
     finally:
-        _RUNNING_EVENT.settle()
+        _RUNNING_MARK.disarm()
 
 
 def _outcome(job_id: str, attempt: int, outcome: str) -> dict[str, Any]:
@@ -259,24 +261,111 @@ def _outcome(job_id: str, attempt: int, outcome: str) -> dict[str, Any]:
     return {"job_id": job_id, "attempt": attempt, "outcome": outcome}
 
 
-def _mark_running(doc: dict[str, Any], attempt: int) -> dict[str, Any]:
-    """The job document as this attempt starts running (``_Superseded`` if it is not the current one)."""
-    if not is_current(doc, attempt):
-        raise _Superseded
-    ts = now_iso()
-    doc.update(
-        status="running",
-        started_at=doc.get("started_at") or ts,
-        updated_at=ts,
-        progress={"fraction": 0.0, "stage": "loading record"},
-        runner={
-            "host": socket.gethostname(),
-            "pid": os.getpid(),
-            "worker_pid": os.getppid(),
-            "rq_worker": os.environ.get("RQ_WORKER_ID"),
-        },
-    )
-    return doc
+def _runner() -> dict[str, Any]:
+    """Where the attempt runs (the job document's ``runner``)."""
+    return {
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "worker_pid": os.getppid(),
+        "rq_worker": os.environ.get("RQ_WORKER_ID"),
+    }
+
+
+def _mark_running(
+    st: Storage, job_id: str, attempt: int, started: dict[str, Any], report: _ProgressReport
+) -> None:
+    """Write the job document as running (no fsync) and publish the running event, unless the attempt
+    is no longer the job's current one; the report's stamp follows the write (no re-read at its next
+    cancel check)."""
+
+    def change(doc: dict[str, Any]) -> dict[str, Any] | None:
+        if not is_current(doc, attempt):
+            return None
+        doc.update(
+            status="running",
+            started_at=doc.get("started_at") or started["started_at"],
+            updated_at=now_iso(),
+            progress={"fraction": report.fraction, "stage": report.stage},
+            runner=started["runner"],
+        )
+        return doc
+
+    def stored(doc: dict[str, Any]) -> None:
+        report.stamp = st.job_stamp(job_id)
+        with contextlib.suppress(redis.RedisError, OSError, RuntimeError):  # best effort, as every event
+            notify.publish(q.connection(), notify.JobEvent.from_doc(doc))
+
+    with contextlib.suppress(NotFound):
+        st.update_job(job_id, change, fsync=False, stored=stored)
+
+
+# A job shows ``running`` (its document, the listing index, the running event) once it has run this long,
+# and publishes progress only from then on: a shorter job goes from queued to its outcome without a
+# document write or an event for its start (docs/throughput.md, "The running mark").
+RUNNING_AFTER_S = 0.2
+
+
+class _RunningMark:
+    """The running mark of the attempt in progress (:func:`_mark_running`), written by a thread of this
+    process once the attempt has run for ``after_s``, or at once by :meth:`now` (before progress goes
+    out). :meth:`disarm` (before the outcome is written) drops a mark not yet written and waits for one
+    being written, so the running write and event come before the outcome's.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._due: tuple[float, Callable[[], None]] | None = None  # (monotonic deadline, the write)
+        self._thread: threading.Thread | None = None
+        self._sleeps_until: float | None = None  # when the thread wakes by itself (None: only if notified)
+
+    def arm(self, write: Callable[[], None], after_s: float) -> None:
+        """Have ``write`` run ``after_s`` from now unless :meth:`disarm` comes first."""
+        with self._cond:
+            deadline = time.monotonic() + after_s
+            self._due = (deadline, write)
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._serve, name="sysid-running-mark", daemon=True)
+                self._thread.start()
+            elif self._sleeps_until is None or deadline < self._sleeps_until:
+                self._cond.notify()  # (otherwise it wakes before the deadline: no switch to it per job)
+
+    def now(self) -> None:
+        """Write the armed mark now, if it is armed."""
+        with self._cond:
+            self._write()
+
+    def disarm(self) -> None:
+        """Drop the armed mark (waits for one being written)."""
+        with self._cond:
+            self._due = None
+
+    def _write(self) -> None:
+        due, self._due = self._due, None
+        if due is not None:
+            try:
+                due[1]()
+            except Exception:  # the job goes on; its outcome is written as usual
+                log.warning("the running mark could not be written", exc_info=True)
+
+    def _serve(self) -> None:
+        with self._cond:
+            while True:
+                if self._due is not None and self._due[0] <= time.monotonic():
+                    self._write()
+                self._sleeps_until = None if self._due is None else self._due[0]
+                self._cond.wait(None if self._due is None else self._due[0] - time.monotonic())
+
+
+_RUNNING_MARK = _RunningMark()
+
+
+def _new_running_mark() -> None:
+    """A forked child starts with a mark of its own (the parent's thread does not exist in it)."""
+    global _RUNNING_MARK
+    _RUNNING_MARK = _RunningMark()
+
+
+os.register_at_fork(after_in_child=_new_running_mark)
 
 
 class _ProgressReport:
@@ -284,9 +373,10 @@ class _ProgressReport:
     once, after the first 0.2 s), a cancel check at most every 0.05 s (and when ``force``-d).
 
     Progress is kept in the broker (``service.notify``), not in the job document; a job shorter than
-    0.2 s publishes none. Raises ``JobCanceled`` once the client canceled, ``_Superseded`` once the
-    attempt is no longer current (both read from the job document). A check costs a stat of the job
-    document; the document is read only if it was rewritten since this attempt wrote it.
+    ``RUNNING_AFTER_S`` publishes none, and the running mark goes out before the first progress. Raises
+    ``JobCanceled`` once the client canceled, ``_Superseded`` once the attempt is no longer current (both
+    read from the job document). A check costs a stat of the job document; the document is read only if
+    it was rewritten since this attempt read it or wrote its running mark.
     """
 
     def __init__(
@@ -299,12 +389,13 @@ class _ProgressReport:
         self.fraction = 0.0  # the latest fraction reported (written with the outcome)
         self.started = self.last_write = time.monotonic()
         self.last_check = float("-inf")  # the first report checks
-        self.last_stage = ""
-        # the version of the document last read (or written, by this attempt as it started: ``stamp``)
+        self.last_stage = ""  # the stage last published
+        self.stage = "loading record"  # the stage last reported
+        # the version of the document last read (or written by this attempt's running mark)
         self.stamp = stamp
 
     def __call__(self, fraction: float, stage: str, *, force: bool = False) -> None:
-        self.fraction = fraction
+        self.fraction, self.stage = fraction, stage
         now = time.monotonic()
         new_stage = stage != self.last_stage
         if force or now - self.last_check >= 0.05:
@@ -313,12 +404,12 @@ class _ProgressReport:
         elif not new_stage:
             return
         # a new stage goes out at once (a long step must not show the stage before it), except in a
-        # job's first 0.2 s, so that short jobs publish nothing
-        if now - self.started < 0.2 or (not new_stage and now - self.last_write < 0.2):
+        # job's first RUNNING_AFTER_S, so that short jobs publish nothing
+        if now - self.started < RUNNING_AFTER_S or (not new_stage and now - self.last_write < 0.2):
             return
         self.last_write = now
         self.last_stage = stage
-        _RUNNING_EVENT.settle()  # the running event goes first
+        _RUNNING_MARK.now()  # the running mark goes first
         with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
             notify.report_progress(
                 q.connection(), self.job_id, self.attempt, fraction, stage, tenant=self.tenant
@@ -394,34 +485,9 @@ def _result_bytes(document: dict[str, Any]) -> bytes:
         return json.dumps(jsonable(document), allow_nan=False).encode()
 
 
-class _RunningEvent:
-    """The running event, published without waiting for the broker's reply (``q.UnansweredCommands``):
-    its round trip overlaps the job's own work, and the reply is read before the process's next broker
-    command, so the events stay in the order they were stored (running before progress and the
-    outcome). Best effort, as every event: a broker that cannot be reached loses the event, not the job.
-    """
-
-    def __init__(self) -> None:
-        self._commands = q.UnansweredCommands()
-
-    def send(self, event: notify.JobEvent) -> None:
-        """Publish ``event`` (:func:`service.notify.publish`) without waiting for the reply."""
-        with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
-            self._commands.send(q.connection(), [notify.publish_command(event)])
-
-    def settle(self) -> None:
-        """Read the reply of the event sent, if one is pending (at once if it already came)."""
-        with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
-            self._commands.settle()
-
-
-_RUNNING_EVENT = _RunningEvent()
-
-
 def _last_fraction(doc: dict[str, Any], fraction: float | None) -> float:
     """The progress an ending attempt reached: as it reported it, else as the broker holds it."""
     if fraction is None:
-        _RUNNING_EVENT.settle()
         with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
             live = notify.live_progress(q.connection(), doc["id"])
             if live is not None and live.get("attempt") == doc["attempt"]:
@@ -441,13 +507,22 @@ def _finish(
     artifacts: list[str] | None = None,
     error: dict[str, Any] | None = None,
     fraction: float | None = None,
+    started: dict[str, Any] | None = None,
 ) -> None:
-    """Make the attempt's outcome the job's, unless the attempt was superseded (then discard it)."""
+    """Make the attempt's outcome the job's, unless the attempt was superseded (then discard it).
+
+    ``started``: the attempt's ``started_at`` and ``runner``, for a document the running mark did not
+    reach (a job shorter than ``RUNNING_AFTER_S``).
+    """
+    _RUNNING_MARK.disarm()  # a running mark being written goes first
 
     def change(doc: dict[str, Any]) -> dict[str, Any] | None:
         if not is_current(doc, attempt):
             return None
         ts = now_iso()
+        for key, value in (started or {}).items():
+            if not doc.get(key):
+                doc[key] = value
         doc.update(
             status=status,
             finished_at=ts,
@@ -466,7 +541,6 @@ def _finish(
     def announce(doc: dict[str, Any]) -> None:
         # as soon as readers find the outcome (for a success: once the bundle is durable and indexed);
         # the terminal event also queues the webhook delivery (notify.finish; worker/webhooks.py sends it)
-        _RUNNING_EVENT.settle()  # the running event goes first
         with contextlib.suppress(redis.RedisError, OSError, RuntimeError):  # the reaper also deactivates it
             conn = q.connection()
             with conn.pipeline(transaction=False) as pipe:

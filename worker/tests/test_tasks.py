@@ -84,8 +84,8 @@ def test_the_outcome_is_one_durable_write(st, monkeypatch):
     assert not list((st.root / "tmp").iterdir())
     on_disk = json.loads((st.job_dir("job_1") / "job.json").read_text())
     doc = st.load_job("job_1")  # from the bundle
-    assert on_disk["status"] == "running" and doc["status"] == "succeeded"
-    assert doc["runner"] == on_disk["runner"] and doc["started_at"] == on_disk["started_at"]
+    assert on_disk["status"] == "queued" and doc["status"] == "succeeded"  # too short to be marked running
+    assert doc["runner"]["pid"] == os.getpid() and doc["started_at"] <= doc["finished_at"]
     with zipfile.ZipFile(st.job_dir("job_1") / "outcome.zip") as z:
         assert z.testzip() is None and z.namelist()[0] == "job.json"
         assert json.loads(z.read("job.json")) == doc
@@ -101,65 +101,92 @@ def test_the_outcome_is_one_durable_write(st, monkeypatch):
         {**doc, "note": "kept"}
 
 
-def test_the_running_event_is_published_before_anything_else_goes_to_the_broker(st, monkeypatch):
-    """The running event is sent without waiting for its reply; its reply is read before the next
-    command (progress, the outcome), so the broker sees running first and nothing is left pending."""
-    log = []
+class _Broker:
+    """What the attempt sends to the broker, in order: events published, progress, the outcome."""
 
-    class Conn:
-        def pack_commands(self, commands):
-            return list(commands)
+    def __init__(self, monkeypatch):
+        self.log = []
+        broker = self
 
-        def send_packed_command(self, packed):
-            for args in packed:
-                log.append(("send", args[0], json.loads(args[-2])["status"]))
+        class Pipe:
+            def __enter__(self):
+                return self
 
-        def read_response(self):
-            log.append(("reply",))
-            return b"1-0"
+            def __exit__(self, *exc):
+                return False
 
-        def disconnect(self):
-            log.append(("disconnect",))
+            def srem(self, *args):
+                pass
 
-    class Pool:
-        def get_connection(self):
-            return Conn()
+            def execute(self):
+                broker.log.append(("outcome",))
 
-        def release(self, conn):
-            log.append(("release",))
+        class Client:
+            def pipeline(self, transaction=True):
+                return Pipe()
 
-    class Pipe:
-        def __enter__(self):
-            return self
+        monkeypatch.setattr(tasks.q, "connection", lambda: Client())
+        log = self.log
+        monkeypatch.setattr(tasks.notify, "publish", lambda conn, event: log.append(("event", event.status)))
+        monkeypatch.setattr(tasks.notify, "report_progress", lambda *a, **kw: log.append(("progress",)))
+        monkeypatch.setattr(tasks.notify, "finish", lambda *a, **kw: None)
 
-        def __exit__(self, *exc):
-            return False
 
-        def __getattr__(self, name):
-            return lambda *a, **kw: log.append(("pipeline", name)) if name == "execute" else None
+def test_a_short_job_is_not_marked_running(st, monkeypatch):
+    """A job that ends within RUNNING_AFTER_S goes from queued to its outcome: no running write, no
+    running event, and none left to come after the outcome."""
+    broker = _Broker(monkeypatch)
+    writes = []
+    real = Storage._write_job_doc
+    monkeypatch.setattr(
+        Storage, "_write_job_doc", lambda self, *a, **kw: writes.append(a) or real(self, *a, **kw)
+    )
+    _kind(monkeypatch, lambda ctx: 1.0)
+    _job(st)
+    assert tasks.run_job("job_1", 1)["outcome"] == "succeeded"
+    time.sleep(tasks.RUNNING_AFTER_S + 0.1)  # past the mark's time: it was dropped with the outcome
+    assert broker.log == [("outcome",)] and writes == []
+    assert json.loads((st.job_dir("job_1") / "job.json").read_text())["status"] == "queued"
 
-    class Client:
-        connection_pool = Pool()
 
-        def pipeline(self, transaction=True):
-            return Pipe()
-
-    client = Client()
-    monkeypatch.setattr(tasks.q, "connection", lambda: client)
-    monkeypatch.setattr(tasks.notify, "report_progress", lambda *a, **kw: log.append(("progress",)))
+def test_a_longer_job_is_marked_running_while_it_computes_before_its_progress(st, monkeypatch):
+    """Past RUNNING_AFTER_S the mark is written by the process's mark thread even while the job is
+    inside one long call, and goes out before the job's first progress and its outcome."""
+    broker = _Broker(monkeypatch)
+    seen = {}
 
     def compute(ctx):
-        assert log == [("send", "EVAL", "running")]  # sent; the reply is not waited for
-        time.sleep(0.25)
+        time.sleep(tasks.RUNNING_AFTER_S + 0.15)  # one long call: no progress step meanwhile
+        seen["doc"] = st.load_job("job_1")
+        seen["log"] = list(broker.log)
         ctx.progress(0.5, "half")
         return 1.0
 
     _kind(monkeypatch, compute)
     _job(st)
     assert tasks.run_job("job_1", 1)["outcome"] == "succeeded"
-    assert log[:4] == [("send", "EVAL", "running"), ("reply",), ("release",), ("progress",)], log
-    assert log[-1] == ("pipeline", "execute")  # the outcome's round trip, after the reply was read
-    assert tasks._RUNNING_EVENT._commands._pending is None
+    running = seen["doc"]
+    assert running["status"] == "running" and running["progress"] == {"fraction": 0.05, "stage": "computing"}
+    assert running["runner"]["pid"] == os.getpid() and seen["log"] == [("event", "running")]
+    assert broker.log[:2] == [("event", "running"), ("progress",)] and broker.log[-1] == ("outcome",)
+    assert ("event", "running") not in broker.log[1:], broker.log
+    doc = st.load_job("job_1")
+    assert doc["started_at"] == running["started_at"] and doc["runner"] == running["runner"]
+
+
+def test_a_mark_due_at_the_first_progress_is_written_first(st, monkeypatch):
+    """A progress step past RUNNING_AFTER_S writes the mark itself if the thread has not yet."""
+    broker = _Broker(monkeypatch)
+    _job(st)
+    report = tasks._ProgressReport(st, st.load_job("job_1"), 1)
+    mark = tasks._RunningMark()
+    monkeypatch.setattr(tasks, "_RUNNING_MARK", mark)
+    mark.arm(lambda: tasks._mark_running(st, "job_1", 1, {"started_at": "t", "runner": {}}, report), 60)
+    report.started -= tasks.RUNNING_AFTER_S
+    report(0.3, "fitting")
+    assert broker.log == [("event", "running"), ("progress",)]
+    assert st.load_job("job_1")["progress"] == {"fraction": 0.3, "stage": "fitting"}
+    mark.disarm()
 
 
 def test_failed_job_shows_a_problem_with_an_error_id_and_logs_the_traceback(st, monkeypatch, caplog):
@@ -253,13 +280,14 @@ def test_a_full_disk_sends_the_attempt_back_not_to_failed(st, monkeypatch):
     with pytest.raises(OSError, match="No space left"):
         tasks.run_job("job_1", 1)
     doc = st.load_job("job_1")
-    assert doc["status"] == "running" and doc["error"] is None  # the reaper's to re-queue
+    assert doc["status"] == "queued" and doc["error"] is None  # the reaper's to re-queue
     assert list((st.root / "tmp").iterdir()) == []  # nothing half-written left behind
 
 
-def test_a_short_job_reads_its_document_only_to_mark_it_running_and_to_end_it(st, monkeypatch):
-    """The cancel checks compare the document's stamp with the one taken as the attempt wrote it: a job
-    nobody touched reads its document twice (under the lock, to start and to end), however many steps."""
+def test_a_job_reads_its_document_only_to_start_to_mark_it_running_and_to_end_it(st, monkeypatch):
+    """The cancel checks compare the document's stamp with the one taken as the attempt read it or wrote
+    its running mark: a job nobody touched reads its document three times (to start, and under the lock
+    to mark it running and to end it), however many steps it has."""
     reads = []
     real = Storage.load_job
     monkeypatch.setattr(Storage, "load_job", lambda self, job_id: reads.append(job_id) or real(self, job_id))
@@ -273,4 +301,4 @@ def test_a_short_job_reads_its_document_only_to_mark_it_running_and_to_end_it(st
     _kind(monkeypatch, steps)
     _job(st)
     assert tasks.run_job("job_1", 1)["outcome"] == "succeeded"
-    assert reads == ["job_1", "job_1"]
+    assert reads == ["job_1", "job_1", "job_1"]
