@@ -14,6 +14,12 @@ the parent waits on the pipe and sends RQ's heartbeats, so nothing about a job's
 - the parent killed: the child gets SIGKILL from the kernel (``PR_SET_PDEATHSIG``).
 
 The child is replaced (forked again from the parent) only after it had to be killed or died.
+
+The two pipes carry one framed message each way per attempt (:func:`_send`, :func:`_receive`): a 4-byte
+length, then the body — ``job_id`` and ``attempt`` as text to the child, a kind byte and the outcome as
+JSON back (the outcome is RQ's job result, which RQ stores as JSON anyway). The parent waits with one
+``poll`` object made per child: no pickling and no selector built per wait
+(``multiprocessing.connection``'s ``Connection.poll`` builds one per call).
 """
 
 from __future__ import annotations
@@ -21,18 +27,21 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import logging
-import multiprocessing.connection as mpc
 import os
 import random
+import select
 import signal
+import struct
 import traceback
 from collections.abc import Callable
-from multiprocessing import Pipe
 from typing import Any
+
+import orjson
 
 log = logging.getLogger("sysid.executor")
 
 PR_SET_PDEATHSIG = 1
+_HEADER = struct.Struct(">I")  # a message's body length
 
 _active: Executor | None = None
 
@@ -72,7 +81,8 @@ class Executor:
         self.target = target
         self.after_fork = after_fork
         self._pid = 0
-        self._conn: mpc.Connection | None = None
+        self._to_child = self._from_child = -1  # the pipes' parent ends (-1: none)
+        self._poller: select.poll | None = None
         self.busy = False
         self.tick: Callable[[], None] | None = None  # called every ``tick_every`` s while an attempt runs
         self.dispatched: Callable[[], None] | None = None  # called once an attempt is handed to the child
@@ -90,20 +100,25 @@ class Executor:
         if self._pid and self._alive():
             return
         self._close()
-        parent_end, child_end = Pipe(duplex=True)
+        jobs_r, jobs_w = os.pipe()  # parent -> child: the attempts
+        outcomes_r, outcomes_w = os.pipe()  # child -> parent: their outcomes
         parent_pid = os.getpid()
         pid = os.fork()
         if pid == 0:  # the child
-            parent_end.close()
+            os.close(jobs_w)
+            os.close(outcomes_r)
             code = 0
             try:
-                _serve(child_end, self.target, parent_pid, self.after_fork)
+                _serve(jobs_r, outcomes_w, self.target, parent_pid, self.after_fork)
             except BaseException:  # noqa: BLE001 - a child must never return into the parent's code
                 code = 1
             finally:
                 os._exit(code)
-        child_end.close()
-        self._pid, self._conn = pid, parent_end
+        os.close(jobs_r)
+        os.close(outcomes_w)
+        self._pid, self._to_child, self._from_child = pid, jobs_w, outcomes_r
+        self._poller = select.poll()
+        self._poller.register(outcomes_r, select.POLLIN)
         self.forks += 1
         log.info("executor process %d started", pid)
 
@@ -142,10 +157,12 @@ class Executor:
         return pid == 0
 
     def _close(self) -> None:
-        if self._conn is not None:
-            with contextlib.suppress(OSError):
-                self._conn.close()
-            self._conn = None
+        for fd in (self._to_child, self._from_child):
+            if fd >= 0:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        self._to_child = self._from_child = -1
+        self._poller = None
 
     # ------------------------------------------------------------------ one attempt (parent)
     def run(self, job_id: str, attempt: int) -> dict[str, Any]:
@@ -155,17 +172,18 @@ class Executor:
         ``JobTimeoutException``, a cold shutdown's ``SystemExit``) kills the child and is re-raised.
         """
         self.start()
-        conn = self._conn
-        assert conn is not None
+        poller = self._poller
+        assert poller is not None
+        tick_ms = max(1, int(self.tick_every * 1000))
         self.busy = True
         try:
-            conn.send((job_id, attempt))
+            _send(self._to_child, f"{job_id}\n{attempt}".encode())
             if self.dispatched is not None:
                 self.dispatched()
-            while not conn.poll(self.tick_every):
+            while not poller.poll(tick_ms):  # readable: the outcome, or the child's end (EOF)
                 if self.tick is not None:
                     self.tick()
-            kind, value = conn.recv()
+            body = _receive(self._from_child)
         except (EOFError, OSError):
             status = self.reap()
             raise ExecutorLostError(f"the executor process ended ({_describe(status)})") from None
@@ -175,9 +193,9 @@ class Executor:
             raise
         finally:
             self.busy = False
-        if kind == "error":
-            raise ExecutorFailedError(value)
-        return value
+        if body[:1] == b"e":
+            raise ExecutorFailedError(body[1:].decode())
+        return orjson.loads(body[1:])
 
 
 def _describe(status: int | None) -> str:
@@ -197,13 +215,40 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(0)
 
 
+def _send(fd: int, body: bytes) -> None:
+    """Write one message (its length, then ``body``) to the pipe ``fd``."""
+    data = memoryview(_HEADER.pack(len(body)) + body)
+    while data:
+        data = data[os.write(fd, data):]
+
+
+def _receive(fd: int) -> bytes:
+    """Read one message's body from the pipe ``fd``; ``EOFError`` if the writer closed it first."""
+    data = os.read(fd, 65536)
+    while len(data) < _HEADER.size:
+        more = os.read(fd, 65536)
+        if not more:
+            raise EOFError
+        data += more
+    (size,) = _HEADER.unpack_from(data)
+    end = _HEADER.size + size
+    while len(data) < end:
+        more = os.read(fd, max(65536, end - len(data)))
+        if not more:
+            raise EOFError
+        data += more
+    return data[_HEADER.size:end]
+
+
 def _serve(
-    conn: mpc.Connection,
+    jobs: int,
+    outcomes: int,
     target: Callable[[str, int], dict[str, Any]],
     parent_pid: int,
     after_fork: Callable[[], None] | None,
 ) -> None:
-    """The child's loop: run each ``(job_id, attempt)`` received; answer ``("ok"|"error", value)``."""
+    """The child's loop: run each attempt read from ``jobs`` (``job_id``, a newline, ``attempt``) and
+    write its outcome to ``outcomes`` (``o`` and the JSON outcome, or ``e`` and the error's text)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides about shutdowns
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGALRM, signal.SIG_DFL)  # timeouts are the parent's (it kills this process)
@@ -213,12 +258,13 @@ def _serve(
         after_fork()
     while True:
         try:
-            job_id, attempt = conn.recv()
+            job_id, _, attempt_text = _receive(jobs).decode().partition("\n")
         except (EOFError, OSError):
             return  # the parent closed the pipe: exit
+        attempt = int(attempt_text)
         try:
-            reply: tuple[str, Any] = ("ok", target(job_id, attempt))
+            reply = b"o" + orjson.dumps(target(job_id, attempt))
         except Exception as exc:  # the job function itself failed: the parent raises it into RQ
             log.error("executor: job %s attempt %s raised\n%s", job_id, attempt, traceback.format_exc())
-            reply = ("error", f"{type(exc).__name__}: {exc}")
-        conn.send(reply)
+            reply = b"e" + f"{type(exc).__name__}: {exc}".encode(errors="replace")
+        _send(outcomes, reply)

@@ -180,3 +180,11 @@ def test_unanswered_commands_replies_and_transaction_errors(tmp_path):
             raise_transaction_error(pending.settle())
     finally:
         stop(proc)
+
+
+def test_an_outcome_larger_than_the_pipe_arrives_whole(executor):
+    """Messages are framed: an outcome longer than a pipe's buffer (64 kB) is read to its end."""
+    out = executor.run("x" * 300_000, 2)
+    assert out["job_id"] == "x" * 300_000 and out["attempt"] == 2
+    assert executor.run("ok", 1)["job_id"] == "ok" and executor.forks == 1
+
