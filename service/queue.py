@@ -73,23 +73,46 @@ class UnansweredCommands:
     delaying it, and reading the replies before anything else goes to the broker keeps the process's
     commands in the order they were sent. One batch is pending at a time (sending settles the one
     before).
+
+    With ``keep_connection``, the connection taken from the client's pool for the first batch is kept
+    for the next ones instead of going back to the pool after each (redis-py's checkout and return cost
+    about as much as reading a batch's replies); it reconnects by itself after an error.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, *, keep_connection: bool = False) -> None:
         self._pending: tuple[Any, Any, int] | None = None  # (connection pool, connection, replies due)
+        self._keep = keep_connection
+        self._kept: tuple[Any, Any] | None = None  # (connection pool, its connection kept here)
 
     def send(self, client: redis.Redis, commands: Sequence[tuple[Any, ...]]) -> None:
         """Send ``commands`` (each a command's arguments, name first) on one of ``client``'s connections."""
         self.settle()
         pool = client.connection_pool
-        conn = pool.get_connection()
+        if self._kept is not None and self._kept[0] is pool:
+            conn = self._kept[1]
+        else:
+            self.release()
+            conn = pool.get_connection()
+            if self._keep:
+                self._kept = (pool, conn)
         try:
             conn.send_packed_command(conn.pack_commands(commands))
         except BaseException:
             conn.disconnect()
-            pool.release(conn)
+            self._return(pool, conn)
             raise
         self._pending = (pool, conn, len(commands))
+
+    def release(self) -> None:
+        """Give a kept connection back to its pool (after reading what is pending)."""
+        self.settle()
+        if self._kept is not None:
+            (pool, conn), self._kept = self._kept, None
+            pool.release(conn)
+
+    def _return(self, pool: Any, conn: Any) -> None:
+        if self._kept is None or self._kept[1] is not conn:
+            pool.release(conn)
 
     def settle(self) -> list[Any]:
         """The replies of the commands sent, as the broker sent them (no redis-py response callbacks;
@@ -109,7 +132,7 @@ class UnansweredCommands:
             conn.disconnect()
             raise
         finally:
-            pool.release(conn)
+            self._return(pool, conn)
         return replies
 
 

@@ -50,14 +50,48 @@ def refusal(job: Any) -> str | None:
     return None
 
 
+def merged_hsets(commands: list[tuple[Any, ...]]) -> list[tuple[Any, ...]]:
+    """``commands`` (each a command's arguments, name first) with every ``HSET`` of a key merged into the
+    key's previous ``HSET`` when no command between the two names that key.
+
+    For the commands of one ``MULTI``/``EXEC`` transaction, which nobody sees half done, the result leaves
+    the broker's data as the commands did (the fields of each key set in the same order, a field set
+    twice keeping the later value); only the ``HSET`` replies (counts of new fields) differ, and a
+    transaction's replies are read here for its errors alone. RQ starts a job with six ``HSET`` commands
+    on two keys (the worker's state, current job, working time and heartbeat; the job's heartbeat and
+    start), which become two.
+    """
+    out: list[list[Any]] = []
+    last_hset: dict[Any, int] = {}  # key -> index in out of its HSET that later fields may join
+    for args in commands:
+        name = args[0]
+        if isinstance(name, str) and name.upper() == "HSET" and len(args) >= 4 and len(args) % 2 == 0:
+            at = last_hset.get(args[1])
+            if at is not None:
+                out[at].extend(args[2:])
+                continue
+            last_hset[args[1]] = len(out)
+        elif last_hset:
+            for arg in args[1:]:
+                last_hset.pop(arg, None)  # a command naming the key: later fields stay after it
+        out.append(list(args))
+    return [tuple(args) for args in out]
+
+
 def make_worker_class() -> type:
+    import _signal
+
     import redis
+    import rq.timeouts
+    from rq import Queue
+    from rq.exceptions import NoSuchJobError
     from rq.executions import Execution
     from rq.job import Job, JobStatus
     from rq.suspension import is_suspended
-    from rq.utils import now
+    from rq.utils import as_text, now
     from rq.worker import BaseWorker, SimpleWorker, WorkerStatus
 
+    import worker.tasks
     from service import queue as q
     from worker.executor import active
 
@@ -66,23 +100,103 @@ def make_worker_class() -> type:
         the round trip that starts the job, :meth:`SysidWorker.prepare_job_execution`)."""
 
         def perform(self) -> Any:
-            import rq.job
-
-            rq.job._job_stack.push(self)
-            try:
-                self._result = self._execute()
-            finally:
-                assert self is rq.job._job_stack.pop()
+            """RQ's ``perform`` without its job stack: the stack answers ``rq.get_current_job()``, which
+            nothing in this process asks (the job function hands the attempt to the executor)."""
+            self._result = self._execute()
             return self._result
+
+        def _execute(self) -> Any:
+            """The service's task, called directly: :func:`refusal` has checked that the job names it,
+            with ``(job_id, attempt)`` as its arguments, before RQ's ``perform_job`` runs (RQ looks the
+            function up by its name again for every job)."""
+            return worker.tasks.run_job(*self.args)
+
+    class JobAlarm(rq.timeouts.UnixSignalDeathPenalty):
+        """RQ's job timeout (its SIGALRM death penalty: the alarm raises ``JobTimeoutException`` into the
+        wait) with its handler installed when a job starts and left there, instead of installed and
+        removed around every job (``signal.signal`` twice, each converting the old handler to an enum
+        member, which fails, slowly, for a bound method). The handler in place is read from the C module
+        under ``signal`` (``_signal.getsignal``, without that conversion), so a handler someone else set
+        meanwhile (RQ's own death penalty resets SIGALRM to the default) is replaced. Between jobs no
+        alarm is set and no penalty is armed: an alarm then does nothing (RQ's default would end the
+        process)."""
+
+        _armed: JobAlarm | None = None
+
+        @staticmethod
+        def _on_alarm(signum: int, frame: Any) -> None:
+            armed = JobAlarm._armed
+            if armed is not None:
+                armed.handle_death_penalty(signum, frame)
+
+        def setup_death_penalty(self) -> None:
+            if _signal.getsignal(signal.SIGALRM) is not JobAlarm._on_alarm:
+                signal.signal(signal.SIGALRM, JobAlarm._on_alarm)
+            JobAlarm._armed = self
+            signal.alarm(self._timeout)
+
+        def cancel_death_penalty(self) -> None:
+            signal.alarm(0)
+            JobAlarm._armed = None
+
+    class SysidQueue(Queue):
+        """RQ's queue, whose ``dequeue_any`` answers with the worker's own queue object (RQ builds a new
+        one from the queue key for every job it dequeues, the serializer check included)."""
+
+        @classmethod
+        def dequeue_any(
+            cls,
+            queues: Any,
+            timeout: int | None,
+            connection: Any,
+            job_class: Any = None,
+            serializer: Any = None,
+            death_penalty_class: Any = None,
+        ) -> tuple[Any, Any] | None:
+            """RQ's ``Queue.dequeue_any`` (``BLMOVE`` for one queue on Redis >= 6.2, else ``BLPOP``; a job
+            that no longer exists is passed over) with the queue object taken from ``queues``."""
+            from rq.utils import backend_class, get_version
+
+            job_cls = backend_class(cls, "job_class", override=job_class)
+            queues = list(queues)
+            by_key = {queue.key: queue for queue in queues}
+            while True:
+                if len(queues) == 1 and get_version(connection) >= (6, 2, 0):
+                    result = cls.lmove(connection, queues[0].key, timeout)
+                else:
+                    result = cls.lpop(list(by_key), timeout, connection=connection)
+                if result is None:
+                    return None
+                queue_key, job_id = map(as_text, result)
+                queue = by_key.get(queue_key) or cls.from_queue_key(
+                    queue_key,
+                    connection=connection,
+                    job_class=job_cls,
+                    serializer=serializer,
+                    death_penalty_class=death_penalty_class,
+                )
+                try:
+                    job = job_cls.fetch(job_id, connection=connection, serializer=serializer)
+                except NoSuchJobError:
+                    continue
+                except Exception as e:
+                    e.job_id = job_id  # type: ignore[attr-defined]
+                    e.queue = queue  # type: ignore[attr-defined]
+                    raise
+                return job, queue
 
     class SysidWorker(SimpleWorker):
         """RQ ``SimpleWorker`` whose "horse" is the persistent executor process (see the module doc)."""
 
         job_class = SysidJob
+        queue_class = SysidQueue
+        death_penalty_class = JobAlarm
 
         def __init__(self, *args: Any, **kwargs: Any) -> None:
             super().__init__(*args, **kwargs)
-            self._start_reply = q.UnansweredCommands()  # a job's start, sent by prepare_job_execution
+            # a job's start (prepare_job_execution) and its success bookkeeping (handle_job_success), on
+            # a connection of their own
+            self._start_reply = self._end_reply = q.UnansweredCommands(keep_connection=True)
 
         def execute_job(self, job: Any, queue: Any) -> None:
             why = refusal(job)
@@ -176,7 +290,7 @@ def make_worker_class() -> type:
                 if remove_from_intermediate_queue:
                     pipeline.lrem(queue_intermediate_key(job.origin), 1, job.id)
                 pipeline.persist(job.key)
-                self._start_reply.send(self.connection, q.transaction_commands(pipeline))
+                self._start_reply.send(self.connection, merged_hsets(q.transaction_commands(pipeline)))
 
         def _started(self) -> None:
             """Read the reply of the job's start (:meth:`prepare_job_execution`); raise what RQ's
@@ -188,6 +302,9 @@ def make_worker_class() -> type:
 
             RQ watches the job's dependents key and reads it first (two more round trips): the service
             never enqueues a job that depends on another (``service.queue.enqueue``), so there are none.
+            The transaction is RQ's commands (:func:`merged_hsets`) sent and its replies read as the
+            start's are, for their errors (RQ ignores the replies otherwise), without redis-py's
+            per-reply callbacks; a lost connection falls back to redis-py's ``execute`` and its retries.
             """
             self._started()
             with self.connection.pipeline() as pipeline:
@@ -207,7 +324,13 @@ def make_worker_class() -> type:
                 job.cleanup(result_ttl, pipeline=pipeline, remove_from_queue=False)
                 self.cleanup_execution(job, pipeline=pipeline)
                 self.set_state(WorkerStatus.IDLE, pipeline=pipeline)
-                pipeline.execute()
+                try:
+                    self._end_reply.send(self.connection, merged_hsets(q.transaction_commands(pipeline)))
+                    replies = self._end_reply.settle()
+                except (redis.ConnectionError, redis.TimeoutError):
+                    pipeline.execute()  # redis-py's retries (reconnect, send again), as RQ's own call
+                else:
+                    q.raise_transaction_error(replies)
             job._status = JobStatus.FINISHED
 
         # RQ's SimpleWorker keeps a busy worker's key for the job's whole timeout (it cannot heartbeat
@@ -281,8 +404,16 @@ def main() -> int:
     executor.tick_every = settings.heartbeat_interval_s
     executor.start()  # before RQ starts its pub/sub thread: the first fork has no threads to copy
     set_active(executor)
-    w = make_worker_class()(
-        [q.queue(settings, conn)],
+    worker_class = make_worker_class()
+    w = worker_class(
+        [  # service.queue.queue's queue, of the worker's queue class
+            worker_class.queue_class(
+                settings.queue_name,
+                connection=conn,
+                serializer=JSONSerializer,
+                default_timeout=settings.job_timeout_s,
+            )
+        ],
         connection=conn,
         serializer=JSONSerializer,
         name=name,

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rq import Queue
 
 from service.kinds import JobContext, JobKind, registry
 from service.kinds.testing import SleepParams
@@ -117,6 +118,7 @@ class _FakeWorker:
     """Stands in for the RQ worker in ``worker.main.main``: records that the worker went on to take jobs."""
 
     started: list[str] = []
+    queue_class = Queue  # what the worker's queue is made of (never connected to: the worker is a fake)
 
     def __init__(self, queues, **kwargs) -> None:
         self.name = kwargs["name"]
