@@ -8,7 +8,8 @@ data directory, uploads a 10^4-sample ARX record and runs ``order_sweep`` jobs (
 2. latency: one client, one job at a time, ``POST /v1/jobs`` then ``GET /v1/jobs/{id}?wait=30`` (the
    answer comes when the job ends, no polling; ``--wait-in-post``: ``POST /v1/jobs?wait=30``, one
    request); p50 / p95 end to end, then the median of its parts (the POST, to the job's start, the job,
-   to the client's answer; always with the two requests) over as many jobs again;
+   to its terminal event's publication — from the service's event log — and to the client's answer;
+   always with the two requests) over as many jobs again;
 3. throughput: 16 clients, each submitting a job and waiting for it (``?wait=``), again and again until
    ``--jobs`` jobs have succeeded; jobs/s and the latency under that load.
 
@@ -233,10 +234,11 @@ def _ts(iso: str) -> float:
     return datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
 
 
-def job_phases(c: Any, spec: dict) -> tuple[float, float, float, float]:
-    """One job, one client, in seconds: the ``POST``, its answer to the job's start (``started_at``), the
-    start to its end (``finished_at``), the end to the client's answer. The job document's times have
-    millisecond resolution and come from the same clock (one machine)."""
+def job_phases(c: Any, spec: dict) -> tuple[str, list[float]]:
+    """One job, one client: its id and the times (s since the epoch) of the ``POST``'s sending and answer,
+    of the job's start (``started_at``) and end (``finished_at``, as its outcome is written) and of the
+    client's answer. The job document's times have millisecond resolution and come from the same clock
+    (one machine)."""
     t0 = time.time()
     r = c.post("/v1/jobs", json=spec)
     t1 = time.time()
@@ -244,8 +246,34 @@ def job_phases(c: Any, spec: dict) -> tuple[float, float, float, float]:
     j = c.get(f"/v1/jobs/{r.json()['id']}", params={"wait": 30}).json()
     t2 = time.time()
     assert j["status"] == "succeeded", j
-    started, finished = _ts(j["started_at"]), _ts(j["finished_at"])
-    return t1 - t0, started - t1, finished - started, t2 - finished
+    return j["id"], [t0, t1, _ts(j["started_at"]), _ts(j["finished_at"]), t2]
+
+
+def published_s(redis_url: str, job_ids: list[str]) -> dict[str, float]:
+    """When each job's terminal event was published (s since the epoch): the millisecond of its id in the
+    service's event log (``service.notify.EVENT_LOG``), which the broker's clock gives."""
+    import redis
+
+    from service import notify
+
+    wanted, out = set(job_ids), {}
+    conn = redis.Redis.from_url(redis_url)
+    for entry_id, fields in conn.xrange(notify.EVENT_LOG):
+        event = json.loads(next(iter(fields.values())))
+        if event.get("job_id") in wanted and event.get("status") in TERMINAL:
+            out[event["job_id"]] = int(entry_id.split(b"-")[0]) / 1e3
+    return out
+
+
+def phase_medians(stamps: dict[str, list[float]], published: dict[str, float]) -> list[float]:
+    """Median ms of the parts of the jobs of :func:`job_phases`: the ``POST``, its answer to the job's
+    start, the start to the end, the end to the terminal event's publication, and that to the client's
+    answer."""
+    parts = []
+    for job_id, (t0, t1, started, finished, t2) in stamps.items():
+        event = published.get(job_id, float("nan"))
+        parts.append([t1 - t0, started - t1, finished - started, event - finished, t2 - event])
+    return list(np.median(np.array(parts), axis=0) * 1e3)
 
 
 def run_job(c: Any, spec: dict) -> float:
@@ -371,7 +399,8 @@ def main() -> int:
         load(base, spec, 4 * args.workers, args.workers)  # every worker up and warm
         with client(base) as one:
             lat = np.array([run_job(one, spec) for _ in range(args.latency_jobs)]) * 1e3
-            phases = np.median([job_phases(one, spec) for _ in range(args.latency_jobs)], axis=0) * 1e3
+            stamps = dict(job_phases(one, spec) for _ in range(args.latency_jobs))
+        phases = phase_medians(stamps, published_s(st.env["REDIS_URL"], list(stamps)))
         procs = {"api": api.pid, "workers": workers.pid, "broker": broker.pid}
         cpu0 = {k: cpu_seconds(p) for k, p in procs.items()}
         clients0 = time.process_time()
@@ -396,8 +425,8 @@ def main() -> int:
         )
         print(
             f"    its parts ({args.latency_jobs} more jobs, medians): POST {phases[0]:.1f} ms, POST answered "
-            f"to the job's start {phases[1]:.1f}, start to end {phases[2]:.1f}, end to the client's answer "
-            f"{phases[3]:.1f} ms"
+            f"to the job's start {phases[1]:.1f}, start to end {phases[2]:.1f}, end to its terminal event "
+            f"{phases[3]:.1f}, that to the client's answer {phases[4]:.1f} ms"
         )
         print(
             f"  {args.clients} clients ({args.jobs} jobs): {thr:6.1f} jobs/s (target >= 60; in-process job "
