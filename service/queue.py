@@ -203,28 +203,69 @@ def rq_id(job_id: str, attempt: int) -> str:
     return f"{job_id}-a{attempt}"
 
 
+def _stage(q: Queue, pipe: Any, job_id: str, attempt: int, settings: Settings, *, at_front: bool) -> str:
+    """Add attempt ``attempt`` of job ``job_id`` to ``pipe`` (RQ's job and queue commands, then the
+    reaper's worklist); returns the RQ job id."""
+    rid = rq_id(job_id, attempt)
+    q.enqueue(
+        TASK,
+        job_id,
+        attempt,
+        job_id=rid,
+        job_timeout=settings.job_timeout_s,
+        result_ttl=3600,
+        failure_ttl=7 * 86400,
+        description=f"sysid job {job_id} attempt {attempt}",
+        at_front=at_front,
+        pipeline=pipe,
+    )
+    pipe.sadd(ACTIVE_SET, job_id)
+    return rid
+
+
 def enqueue(job_id: str, attempt: int, settings: Settings | None = None, *, at_front: bool = False) -> str:
     """Put attempt ``attempt`` of job ``job_id`` on the queue; returns the RQ job id."""
     settings = settings or get_settings()
     q = queue(settings)
-    conn = q.connection
-    rid = rq_id(job_id, attempt)
-    with conn.pipeline() as pipe:
-        q.enqueue(
-            TASK,
-            job_id,
-            attempt,
-            job_id=rid,
-            job_timeout=settings.job_timeout_s,
-            result_ttl=3600,
-            failure_ttl=7 * 86400,
-            description=f"sysid job {job_id} attempt {attempt}",
-            at_front=at_front,
-            pipeline=pipe,
-        )
-        pipe.sadd(ACTIVE_SET, job_id)
+    with q.connection.pipeline() as pipe:
+        rid = _stage(q, pipe, job_id, attempt, settings, at_front=at_front)
         pipe.execute()
     return rid
+
+
+def send_first_attempts(job_ids: Sequence[str], settings: Settings) -> UnansweredCommands:
+    """Send the first attempt of each job to the queue (one transaction, the same commands as
+    :func:`enqueue`'s) without waiting for the broker's reply.
+
+    The broker runs the transaction while the caller goes on (a submission makes its documents durable
+    meanwhile); :func:`confirm_sent` then reads the reply. A broker that cannot be reached raises
+    ``redis.RedisError`` here, before anything was sent.
+
+    Parameters
+    ----------
+    job_ids : sequence of str
+        The jobs (their documents stored already).
+    settings : Settings
+        The broker and queue.
+
+    Returns
+    -------
+    UnansweredCommands
+        The transaction sent, for :func:`confirm_sent`.
+    """
+    q = queue(settings)
+    with q.connection.pipeline() as pipe:
+        for job_id in job_ids:
+            _stage(q, pipe, job_id, 1, settings, at_front=False)
+        sent = UnansweredCommands()
+        sent.send(q.connection, transaction_commands(pipe))
+    return sent
+
+
+def confirm_sent(sent: UnansweredCommands) -> None:
+    """Read the reply of :func:`send_first_attempts`'s transaction; raise ``redis.RedisError`` as
+    ``Pipeline.execute()`` would if the broker refused it or the connection was lost."""
+    raise_transaction_error(sent.settle())
 
 
 def deactivate(job_id: str, conn: redis.Redis | None = None) -> None:

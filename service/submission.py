@@ -299,21 +299,32 @@ def _queue_or_withdraw(storage: Storage, settings: Settings, docs: list[dict[str
     """Queue the first attempt of every job (created with ``durable=False``), then make the documents
     durable; if the broker fails, delete them all (503), and if the fsync fails, delete them and raise.
 
-    The fsync comes after the enqueue so that a worker picks the job up while it runs: the submission
-    is answered (``202``) only once both are done, and an attempt whose document is gone does nothing.
+    The attempts go to the broker (one transaction) before the fsync starts, and its reply is read after
+    the fsync: a worker picks a job up while the fsync runs, and the broker's round trip overlaps the
+    fsync instead of preceding it. The submission is answered (``202``) only once both are done, and an
+    attempt whose document is gone does nothing.
     """
     try:
-        for doc in docs:
-            q.enqueue(doc["id"], 1, settings)
+        sent = q.send_first_attempts([doc["id"] for doc in docs], settings)
     except redis.RedisError as exc:
         _withdraw(storage, docs)
         raise _broker_down(exc) from None
+    refused: redis.RedisError | None = None
     try:
-        for doc in docs:
-            storage.make_job_durable(doc["id"])
+        try:
+            for doc in docs:
+                storage.make_job_durable(doc["id"])
+        finally:  # the reply is read whatever happened (it frees the broker connection)
+            try:
+                q.confirm_sent(sent)
+            except redis.RedisError as exc:
+                refused = exc
     except OSError:
         _withdraw(storage, docs)
         raise
+    if refused is not None:
+        _withdraw(storage, docs)
+        raise _broker_down(refused) from None
 
 
 def _withdraw(storage: Storage, docs: list[dict[str, Any]]) -> None:

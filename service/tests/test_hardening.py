@@ -142,12 +142,38 @@ def _submittable(c: TestClient) -> dict:
             "params": {"max_order": 2}}
 
 
+class _Sent:
+    """What ``queue.send_first_attempts`` returns, for tests that stand in for the broker."""
+
+    def __init__(self, job_ids: list[str], steps: list[str]) -> None:
+        self.job_ids, self.steps = job_ids, steps
+
+
+def _stand_in_broker(monkeypatch, steps: list[str], refuse: bool = False) -> list[str]:
+    """Replace the broker's part of a submission; returns the job ids sent to it."""
+    queued: list[str] = []
+
+    def send(job_ids, settings):
+        steps.append("sent")
+        queued.extend(job_ids)
+        return _Sent(list(job_ids), steps)
+
+    def confirm(sent: _Sent) -> None:
+        steps.append("confirmed")
+        if refuse:
+            raise redis.ResponseError("OOM command not allowed when used memory > 'maxmemory'")
+
+    monkeypatch.setattr(queue, "send_first_attempts", send)
+    monkeypatch.setattr(queue, "confirm_sent", confirm)
+    return queued
+
+
 def test_a_submission_is_queued_before_its_fsync_and_answered_after_both(tmp_path, monkeypatch):
     c = _client(tmp_path)
     spec = _submittable(c)
     steps: list[str] = []
     real_fsync = os.fsync
-    monkeypatch.setattr(queue, "enqueue", lambda *a, **kw: steps.append("enqueue"))
+    _stand_in_broker(monkeypatch, steps)
 
     def fsync(fd: int) -> None:
         steps.append("fsync " + os.path.basename(os.readlink(f"/proc/self/fd/{fd}")))
@@ -156,14 +182,15 @@ def test_a_submission_is_queued_before_its_fsync_and_answered_after_both(tmp_pat
     monkeypatch.setattr(os, "fsync", fsync)
     r = c.post("/v1/jobs", json=spec)
     assert r.status_code == 202, r.text
-    assert steps == ["enqueue", "fsync job.json"]  # the worker may start while the document's fsync runs
+    # the worker may start while the document's fsync runs; the broker's reply is read after it
+    assert steps == ["sent", "fsync job.json", "confirmed"]
 
 
 def test_a_failed_fsync_withdraws_the_queued_job(tmp_path, monkeypatch):
     c = _client(tmp_path)
     spec = _submittable(c)
-    queued: list[str] = []
-    monkeypatch.setattr(queue, "enqueue", lambda job_id, *a, **kw: queued.append(job_id))
+    steps: list[str] = []
+    queued = _stand_in_broker(monkeypatch, steps)
 
     def failing_fsync(fd: int) -> None:
         raise OSError(errno.ENOSPC, "No space left on device")
@@ -172,6 +199,21 @@ def test_a_failed_fsync_withdraws_the_queued_job(tmp_path, monkeypatch):
     r = c.post("/v1/jobs", json=spec)
     assert r.status_code == 507, r.text
     assert len(queued) == 1  # the queued attempt finds no document and does nothing (worker/tasks.py)
+    assert steps == ["sent", "confirmed"]  # the reply was read all the same (the connection is free)
     assert not (tmp_path / "jobs" / queued[0]).exists()
     monkeypatch.setattr(os, "fsync", lambda fd: None)
+    assert c.get("/v1/jobs").json()["items"] == []
+
+
+def test_a_transaction_the_broker_refuses_withdraws_the_job(tmp_path, monkeypatch):
+    c = _client(tmp_path)
+    spec = _submittable(c)
+    steps: list[str] = []
+    queued = _stand_in_broker(monkeypatch, steps, refuse=True)
+    for path, body in (("/v1/jobs", spec), ("/v1/jobs/batch", {"jobs": [spec, spec]})):
+        r = c.post(path, json=body)
+        assert r.status_code == 503 and r.json()["type"].endswith("broker-unavailable"), r.text
+        assert "ResponseError" in r.json()["detail"] and r.headers["retry-after"]
+    assert len(queued) == 3 and steps == ["sent", "confirmed"] * 2
+    assert not any((tmp_path / "jobs" / job_id).exists() for job_id in queued)
     assert c.get("/v1/jobs").json()["items"] == []
