@@ -44,6 +44,7 @@ import itertools
 import json
 import logging
 import os
+import re
 import shutil
 import struct
 import threading
@@ -188,6 +189,17 @@ def _read_file(path: str) -> bytes:
             if not chunks[-1]:
                 break
         return chunks[0] if len(chunks) == 1 else b"".join(chunks)
+    finally:
+        os.close(fd)
+
+
+def _write_new_file(path: str, data: bytes) -> None:
+    """Write ``data`` to the new file ``path`` (``FileExistsError`` if it exists), without an fsync."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view) :]
     finally:
         os.close(fd)
 
@@ -393,9 +405,15 @@ class Storage:
                 shutil.rmtree(tmp, ignore_errors=True)
 
     def record_summary(self, record_id: str) -> dict[str, Any]:
+        """The record's summary (``NotFound`` if there is no such record): one small file read, as
+        ``load_job`` reads a job document (every submission reads its record's)."""
         if not _safe_id(record_id):
             raise NotFound(record_id)
-        return read_json(self.record_dir(record_id) / "summary.json")
+        try:
+            data = _read_file(f"{self.root}{os.sep}records{os.sep}{record_id}{os.sep}summary.json")
+        except (FileNotFoundError, NotADirectoryError) as exc:
+            raise NotFound(record_id) from exc
+        return _parse_doc(data)
 
     def record_version(self, record_id: str) -> tuple[int, ...]:
         """What identifies the stored record's files (inode, modification time and size of each); a stat
@@ -444,22 +462,41 @@ class Storage:
         :meth:`make_job_durable` (a submission queues the job first, so that a worker starts it while
         the fsync runs); readers find the job at once either way.
         """
-        tmp = self._tmpdir()
-        with open(tmp / "job.json", "wb") as f:
-            f.write(dump_doc(doc))
-        os.close(os.open(tmp / ".lock", os.O_RDWR | os.O_CREAT, 0o644))
-        final = self.job_dir(doc["id"])
+        data = dump_doc(doc)
+        tmp = self._new_scratch_dir()
+        try:
+            _write_new_file(f"{tmp}{os.sep}job.json", data)
+            os.close(os.open(f"{tmp}{os.sep}.lock", os.O_RDWR | os.O_CREAT, 0o644))
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        final = f"{self._jobs}{doc['id']}"
         try:
             os.rename(tmp, final)  # fails if final exists (non-empty directory)
         except OSError:
             shutil.rmtree(tmp, ignore_errors=True)
-            if final.exists():
+            if os.path.exists(final):
                 return False
             raise
         self.index.put_job(doc)
         if durable:
             self.make_job_durable(doc["id"])
         return True
+
+    def _new_scratch_dir(self) -> str:
+        """A new empty directory under ``tmp/`` (its path), named as the job documents' temporary files
+        are (pid, this process's token, a counter: no ``uuid4`` per call); a name a crashed process left
+        is stepped over."""
+        scratch = f"{self.root}{os.sep}tmp{os.sep}"
+        while True:
+            path = f"{scratch}{os.getpid()}-{_TMP_TOKEN}-{next(_tmp_counter)}"
+            try:
+                os.mkdir(path)
+                return path
+            except FileExistsError:
+                continue
+            except FileNotFoundError:  # tmp/ itself was removed: make it again
+                os.makedirs(scratch, exist_ok=True)
 
     def make_job_durable(self, job_id: str) -> None:
         """Make a job created with ``create_job(..., durable=False)`` survive a power cut (one fsync).
@@ -727,9 +764,13 @@ def _tree_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
+_SAFE_ID = re.compile(r"[A-Za-z0-9_-]{1,200}")
+_SAFE_NAME = re.compile(r"[A-Za-z0-9_.-]{1,200}")
+
+
 def _safe_id(value: str, *, allow_dot: bool = False) -> bool:
-    """Ids and names used as path components: letters, digits, ``_``, ``-`` (and ``.`` if allowed)."""
-    if not value or len(value) > 200 or value.startswith("."):
-        return False
-    extra = "_-." if allow_dot else "_-"
-    return all(c.isascii() and (c.isalnum() or c in extra) for c in value)
+    """Ids and names used as path components: ASCII letters, digits, ``_``, ``-`` (and ``.`` if allowed,
+    not first), at most 200 characters."""
+    if allow_dot:
+        return _SAFE_NAME.fullmatch(value) is not None and not value.startswith(".")
+    return _SAFE_ID.fullmatch(value) is not None
