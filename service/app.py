@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import inspect
 import ipaddress
 import logging
+from typing import Any
 
 from fastapi import Depends, FastAPI
 
@@ -21,6 +23,14 @@ from service.schemas import RecordData
 from service.settings import Settings, get_settings
 from service.storage import Storage
 from service.tenants import KeyRing
+
+# FastAPI's own OpenTelemetry (FastAPI >= 0.163) is off: the service exports no traces or OTel metrics
+# (its metrics are GET /metrics'), and with it on every request looks up the global providers (~15 us)
+NO_NATIVE_TELEMETRY: dict[str, Any] = (
+    {"telemetry": {"tracing": False, "metrics": False, "logs": False}}
+    if "telemetry" in inspect.signature(FastAPI.__init__).parameters
+    else {}
+)
 
 DESCRIPTION = """System identification as a service. Upload input/output records (JSON, CSV, MCAP),
 submit identification jobs (order sweep, ...), poll their status, fetch result documents and curves.
@@ -44,6 +54,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description=DESCRIPTION,
         docs_url=None,  # /docs and /redoc with local assets: service/routes/ui.py
         redoc_url=None,
+        **NO_NATIVE_TELEMETRY,
         openapi_tags=[
             {"name": "records", "description": "Input/output records."},
             {"name": "jobs", "description": "Identification jobs, results and curves."},

@@ -84,9 +84,15 @@ async def get_base_storage(request: Request) -> Storage:
 BaseStorageDep = Annotated[Storage, Depends(get_base_storage)]
 
 
+def storage_of(request: Request) -> TenantStorage:
+    """The storage as the request's principal sees it (service/tenants.py), for a route that takes the
+    request itself rather than ``StorageDep`` (each dependency is solved on its own, per request)."""
+    return TenantStorage(request.app.state.storage, principal_of(request))
+
+
 async def get_storage(request: Request) -> TenantStorage:
     """The storage as the request's principal sees it (service/tenants.py)."""
-    return TenantStorage(request.app.state.storage, principal_of(request))
+    return storage_of(request)
 
 
 StorageDep = Annotated[Storage, Depends(get_storage)]

@@ -13,12 +13,12 @@ from typing import Annotated, Any, Literal, TypeVar
 
 import orjson
 import redis
-from fastapi import APIRouter, Depends, Header, Query, Response
+from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.responses import JSONResponse
 
 from service import curves, notify, pagination, submission
 from service import queue as q
-from service.dependencies import SettingsDep, StorageDep
+from service.dependencies import SettingsDep, StorageDep, storage_of
 from service.jobs import is_terminal, now_iso, public_view, status_phrase
 from service.kinds import Curve, registry
 from service.problems import TYPE_BASE, ProblemError
@@ -127,8 +127,7 @@ async def _waited(
     responses={404: {}, 409: {}, 422: {}, 503: {}},
 )
 async def submit_job(
-    storage: StorageDep,
-    settings: SettingsDep,
+    request: Request,
     spec: JobSpec,
     idempotency_key: Annotated[
         str | None,
@@ -142,6 +141,8 @@ async def submit_job(
 ) -> Response:
     """Validate and queue a job: ``202`` with the job and ``Location: /v1/jobs/{id}`` (with ``wait``, the
     job as it is when it ends or the time is up)."""
+    # the storage and settings from the request, not as dependencies: two fewer solves per submission
+    storage, settings = storage_of(request), request.app.state.settings
     doc = await _in_thread(submission.submit, storage, settings, spec, idempotency_key)
     if wait:
         doc = await _waited(storage, settings, doc, wait)
