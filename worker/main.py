@@ -105,6 +105,26 @@ def make_worker_class() -> type:
             self._result = self._execute()
             return self._result
 
+        # RQ makes a new registry object (with its serializer check, ~10 us) each time a job's started
+        # or finished registry is asked for, three times a job here; they are kept per queue instead
+        # (a registry object holds its name, connection, serializer and job class, nothing else).
+        _registries: dict[tuple[str, str, Any], Any] = {}
+
+        @property
+        def started_job_registry(self) -> Any:
+            return self._registry("started", Job.started_job_registry)
+
+        @property
+        def finished_job_registry(self) -> Any:
+            return self._registry("finished", Job.finished_job_registry)
+
+        def _registry(self, which: str, made_by: property) -> Any:
+            key = (which, self.origin, self.connection)
+            registry = SysidJob._registries.get(key)
+            if registry is None or registry.serializer is not self.serializer:
+                registry = SysidJob._registries[key] = made_by.fget(self)
+            return registry
+
         def _execute(self) -> Any:
             """The service's task, called directly: :func:`refusal` has checked that the job names it,
             with ``(job_id, attempt)`` as its arguments, before RQ's ``perform_job`` runs (RQ looks the

@@ -119,6 +119,12 @@ def test_the_worker_dequeues_with_its_own_queue_object_and_passes_over_missing_j
         assert job.id == "job_here-a1" and job.args == ["job_here", 1] and job.origin == "sysid"
         assert client.lrange(queue.intermediate_queue_key, 0, -1) == [b"job_gone-a1", b"job_here-a1"]
         assert worker_class.queue_class.dequeue_any([queue], None, connection=client) is None
+        again = worker_class.job_class.fetch("job_here-a1", connection=client, serializer=JSONSerializer)
+        registries = {"started_job_registry": "rq:wip:sysid", "finished_job_registry": "rq:finished:sysid"}
+        for name, key in registries.items():
+            registry = getattr(job, name)
+            assert registry is getattr(again, name) and registry.key == key  # one registry object per queue
+            assert registry.job_class is worker_class.job_class and registry.serializer is JSONSerializer
     finally:
         stop(proc)
 
