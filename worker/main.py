@@ -217,6 +217,7 @@ def make_worker_class() -> type:
             # a job's start (prepare_job_execution) and its success bookkeeping (handle_job_success), on
             # a connection of their own
             self._start_reply = self._end_reply = q.UnansweredCommands(keep_connection=True)
+            self._idle_written = False  # the success transaction wrote the idle state (set_state)
 
         def execute_job(self, job: Any, queue: Any) -> None:
             why = refusal(job)
@@ -270,8 +271,15 @@ def make_worker_class() -> type:
                 pipe.execute()
 
         def set_state(self, state: str, pipeline: Any = None) -> None:
-            if pipeline is None and state == self.get_state():
-                return
+            """RQ's, without a broker write that changes nothing: the state it has, or the idle state
+            the success transaction already wrote (:meth:`handle_job_success`)."""
+            if pipeline is None:
+                if state == WorkerStatus.IDLE and self._idle_written:
+                    self._idle_written = False
+                    self._state = state
+                    return
+                if state == self.get_state():
+                    return
             super().set_state(state, pipeline=pipeline)
 
         def check_for_suspension(self, burst: bool) -> None:
@@ -294,6 +302,7 @@ def make_worker_class() -> type:
             transaction, sent without waiting for its reply: the reply is read (:meth:`_started`) once
             the attempt is handed to the executor, or before this worker's next broker command, so the
             round trip overlaps the executor's start."""
+            self._idle_written = False
             with self.connection.pipeline() as pipeline:
                 heartbeat_ttl = self.get_heartbeat_ttl(job)
                 if getattr(self, "_execution_pending", True):
@@ -344,6 +353,11 @@ def make_worker_class() -> type:
                 job.cleanup(result_ttl, pipeline=pipeline, remove_from_queue=False)
                 self.cleanup_execution(job, pipeline=pipeline)
                 self.set_state(WorkerStatus.IDLE, pipeline=pipeline)
+                # The broker has the worker idle once the transaction runs; this process stays busy until
+                # RQ is done with the job (SimpleWorker.execute_job sets it idle then): a warm shutdown
+                # asked for meanwhile waits for the job's end instead of raising StopRequested into
+                # RQ's perform_job, which would take it for the job's failure and drop the shutdown.
+                self._state = WorkerStatus.BUSY
                 try:
                     self._end_reply.send(self.connection, merged_hsets(q.transaction_commands(pipeline)))
                     replies = self._end_reply.settle()
@@ -351,6 +365,7 @@ def make_worker_class() -> type:
                     pipeline.execute()  # redis-py's retries (reconnect, send again), as RQ's own call
                 else:
                     q.raise_transaction_error(replies)
+                self._idle_written = True
             job._status = JobStatus.FINISHED
 
         # RQ's SimpleWorker keeps a busy worker's key for the job's whole timeout (it cannot heartbeat

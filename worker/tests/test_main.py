@@ -157,3 +157,46 @@ def test_unanswered_commands_can_keep_their_connection(tmp_path):
         assert not client.connection_pool._in_use_connections
     finally:
         stop(proc)
+
+
+def test_a_warm_shutdown_during_the_success_bookkeeping_waits_for_the_job(tmp_path):
+    """The success transaction writes the worker idle in the broker, but the process stays busy until RQ is
+    done with the job: SIGTERM then asks for a warm shutdown after it (RQ raises StopRequested into an idle
+    worker, which inside RQ's perform_job would fail the job and lose the shutdown)."""
+    import redis
+    from rq.serializers import JSONSerializer
+    from rq.utils import now
+
+    from service.run import start_broker, stop
+    from worker.main import make_worker_class
+
+    worker_class = make_worker_class()
+    proc, url = start_broker(tmp_path)
+    try:
+        client = redis.Redis.from_url(url)
+        queue = worker_class.queue_class("sysid", connection=client, serializer=JSONSerializer)
+        queue.enqueue("worker.tasks.run_job", "job_w", 1, job_id="job_w-a1")
+        w = worker_class([queue], connection=client, serializer=JSONSerializer, name="w1")
+        job, _ = worker_class.queue_class.dequeue_any(
+            [queue], 1, connection=client, job_class=worker_class.job_class, serializer=JSONSerializer
+        )
+        w.prepare_execution(job)
+        w.prepare_job_execution(job, remove_from_intermediate_queue=True)
+        job.started_at = job.ended_at = now()
+        job._result = {"job_id": "job_w", "attempt": 1, "outcome": "succeeded"}
+        w.handle_job_success(job, queue, queue.started_job_registry)
+        assert client.hget(w.key, "state") == b"idle" and w.get_state() == "busy"
+        handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+        try:
+            w.request_stop(signal.SIGTERM, None)  # SIGTERM's handler: no StopRequested while the job is RQ's
+        finally:
+            signal.signal(signal.SIGINT, handlers[0])
+            signal.signal(signal.SIGTERM, handlers[1])
+        assert w._stop_requested
+        w.set_state("idle")  # SimpleWorker.execute_job, once perform_job returns
+        assert w.get_state() == "idle" and client.hget(w.key, "state") == b"idle"
+        assert job.get_status(refresh=True).value == "finished"
+        assert job.id in queue.finished_job_registry.get_job_ids()
+        assert job.id not in queue.started_job_registry.get_job_ids()
+    finally:
+        stop(proc)
