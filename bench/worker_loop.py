@@ -37,6 +37,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import orjson
 
@@ -170,6 +171,17 @@ def callgrind_total(path: Path) -> int:
     return int(totals[-1].split()[1])
 
 
+def _wait_idle(conn: Any, timeout: float = 60.0) -> None:
+    """Wait until the RQ worker's broker record says it is idle (then one second more)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        keys = conn.keys("rq:worker:*")
+        if keys and all(conn.hget(k, "state") == b"idle" for k in keys if conn.type(k) == b"hash"):
+            break
+        time.sleep(0.1)
+    time.sleep(1.0)
+
+
 def _run(args: argparse.Namespace, broker_pid: int, rq_worker: int, executor: int) -> int:
     from bench.service import arx
     from service import queue as q
@@ -231,6 +243,7 @@ def _run(args: argparse.Namespace, broker_pid: int, rq_worker: int, executor: in
         rows["broker"].append((after[3] - before[3]) / 1e6 * per_job)
         rows["wall clock"].append(wall * 1e3 * per_job)
     pubsub.close()
+    _wait_idle(q.connection(settings))  # RQ's bookkeeping of the last job done: a warm shutdown is clean
     if args.callgrind:
         subprocess.run(["callgrind_control", "-i", "off", str(rq_worker)], check=True, capture_output=True)
 
