@@ -603,6 +603,7 @@ class Storage:
         fsync: bool = True,
         outputs: JobOutputs | None = None,
         stored: Callable[[dict[str, Any]], None] | None = None,
+        installed: Callable[[dict[str, Any]], None] | None = None,
     ) -> dict[str, Any]:
         """Apply ``change`` to the job document under the lock: every status change goes through here.
 
@@ -614,7 +615,9 @@ class Storage:
 
         ``stored`` (e.g. publishing the change, or taking the :meth:`job_stamp` of what was written) is
         called with the new document, still under the lock, as soon as every reader finds the change
-        (with ``outputs``: once the bundle is durable and in the listing index).
+        (with ``outputs``: once the bundle is durable and in the listing index). With ``outputs``,
+        ``installed`` is called with it before that, once the bundle is in place (readers find it) and
+        its fsync has started.
         """
         with self.job_lock(job_id):
             doc = self.load_job(job_id)
@@ -626,6 +629,8 @@ class Storage:
                 # the listing index is written while the bundle's fsync runs: readers find the bundle
                 # already (load_job), and the index waits for no disk itself (WAL, synchronous=NORMAL)
                 with _fsync_meanwhile(final):
+                    if installed is not None:
+                        installed(new)
                     self.index.put_job(new, size)
             else:
                 self._write_job_doc(job_id, new, fsync=fsync)

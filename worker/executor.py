@@ -15,9 +15,18 @@ the parent waits on the pipe and sends RQ's heartbeats, so nothing about a job's
 
 The child is replaced (forked again from the parent) only after it had to be killed or died.
 
-The two pipes carry one framed message each way per attempt (:func:`_send`, :func:`_receive`): a 4-byte
-length, then the body — ``job_id`` and ``attempt`` as text to the child, a kind byte and the outcome as
-JSON back (the outcome is RQ's job result, which RQ stores as JSON anyway). The parent waits with one
+An attempt may answer early (:func:`answer_now`): once its outcome is in place, before it is durable
+and announced, so the parent records it in RQ and takes its next job while the child finishes (the
+outcome's fsync, listing row and event). The parent hands the next attempt over only after the child
+said it finished (:meth:`Executor.run` waits for that first), and a kill while it finishes and holds no
+attempt is not done: such a kill is meant for the next attempt, not yet handed over, which then finds
+its job canceled as it starts.
+
+The two pipes carry framed messages (:func:`_send`, :class:`_Inbox`): a 4-byte length, then the body
+— ``job_id`` and ``attempt`` as text to the child, a kind byte and the outcome as JSON back (the outcome
+is RQ's job result, which RQ stores as JSON anyway): ``o`` the outcome, ``e`` the attempt's error, or
+``a`` an early answer, followed by ``d`` once the attempt finished (with the text of an error after it,
+if one came). The parent waits with one
 ``poll`` object made per child: no pickling and no selector built per wait
 (``multiprocessing.connection``'s ``Connection.poll`` builds one per call).
 """
@@ -82,12 +91,14 @@ class Executor:
         self.after_fork = after_fork
         self._pid = 0
         self._to_child = self._from_child = -1  # the pipes' parent ends (-1: none)
+        self._inbox: _Inbox | None = None
         self._poller: select.poll | None = None
         self.busy = False
         self.tick: Callable[[], None] | None = None  # called every ``tick_every`` s while an attempt runs
         self.dispatched: Callable[[], None] | None = None  # called once an attempt is handed to the child
         self.tick_every = 5.0
         self.forks = 0
+        self._finishing = False  # the child answered its attempt early and has not said it finished
 
     @property
     def pid(self) -> int:
@@ -117,20 +128,23 @@ class Executor:
         os.close(jobs_r)
         os.close(outcomes_w)
         self._pid, self._to_child, self._from_child = pid, jobs_w, outcomes_r
+        self._inbox = _Inbox(outcomes_r)
         self._poller = select.poll()
         self._poller.register(outcomes_r, select.POLLIN)
         self.forks += 1
         log.info("executor process %d started", pid)
 
     def kill(self) -> None:
-        """SIGKILL the child (safe from any thread; the parent's waiting thread reaps it)."""
-        if self._pid:
+        """SIGKILL the child (safe from any thread; the parent's waiting thread reaps it), unless it
+        finishes an attempt that answered early and holds no other (see the module doc)."""
+        if self._pid and (self.busy or not self._finishing):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(self._pid, signal.SIGKILL)
 
     def reap(self) -> int | None:
         """Wait for a killed child; returns its wait status (``None`` if already reaped)."""
         pid, self._pid = self._pid, 0
+        self._finishing = False
         self._close()
         if not pid:
             return None
@@ -162,28 +176,24 @@ class Executor:
                 with contextlib.suppress(OSError):
                     os.close(fd)
         self._to_child = self._from_child = -1
-        self._poller = None
+        self._inbox = self._poller = None
 
     # ------------------------------------------------------------------ one attempt (parent)
     def run(self, job_id: str, attempt: int) -> dict[str, Any]:
-        """Run one attempt in the child and return its outcome.
+        """Run one attempt in the child and return its outcome (as soon as the attempt answers, which
+        may be before it finished: :func:`answer_now`).
 
         Raises ``ExecutorLostError`` if the child ends meanwhile; any exception raised into the wait (RQ's
         ``JobTimeoutException``, a cold shutdown's ``SystemExit``) kills the child and is re-raised.
         """
+        self._settle()
         self.start()
-        poller = self._poller
-        assert poller is not None
-        tick_ms = max(1, int(self.tick_every * 1000))
         self.busy = True
         try:
             _send(self._to_child, f"{job_id}\n{attempt}".encode())
             if self.dispatched is not None:
                 self.dispatched()
-            while not poller.poll(tick_ms):  # readable: the outcome, or the child's end (EOF)
-                if self.tick is not None:
-                    self.tick()
-            body = _receive(self._from_child)
+            body = self._next_message()
         except (EOFError, OSError):
             status = self.reap()
             raise ExecutorLostError(f"the executor process ended ({_describe(status)})") from None
@@ -195,7 +205,36 @@ class Executor:
             self.busy = False
         if body[:1] == b"e":
             raise ExecutorFailedError(body[1:].decode())
+        self._finishing = body[:1] == b"a"
         return orjson.loads(body[1:])
+
+    def _settle(self) -> None:
+        """Wait until the child finished the attempt that answered early (if one did)."""
+        if not self._finishing:
+            return
+        try:
+            body = self._next_message()
+        except (EOFError, OSError):
+            log.error("executor process %d ended while it finished an attempt (%s)", self._pid,
+                      _describe(self.reap()))
+            return
+        except BaseException:
+            self.kill()
+            self.reap()
+            raise
+        self._finishing = False
+        if body[1:]:
+            log.error("executor: an attempt failed after its answer: %s", body[1:].decode(errors="replace"))
+
+    def _next_message(self) -> bytes:
+        """The child's next message, sending RQ's heartbeats (``tick``) while it takes."""
+        poller, inbox = self._poller, self._inbox
+        assert poller is not None and inbox is not None
+        tick_ms = max(1, int(self.tick_every * 1000))
+        while not inbox.has_message() and not poller.poll(tick_ms):  # readable: a message, or EOF
+            if self.tick is not None:
+                self.tick()
+        return inbox.receive()
 
 
 def _describe(status: int | None) -> str:
@@ -222,22 +261,33 @@ def _send(fd: int, body: bytes) -> None:
         data = data[os.write(fd, data):]
 
 
-def _receive(fd: int) -> bytes:
-    """Read one message's body from the pipe ``fd``; ``EOFError`` if the writer closed it first."""
-    data = os.read(fd, 65536)
-    while len(data) < _HEADER.size:
-        more = os.read(fd, 65536)
-        if not more:
-            raise EOFError
-        data += more
-    (size,) = _HEADER.unpack_from(data)
-    end = _HEADER.size + size
-    while len(data) < end:
-        more = os.read(fd, max(65536, end - len(data)))
-        if not more:
-            raise EOFError
-        data += more
-    return data[_HEADER.size:end]
+class _Inbox:
+    """The reading end of a pipe of framed messages: what a read brings beyond one message (the child's
+    early answer and its end can come in one read) is kept for the next."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self._data = b""
+
+    def _missing(self) -> int:
+        """How many bytes the next message still lacks (0: it is all here)."""
+        if len(self._data) < _HEADER.size:
+            return _HEADER.size - len(self._data)
+        return max(0, _HEADER.size + _HEADER.unpack_from(self._data)[0] - len(self._data))
+
+    def has_message(self) -> bool:
+        return self._missing() == 0
+
+    def receive(self) -> bytes:
+        """The next message's body; ``EOFError`` if the writer closed the pipe first."""
+        while (missing := self._missing()) > 0:
+            more = os.read(self.fd, max(65536, missing))
+            if not more:
+                raise EOFError
+            self._data += more
+        end = _HEADER.size + _HEADER.unpack_from(self._data)[0]
+        body, self._data = self._data[_HEADER.size:end], self._data[end:]
+        return body
 
 
 def _serve(
@@ -256,15 +306,53 @@ def _serve(
     random.seed()
     if after_fork is not None:
         after_fork()
+    global _answer
+    inbox = _Inbox(jobs)
     while True:
         try:
-            job_id, _, attempt_text = _receive(jobs).decode().partition("\n")
+            job_id, _, attempt_text = inbox.receive().decode().partition("\n")
         except (EOFError, OSError):
             return  # the parent closed the pipe: exit
         attempt = int(attempt_text)
+        _answer = _EarlyAnswer(outcomes)
         try:
             reply = b"o" + orjson.dumps(target(job_id, attempt))
         except Exception as exc:  # the job function itself failed: the parent raises it into RQ
             log.error("executor: job %s attempt %s raised\n%s", job_id, attempt, traceback.format_exc())
             reply = b"e" + f"{type(exc).__name__}: {exc}".encode(errors="replace")
-        _send(outcomes, reply)
+        answered, _answer = _answer.sent, None
+        if answered:  # the parent has the outcome: tell it the attempt finished (and how, if it failed)
+            reply = b"d" + (reply[1:] if reply[:1] == b"e" else b"")
+        try:
+            _send(outcomes, reply)
+        except OSError:
+            return  # the parent is gone (it closed its end while this attempt finished)
+
+
+class _EarlyAnswer:
+    """The running attempt's way to answer the parent before it finished (:func:`answer_now`)."""
+
+    def __init__(self, outcomes: int) -> None:
+        self.outcomes = outcomes
+        self.sent = False
+
+    def send(self, outcome: dict[str, Any]) -> None:
+        _send(self.outcomes, b"a" + orjson.dumps(outcome))
+        self.sent = True
+
+
+_answer: _EarlyAnswer | None = None  # in the child, while an attempt runs
+
+
+def answer_now(outcome: dict[str, Any]) -> bool:
+    """Answer the parent with the running attempt's ``outcome`` now, before the attempt finished.
+
+    For an attempt whose outcome is decided and in place: the parent records it in RQ and takes its next
+    job while the attempt finishes (the outcome's fsync, its listing row and event). What the attempt
+    returns afterwards is not sent; an error after it is logged by the parent. Returns ``False`` (and
+    sends nothing) outside an executor's child, where the attempt's return value is its answer.
+    """
+    if _answer is None or _answer.sent:
+        return False
+    _answer.send(outcome)
+    return True

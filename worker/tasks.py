@@ -51,7 +51,7 @@ from service.jobs import (
 from service.kinds import JobCanceled, JobContext, get_kind
 from service.settings import get_settings
 from service.storage import JobOutputs, NotFound, Storage
-from worker.executor import ExecutorLostError
+from worker.executor import ExecutorLostError, answer_now
 from worker.executor import active as active_executor
 
 log = logging.getLogger("sysid.worker")
@@ -215,6 +215,8 @@ def run_attempt(job_id: str, attempt: int) -> dict[str, Any]:
             curves=[c.name for c in curves],
             artifacts=sorted(artifacts),
             started=started,
+            # the RQ worker records the outcome and takes its next job while the bundle's fsync runs
+            installed=lambda doc: answer_now(_outcome(job_id, attempt, "succeeded")),
         )
         return _outcome(job_id, attempt, "succeeded")
     except JobTimeoutException:
@@ -508,11 +510,12 @@ def _finish(
     error: dict[str, Any] | None = None,
     fraction: float | None = None,
     started: dict[str, Any] | None = None,
+    installed: Callable[[dict[str, Any]], None] | None = None,
 ) -> None:
     """Make the attempt's outcome the job's, unless the attempt was superseded (then discard it).
 
     ``started``: the attempt's ``started_at`` and ``runner``, for a document the running mark did not
-    reach (a job shorter than ``RUNNING_AFTER_S``).
+    reach (a job shorter than ``RUNNING_AFTER_S``). ``installed``: see ``Storage.update_job``.
     """
     _RUNNING_MARK.disarm()  # a running mark being written goes first
 
@@ -549,7 +552,7 @@ def _finish(
                 pipe.execute()
 
     try:
-        doc = st.update_job(job_id, change, outputs=outputs, stored=announce)
+        doc = st.update_job(job_id, change, outputs=outputs, stored=announce, installed=installed)
     except NotFound:
         return
     if doc["status"] != status and is_terminal(doc):  # superseded by an ending (a cancel): not active

@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from worker.executor import Executor, ExecutorFailedError, ExecutorLostError
+from worker.executor import Executor, ExecutorFailedError, ExecutorLostError, answer_now
 
 
 def _work(job_id: str, attempt: int) -> dict:
@@ -20,7 +20,16 @@ def _work(job_id: str, attempt: int) -> dict:
         time.sleep(attempt)
     if job_id == "raise":
         raise OSError("no space left on device")
-    return {"job_id": job_id, "attempt": attempt, "pid": os.getpid()}
+    out = {"job_id": job_id, "attempt": attempt, "pid": os.getpid()}
+    if job_id.startswith("early"):  # answers, then goes on for ``attempt`` tenths of a second
+        assert answer_now({**out, "answered_at": time.time()})
+        assert not answer_now(out)  # once only
+        time.sleep(attempt / 10)
+        if job_id == "early-raise":
+            raise OSError("fsync failed")
+        with open(os.path.join(os.environ["EARLY_MARKS"], str(os.getpid())), "w") as f:
+            f.write(str(time.time()))  # when it finished
+    return out
 
 
 def _alive(pid: int) -> bool:
@@ -90,6 +99,72 @@ def test_the_wait_ticks_while_an_attempt_runs(executor):
     executor.tick_every = 0.1
     executor.run("sleep", 1)
     assert 5 <= len(ticks) <= 12
+
+
+def test_an_early_answer_returns_at_once_and_the_next_attempt_waits_for_the_child(
+    executor, caplog, tmp_path, monkeypatch
+):
+    """An attempt that answers early (answer_now) returns to the parent while the child finishes it; the
+    next attempt is handed over once the child says it finished; a kill meanwhile (meant for the next
+    attempt, not yet handed over) leaves the finishing child alone; an error after the answer is logged."""
+    monkeypatch.setenv("EARLY_MARKS", str(tmp_path))  # the child is forked by the first run
+    t = time.monotonic()
+    out = executor.run("early", 5)
+    assert time.monotonic() - t < 0.4 and out["job_id"] == "early" and "answered_at" in out
+    executor.kill()  # RQ's stop for the next job, before it is handed over: not done
+    nxt = executor.run("next", 1)
+    assert time.monotonic() - t >= 0.5  # handed over once the child finished the early one
+    finished = float((tmp_path / str(out["pid"])).read_text())
+    assert nxt["pid"] == out["pid"] and executor.forks == 1 and finished > out["answered_at"] + 0.45
+    with caplog.at_level("ERROR", logger="sysid.executor"):
+        assert executor.run("early-raise", 1)["job_id"] == "early-raise"
+        assert executor.run("after", 1)["pid"] == out["pid"]
+    assert "an attempt failed after its answer: OSError: fsync failed" in caplog.text
+
+
+def test_a_child_killed_while_it_finishes_an_early_answer_is_replaced(executor, tmp_path, monkeypatch):
+    monkeypatch.setenv("EARLY_MARKS", str(tmp_path))
+    first = executor.run("early", 50)["pid"]
+    os.kill(first, signal.SIGKILL)  # from outside (OOM) while it finishes
+    out = executor.run("next", 1)
+    assert out["pid"] != first and executor.forks == 2
+
+
+def test_messages_that_come_in_one_read_are_each_received():
+    """An early answer and the attempt's end can reach the parent in one read: the second is kept."""
+    from worker.executor import _Inbox, _send
+
+    r, w = os.pipe()
+    _send(w, b"a{}")
+    _send(w, b"d")
+    big = b"o" + b"x" * 200_000  # more than the pipe holds and than one read takes
+
+    def rest() -> None:
+        _send(w, big)
+        os.close(w)
+
+    writer = threading.Thread(target=rest)
+    inbox = _Inbox(r)
+    try:
+        assert inbox.receive() == b"a{}" and inbox.has_message()
+        assert inbox.receive() == b"d" and not inbox.has_message()
+        writer.start()
+        assert inbox.receive() == big and not inbox.has_message()
+        with pytest.raises(EOFError):
+            inbox.receive()
+    finally:
+        writer.join(5)
+        os.close(r)
+
+
+def test_early_answers_back_to_back(executor, tmp_path, monkeypatch):
+    monkeypatch.setenv("EARLY_MARKS", str(tmp_path))
+    outs = [executor.run("early", 0)["job_id"] for _ in range(50)]
+    assert outs == ["early"] * 50 and executor.run("next", 1)["job_id"] == "next" and executor.forks == 1
+
+
+def test_answer_now_outside_an_executor_sends_nothing():
+    assert answer_now({"job_id": "inline"}) is False
 
 
 def test_a_child_killed_between_jobs_is_replaced(executor):
