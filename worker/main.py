@@ -87,6 +87,7 @@ def make_worker_class() -> type:
     from rq.exceptions import NoSuchJobError
     from rq.executions import Execution
     from rq.job import Job, JobStatus
+    from rq.serializers import resolve_serializer
     from rq.suspension import is_suspended
     from rq.utils import as_text, now
     from rq.worker import BaseWorker, SimpleWorker, WorkerStatus
@@ -104,6 +105,20 @@ def make_worker_class() -> type:
             nothing in this process asks (the job function hands the attempt to the executor)."""
             self._result = self._execute()
             return self._result
+
+        _serializers: dict[Any, Any] = {}  # a serializer as given -> as RQ resolves it
+
+        def __init__(self, id: str | None = None, connection: Any = None, serializer: Any = None) -> None:
+            """RQ's, its serializer resolved once per serializer given (RQ checks the serializer against
+            its runtime protocol for every job it fetches, about 10 us)."""
+            super().__init__(id, connection=connection)  # (no serializer: RQ's quick default, replaced)
+            try:
+                resolved = SysidJob._serializers.get(serializer)
+                if resolved is None:
+                    resolved = SysidJob._serializers[serializer] = resolve_serializer(serializer)
+            except TypeError:  # a serializer that cannot be a key: resolved each time, as RQ does
+                resolved = resolve_serializer(serializer)
+            self.serializer = resolved
 
         # RQ makes a new registry object (with its serializer check, ~10 us) each time a job's started
         # or finished registry is asked for, three times a job here; they are kept per queue instead

@@ -115,7 +115,7 @@ def test_the_worker_dequeues_with_its_own_queue_object_and_passes_over_missing_j
         job, got = worker_class.queue_class.dequeue_any(
             [queue], 1, connection=client, job_class=worker_class.job_class, serializer=JSONSerializer
         )
-        assert got is queue and type(job) is worker_class.job_class
+        assert got is queue and type(job) is worker_class.job_class and job.serializer is JSONSerializer
         assert job.id == "job_here-a1" and job.args == ["job_here", 1] and job.origin == "sysid"
         assert client.lrange(queue.intermediate_queue_key, 0, -1) == [b"job_gone-a1", b"job_here-a1"]
         assert worker_class.queue_class.dequeue_any([queue], None, connection=client) is None
