@@ -28,7 +28,10 @@ Progress is not written here (it is kept in the broker, ``service/notify.py``).
 
 One fsync covers the renames before it because the journal of the filesystem commits metadata in order
 (ext4, XFS; NFS renames are synchronous): :func:`make_durable` first touches the file's inode, so the
-journal transaction its fsync waits for is the one of the rename or a later one.
+journal transaction its fsync waits for is the one of the rename or a later one. On ext4 without a
+journal, the fsync of a newly created file writes its parent directory too, and that directory's parent
+while they are new as well (the kernel's ``ext4_sync_parent``): the new job directory's entry in
+``jobs/`` and the new bundle's entry in the job's directory, the renames that matter.
 
 Read-modify-write of a job document happens under a lock (a POSIX record lock on the job's lock file
 plus a per-process thread lock), so API, workers and the reaper may update it concurrently; every write
