@@ -303,7 +303,8 @@ def _mark_running(
 
 # A job shows ``running`` (its document, the listing index, the running event) once it has run this long,
 # and publishes progress only from then on: a shorter job goes from queued to its outcome without a
-# document write or an event for its start (docs/throughput.md, "The running mark").
+# document write or an event for its start (docs/throughput.md, "The running mark only for a job that
+# runs a while").
 RUNNING_AFTER_S = 0.2
 
 
