@@ -7,9 +7,10 @@ data directory, uploads a 10^4-sample ARX record and runs ``order_sweep`` jobs (
    it (``compute`` + result document + curves), the median of 30 runs each;
 2. latency: one client, one job at a time, ``POST /v1/jobs`` then ``GET /v1/jobs/{id}?wait=30`` (the
    answer comes when the job ends, no polling; ``--wait-in-post``: ``POST /v1/jobs?wait=30``, one
-   request); p50 / p95 end to end, then the median of its parts (the POST, to the job's start, the job,
-   to its terminal event's publication — from the service's event log — and to the client's answer;
-   always with the two requests) over as many jobs again;
+   request); p50 / p95 end to end, then the median of its parts over as many jobs again (always with the
+   two requests): the POST, and the job's path from the POST's sending to RQ's enqueue and RQ's start
+   (RQ's job hash), the job's start and end (its document), the terminal event's publication (the
+   service's event log) and the client's answer;
 3. throughput: 16 clients, each submitting a job and waiting for it (``?wait=``), again and again until
    ``--jobs`` jobs have succeeded; jobs/s and the latency under that load.
 
@@ -249,30 +250,45 @@ def job_phases(c: Any, spec: dict) -> tuple[str, list[float]]:
     return j["id"], [t0, t1, _ts(j["started_at"]), _ts(j["finished_at"]), t2]
 
 
-def published_s(redis_url: str, job_ids: list[str]) -> dict[str, float]:
-    """When each job's terminal event was published (s since the epoch): the millisecond of its id in the
-    service's event log (``service.notify.EVENT_LOG``), which the broker's clock gives."""
+def broker_times(redis_url: str, job_ids: list[str]) -> dict[str, tuple[float, float, float]]:
+    """Per job, from the broker (s since the epoch): when RQ's job was staged by the API (``enqueued_at``)
+    and started by its RQ worker (``started_at``, both in RQ's job hash of the first attempt), and when
+    the terminal event was published (the millisecond of its id in the service's event log,
+    ``service.notify.EVENT_LOG``, which the broker's clock gives)."""
     import redis
 
     from service import notify
+    from service.queue import rq_id
 
-    wanted, out = set(job_ids), {}
     conn = redis.Redis.from_url(redis_url)
+    published = {}
     for entry_id, fields in conn.xrange(notify.EVENT_LOG):
         event = json.loads(next(iter(fields.values())))
-        if event.get("job_id") in wanted and event.get("status") in TERMINAL:
-            out[event["job_id"]] = int(entry_id.split(b"-")[0]) / 1e3
+        if event.get("status") in TERMINAL:
+            published[event.get("job_id")] = int(entry_id.split(b"-")[0]) / 1e3
+    out = {}
+    for job_id in job_ids:
+        rq_job = conn.hmget(f"rq:job:{rq_id(job_id, 1)}", "enqueued_at", "started_at")
+        enqueued, started = (_ts(v.decode()) if v else float("nan") for v in rq_job)
+        out[job_id] = (enqueued, started, published.get(job_id, float("nan")))
     return out
 
 
-def phase_medians(stamps: dict[str, list[float]], published: dict[str, float]) -> list[float]:
-    """Median ms of the parts of the jobs of :func:`job_phases`: the ``POST``, its answer to the job's
-    start, the start to the end, the end to the terminal event's publication, and that to the client's
+PARTS = ("POST", "the POST sent to RQ's enqueue", "to RQ's start", "to the job's start", "the job",
+         "to its terminal event", "to the client's answer")
+
+
+def phase_medians(
+    stamps: dict[str, list[float]], broker: dict[str, tuple[float, float, float]]
+) -> list[float]:
+    """Median ms of the parts (:data:`PARTS`) of the jobs of :func:`job_phases`, with :func:`broker_times`:
+    the ``POST`` (sent to answered), then the path of the job from the ``POST``'s sending to the client's
     answer."""
     parts = []
     for job_id, (t0, t1, started, finished, t2) in stamps.items():
-        event = published.get(job_id, float("nan"))
-        parts.append([t1 - t0, started - t1, finished - started, event - finished, t2 - event])
+        enqueued, rq_started, event = broker[job_id]
+        parts.append([t1 - t0, enqueued - t0, rq_started - enqueued, started - rq_started, finished - started,
+                      event - finished, t2 - event])
     return list(np.median(np.array(parts), axis=0) * 1e3)
 
 
@@ -400,7 +416,7 @@ def main() -> int:
         with client(base) as one:
             lat = np.array([run_job(one, spec) for _ in range(args.latency_jobs)]) * 1e3
             stamps = dict(job_phases(one, spec) for _ in range(args.latency_jobs))
-        phases = phase_medians(stamps, published_s(st.env["REDIS_URL"], list(stamps)))
+        phases = phase_medians(stamps, broker_times(st.env["REDIS_URL"], list(stamps)))
         procs = {"api": api.pid, "workers": workers.pid, "broker": broker.pid}
         cpu0 = {k: cpu_seconds(p) for k, p in procs.items()}
         clients0 = time.process_time()
@@ -424,9 +440,8 @@ def main() -> int:
             f"{np.percentile(lat, 50) / job_ms:.1f}x the in-process job)"
         )
         print(
-            f"    its parts ({args.latency_jobs} more jobs, medians): POST {phases[0]:.1f} ms, POST answered "
-            f"to the job's start {phases[1]:.1f}, start to end {phases[2]:.1f}, end to its terminal event "
-            f"{phases[3]:.1f}, that to the client's answer {phases[4]:.1f} ms"
+            f"    its parts ({args.latency_jobs} more jobs, medians, ms): "
+            + ", ".join(f"{name} {value:.1f}" for name, value in zip(PARTS, phases, strict=True))
         )
         print(
             f"  {args.clients} clients ({args.jobs} jobs): {thr:6.1f} jobs/s (target >= 60; in-process job "
