@@ -56,7 +56,7 @@ import uuid
 import zipfile
 import zlib
 from collections.abc import Callable, Iterator, Mapping
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -106,21 +106,15 @@ def make_durable(path: Path | str) -> None:
 _THREAD_LOCKS: dict[str, threading.Lock] = {}
 _THREAD_LOCKS_GUARD = threading.Lock()
 
-_fsyncer: tuple[int, ThreadPoolExecutor] | None = None  # (pid, this process's fsync thread)
+_helper: tuple[int, ThreadPoolExecutor] | None = None  # (pid, this process's helper thread)
 
 
-@contextlib.contextmanager
-def _fsync_meanwhile(path: str) -> Iterator[None]:
-    """Make ``path`` durable (:func:`make_durable`) on this process's fsync thread while the body runs;
-    the exit waits for it and raises its error, if any (after the body's own)."""
-    global _fsyncer
-    if _fsyncer is None or _fsyncer[0] != os.getpid():  # a forked child starts its own thread
-        _fsyncer = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="sysid-fsync"))
-    done = _fsyncer[1].submit(make_durable, path)
-    try:
-        yield
-    finally:
-        done.result()
+def _in_helper(fn: Callable[..., Any], *args: Any) -> Future:
+    """``fn(*args)`` on this process's helper thread (a forked child starts its own)."""
+    global _helper
+    if _helper is None or _helper[0] != os.getpid():
+        _helper = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="sysid-storage"))
+    return _helper[1].submit(fn, *args)
 
 
 def dump_doc(doc: Any) -> bytes:
@@ -619,8 +613,8 @@ class Storage:
         ``stored`` (e.g. publishing the change, or taking the :meth:`job_stamp` of what was written) is
         called with the new document, still under the lock, as soon as every reader finds the change
         (with ``outputs``: once the bundle is durable and in the listing index). With ``outputs``,
-        ``installed`` is called with it before that, once the bundle is in place (readers find it) and
-        its fsync has started.
+        ``installed`` is called with it before that, once the bundle is in place (readers find it),
+        before its fsync.
         """
         with self.job_lock(job_id):
             doc = self.load_job(job_id)
@@ -629,12 +623,17 @@ class Storage:
                 return doc
             if outputs is not None:
                 final, size = self._install_outcome(job_id, new, outputs)
-                # the listing index is written while the bundle's fsync runs: readers find the bundle
-                # already (load_job), and the index waits for no disk itself (WAL, synchronous=NORMAL)
-                with _fsync_meanwhile(final):
-                    if installed is not None:
-                        installed(new)
-                    self.index.put_job(new, size)
+                if installed is not None:
+                    installed(new)
+                # the listing index's row is written on the helper thread while this one waits for the
+                # bundle's fsync, which lets the interpreter go (the other way round, the fsync waited
+                # for the interpreter): readers find the bundle already (load_job), and the index
+                # waits for no disk itself (WAL, synchronous=NORMAL)
+                indexed = _in_helper(self.index.put_job, new, size)
+                try:
+                    make_durable(final)
+                finally:
+                    indexed.result()
             else:
                 self._write_job_doc(job_id, new, fsync=fsync)
             if stored is not None:
