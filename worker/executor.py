@@ -26,9 +26,8 @@ The two pipes carry framed messages (:func:`_send`, :class:`_Inbox`): a 4-byte l
 — ``job_id`` and ``attempt`` as text to the child, a kind byte and the outcome as JSON back (the outcome
 is RQ's job result, which RQ stores as JSON anyway): ``o`` the outcome, ``e`` the attempt's error, or
 ``a`` an early answer, followed by ``d`` once the attempt finished (with the text of an error after it,
-if one came). The parent waits with one
-``poll`` object made per child: no pickling and no selector built per wait
-(``multiprocessing.connection``'s ``Connection.poll`` builds one per call).
+if one came). The parent waits with one ``poll`` object made per child: no pickling and no selector
+built per wait (``multiprocessing.connection``'s ``Connection.poll`` builds one per call).
 """
 
 from __future__ import annotations
