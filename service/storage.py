@@ -190,13 +190,17 @@ def _read_file(path: str) -> bytes:
         os.close(fd)
 
 
+def _unique_suffix() -> str:
+    """A name part no other call of any process makes (pid, this process's token, a counter); a name a
+    crashed process left with a reused pid is stepped over by the callers (``O_EXCL``, ``mkdir``)."""
+    return f"{os.getpid()}-{_TMP_TOKEN}-{next(_tmp_counter)}"
+
+
 def _write_new_file(path: str, data: bytes) -> None:
     """Write ``data`` to the new file ``path`` (``FileExistsError`` if it exists), without an fsync."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
     try:
-        view = memoryview(data)
-        while view:
-            view = view[os.write(fd, view) :]
+        _write_all(fd, [data])
     finally:
         os.close(fd)
 
@@ -205,16 +209,14 @@ def _write_new_doc(path: str, data: bytes, *, fsync: bool) -> None:
     """Replace the job document ``path`` by ``data`` atomically (a new file renamed over it)."""
     head, _, tail = path.rpartition(os.sep)
     while True:
-        tmp = f"{head}{os.sep}.{tail}.{os.getpid()}-{_TMP_TOKEN}-{next(_tmp_counter)}.tmp"
+        tmp = f"{head}{os.sep}.{tail}.{_unique_suffix()}.tmp"
         try:
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
             break
         except FileExistsError:  # left by a crashed process whose pid this one reuses: the next name
             continue
     try:
-        view = memoryview(data)
-        while view:
-            view = view[os.write(fd, view) :]
+        _write_all(fd, [data])
         if fsync:
             os.fsync(fd)
     except BaseException:
@@ -359,11 +361,6 @@ class Storage:
             self.rebuild_index()
 
     # ------------------------------------------------------------------ helpers
-    def _tmpdir(self) -> Path:
-        path = self.root / "tmp" / uuid.uuid4().hex
-        path.mkdir(parents=True)
-        return path
-
     def _remove_tree(self, path: Path) -> None:
         """Move ``path`` out of the way atomically, then delete it."""
         if not path.exists():
@@ -387,7 +384,7 @@ class Storage:
         final = self.record_dir(record_id)
         if final.exists():
             raise FileExistsError(record_id)
-        tmp = self._tmpdir()
+        tmp = Path(self._new_scratch_dir())
         try:
             with open(tmp / "data.npz", "wb") as f:
                 write_npz(f, {f"c{i}": a for i, a in enumerate(arrays)})
@@ -481,12 +478,11 @@ class Storage:
         return True
 
     def _new_scratch_dir(self) -> str:
-        """A new empty directory under ``tmp/`` (its path), named as the job documents' temporary files
-        are (pid, this process's token, a counter: no ``uuid4`` per call); a name a crashed process left
-        is stepped over."""
+        """A new empty directory under ``tmp/`` (its path, named by :func:`_unique_suffix`: no ``uuid4``
+        per call); a name a crashed process left is stepped over."""
         scratch = f"{self.root}{os.sep}tmp{os.sep}"
         while True:
-            path = f"{scratch}{os.getpid()}-{_TMP_TOKEN}-{next(_tmp_counter)}"
+            path = f"{scratch}{_unique_suffix()}"
             try:
                 os.mkdir(path)
                 return path
@@ -657,7 +653,7 @@ class Storage:
         members += [(f"curves/{name}.npz", data) for name, data in outputs.curves.items()]
         members += [(f"artifacts/{name}", data) for name, data in outputs.artifacts.items()]
         buffers = stored_zip(members)
-        tmp = f"{self.root}{os.sep}tmp{os.sep}{uuid.uuid4().hex}.zip"
+        tmp = f"{self.root}{os.sep}tmp{os.sep}{_unique_suffix()}.zip"
         final = f"{self._jobs}{job_id}{os.sep}{OUTCOME}"
         try:
             if buffers is not None:
