@@ -231,7 +231,7 @@ def make_worker_class() -> type:
             super().__init__(*args, **kwargs)
             # a job's start (prepare_job_execution) and its success bookkeeping (handle_job_success), on
             # a connection of their own
-            self._start_reply = self._end_reply = q.UnansweredCommands(keep_connection=True)
+            self._transactions = q.UnansweredCommands(keep_connection=True)
             self._idle_written = False  # the success transaction wrote the idle state (set_state)
 
         def execute_job(self, job: Any, queue: Any) -> None:
@@ -334,12 +334,12 @@ def make_worker_class() -> type:
                 if remove_from_intermediate_queue:
                     pipeline.lrem(queue_intermediate_key(job.origin), 1, job.id)
                 pipeline.persist(job.key)
-                self._start_reply.send(self.connection, merged_hsets(q.transaction_commands(pipeline)))
+                self._transactions.send(self.connection, merged_hsets(q.transaction_commands(pipeline)))
 
         def _started(self) -> None:
             """Read the reply of the job's start (:meth:`prepare_job_execution`); raise what RQ's
             ``pipeline.execute()`` would have raised."""
-            q.raise_transaction_error(self._start_reply.settle())
+            q.raise_transaction_error(self._transactions.settle())
 
         def handle_job_success(self, job: Any, queue: Any, started_job_registry: Any) -> None:
             """RQ's success bookkeeping in one transaction, with the worker back to idle.
@@ -374,8 +374,8 @@ def make_worker_class() -> type:
                 # RQ's perform_job, which would take it for the job's failure and drop the shutdown.
                 self._state = WorkerStatus.BUSY
                 try:
-                    self._end_reply.send(self.connection, merged_hsets(q.transaction_commands(pipeline)))
-                    replies = self._end_reply.settle()
+                    self._transactions.send(self.connection, merged_hsets(q.transaction_commands(pipeline)))
+                    replies = self._transactions.settle()
                 except (redis.ConnectionError, redis.TimeoutError):
                     pipeline.execute()  # redis-py's retries (reconnect, send again), as RQ's own call
                 else:
