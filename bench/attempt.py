@@ -82,18 +82,21 @@ def _run(rounds: int, per_round: int) -> int:
         for c in curves:
             c.to_npz_bytes()
 
-    def attempts(running_after_s: float = tasks.RUNNING_AFTER_S) -> None:
-        tasks.RUNNING_AFTER_S = running_after_s
-        for job_id in ids.pop():
-            outcome = tasks.run_attempt(job_id, 1)
-            assert outcome["outcome"] == "succeeded", outcome
-        tasks.RUNNING_AFTER_S = short
+    def attempts(marked: bool = False) -> None:
+        """One round of attempts; ``marked``: each marked running as it starts."""
+        short = tasks.RUNNING_AFTER_S
+        tasks.RUNNING_AFTER_S = 0.0 if marked else short
+        try:
+            for job_id in ids.pop():
+                outcome = tasks.run_attempt(job_id, 1)
+                assert outcome["outcome"] == "succeeded", outcome
+        finally:
+            tasks.RUNNING_AFTER_S = short
 
-    short = tasks.RUNNING_AFTER_S
     ids = [[submission.submit(st, settings, spec)["id"] for _ in range(per_round)]
            for _ in range(2 * rounds + 2)]
     attempts()  # warm: imports, the record cache, the broker connection
-    attempts(0.0)
+    attempts(marked=True)
     for _ in range(3):
         kind_calls()
 
@@ -108,7 +111,7 @@ def _run(rounds: int, per_round: int) -> int:
     for _ in range(rounds):
         job_ms.append(per_job_ms(lambda: [kind_calls() for _ in range(per_round)]))
         attempt_ms.append(per_job_ms(attempts))
-        marked_ms.append(per_job_ms(lambda: attempts(0.0)))
+        marked_ms.append(per_job_ms(lambda: attempts(marked=True)))
 
     print(f"order_sweep on 10^4 samples, max order {PARAMS['max_order']}: {rounds} rounds of {per_round} "
           "jobs each way, CPU ms per job (min / median over rounds)")
