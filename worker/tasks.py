@@ -287,13 +287,14 @@ def _mark_running(
             status="running",
             started_at=doc.get("started_at") or started["started_at"],
             updated_at=now_iso(),
-            progress={"fraction": report.fraction, "stage": report.stage},
+            progress=report.progress,
             runner=started["runner"],
         )
         return doc
 
     def stored(doc: dict[str, Any]) -> None:
         report.stamp = st.job_stamp(job_id)
+        report.published = doc["progress"]  # the running event carries it: not published again
         with contextlib.suppress(redis.RedisError, OSError, RuntimeError):  # best effort, as every event
             notify.publish(q.connection(), notify.JobEvent.from_doc(doc))
 
@@ -393,12 +394,15 @@ class _ProgressReport:
         self.started = self.last_write = time.monotonic()
         self.last_check = float("-inf")  # the first report checks
         self.last_stage = ""  # the stage last published
-        self.stage = "loading record"  # the stage last reported
+        # the progress last reported, as one object (the running mark's thread reads it), and the
+        # progress last published (by a progress event or the running mark's)
+        self.progress: dict[str, Any] = {"fraction": 0.0, "stage": "loading record"}
+        self.published: dict[str, Any] | None = None
         # the version of the document last read (or written by this attempt's running mark)
         self.stamp = stamp
 
     def __call__(self, fraction: float, stage: str, *, force: bool = False) -> None:
-        self.fraction, self.stage = fraction, stage
+        self.fraction, self.progress = fraction, {"fraction": fraction, "stage": stage}
         now = time.monotonic()
         new_stage = stage != self.last_stage
         if force or now - self.last_check >= 0.05:
@@ -413,6 +417,9 @@ class _ProgressReport:
         self.last_write = now
         self.last_stage = stage
         _RUNNING_MARK.now()  # the running mark goes first
+        if self.published == self.progress:
+            return  # the running mark's event carried this progress
+        self.published = self.progress
         with contextlib.suppress(redis.RedisError, OSError, RuntimeError):
             notify.report_progress(
                 q.connection(), self.job_id, self.attempt, fraction, stage, tenant=self.tenant

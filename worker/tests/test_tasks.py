@@ -175,7 +175,9 @@ def test_a_longer_job_is_marked_running_while_it_computes_before_its_progress(st
 
 
 def test_a_mark_due_at_the_first_progress_is_written_first(st, monkeypatch):
-    """A progress step past RUNNING_AFTER_S writes the mark itself if the thread has not yet."""
+    """A progress step past RUNNING_AFTER_S writes the mark itself if the thread has not yet; the
+    running event carries that step's progress, which is not published a second time (a client sees
+    every progress once, increasing: api_tests/test_events.py), and the next step's is."""
     broker = _Broker(monkeypatch)
     _job(st)
     report = tasks._ProgressReport(st, st.load_job("job_1"), 1)
@@ -184,8 +186,10 @@ def test_a_mark_due_at_the_first_progress_is_written_first(st, monkeypatch):
     mark.arm(lambda: tasks._mark_running(st, "job_1", 1, {"started_at": "t", "runner": {}}, report), 60)
     report.started -= tasks.RUNNING_AFTER_S
     report(0.3, "fitting")
-    assert broker.log == [("event", "running"), ("progress",)]
+    assert broker.log == [("event", "running")]
     assert st.load_job("job_1")["progress"] == {"fraction": 0.3, "stage": "fitting"}
+    report(0.6, "simulating")
+    assert broker.log == [("event", "running"), ("progress",)]
     mark.disarm()
 
 
