@@ -296,6 +296,11 @@ class ListingIndex:
             sql += ", bytes = excluded.bytes"
         self._write(sql, job_row(doc, size or 0))
 
+    def add_job(self, doc: dict[str, Any]) -> None:
+        """Insert a new job's row, unless the job has one already (a worker that ran it meanwhile wrote
+        a later state)."""
+        self._write(f"INSERT INTO jobs VALUES ({_Q9}) ON CONFLICT(id) DO NOTHING", job_row(doc, 0))
+
     def set_job_bytes(self, job_id: str, size: int) -> None:
         self._write("UPDATE jobs SET bytes = ? WHERE id = ?", (size, job_id))
 

@@ -452,9 +452,10 @@ class Storage:
 
         One durable write: the directory (document and lock file) is assembled under ``tmp/``, renamed
         into ``jobs/`` in one step, and the document is then made durable with the rename
-        (:func:`make_durable`). With ``durable=False`` the caller does that later with
-        :meth:`make_job_durable` (a submission queues the job first, so that a worker starts it while
-        the fsync runs); readers find the job at once either way.
+        (:func:`make_durable`) and listed in the index. With ``durable=False`` the caller does both later
+        with :meth:`make_job_durable` (a submission queues the job first, so that a worker starts it
+        while the index row and the fsync are written); readers find the job at once either way (its
+        ``GET``; the listing once it is in the index).
         """
         data = dump_doc(doc)
         tmp = self._new_scratch_dir()
@@ -472,9 +473,8 @@ class Storage:
             if os.path.exists(final):
                 return False
             raise
-        self.index.put_job(doc)
         if durable:
-            self.make_job_durable(doc["id"])
+            self.make_job_durable(doc)
         return True
 
     def _new_scratch_dir(self) -> str:
@@ -491,13 +491,16 @@ class Storage:
             except FileNotFoundError:  # tmp/ itself was removed: make it again
                 os.makedirs(scratch, exist_ok=True)
 
-    def make_job_durable(self, job_id: str) -> None:
-        """Make a job created with ``create_job(..., durable=False)`` survive a power cut (one fsync).
+    def make_job_durable(self, doc: dict[str, Any]) -> None:
+        """List a job created with ``create_job(..., durable=False)`` (its document ``doc``) in the index
+        and make it survive a power cut (one fsync).
 
-        A worker may have rewritten ``job.json`` meanwhile (the job is running): the fsync of that
+        A worker may have rewritten ``job.json`` meanwhile (the job is running, or ended) and listed it
+        so: the creation's row is then left out (:meth:`ListingIndex.add_job`), and the fsync of that
         document covers the creation's renames as well (module docstring).
         """
-        make_durable(f"{self._jobs}{job_id}{os.sep}job.json")
+        self.index.add_job(doc)
+        make_durable(f"{self._jobs}{doc['id']}{os.sep}job.json")
 
     def job_stamp(self, job_id: str) -> tuple[int, int, int] | None:
         """What changes whenever ``job.json`` is rewritten (every write replaces the file): its inode,
@@ -610,7 +613,8 @@ class Storage:
         called with the new document, still under the lock, as soon as every reader finds the change
         (with ``outputs``: once the bundle is durable and in the listing index). With ``outputs``,
         ``installed`` is called with it before that, once the bundle is in place (readers find it),
-        before its fsync.
+        on the helper thread while the bundle's fsync runs; an error it raises comes out of this call
+        after the fsync.
         """
         with self.job_lock(job_id):
             doc = self.load_job(job_id)
@@ -619,17 +623,22 @@ class Storage:
                 return doc
             if outputs is not None:
                 final, size = self._install_outcome(job_id, new, outputs)
-                if installed is not None:
-                    installed(new)
-                # the listing index's row is written on the helper thread while this one waits for the
-                # bundle's fsync, which lets the interpreter go (the other way round, the fsync waited
-                # for the interpreter): readers find the bundle already (load_job), and the index
+
+                def meanwhile() -> None:
+                    if installed is not None:
+                        installed(new)
+                    self.index.put_job(new, size)
+
+                # ``installed`` and the listing index's row run on the helper thread while this one
+                # waits for the bundle's fsync, which it enters at once and which lets the interpreter
+                # go (the other way round, the fsync waited for the interpreter, and for a process
+                # that ``installed`` woke): readers find the bundle already (load_job), and the index
                 # waits for no disk itself (WAL, synchronous=NORMAL)
-                indexed = _in_helper(self.index.put_job, new, size)
+                helper = _in_helper(meanwhile)
                 try:
                     make_durable(final)
                 finally:
-                    indexed.result()
+                    helper.result()
             else:
                 self._write_job_doc(job_id, new, fsync=fsync)
             if stored is not None:

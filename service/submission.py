@@ -296,12 +296,13 @@ def _job_doc(
 
 
 def _queue_or_withdraw(storage: Storage, settings: Settings, docs: list[dict[str, Any]]) -> None:
-    """Queue the first attempt of every job (created with ``durable=False``), then make the documents
-    durable; if the broker fails, delete them all (503), and if the fsync fails, delete them and raise.
+    """Queue the first attempt of every job (created with ``durable=False``), then list the documents and
+    make them durable; if the broker fails, delete them all (503), and if the fsync fails, delete them
+    and raise.
 
-    The attempts go to the broker (one transaction) before the fsync starts, and its reply is read after
-    the fsync: a worker picks a job up while the fsync runs, and the broker's round trip overlaps the
-    fsync instead of preceding it. The submission is answered (``202``) only once both are done, and an
+    The attempts go to the broker (one transaction) before the index rows and the fsync, and its reply is
+    read after the fsync: a worker picks a job up meanwhile, and the broker's round trip overlaps them
+    instead of preceding them. The submission is answered (``202``) only once both are done, and an
     attempt whose document is gone does nothing.
     """
     try:
@@ -313,7 +314,7 @@ def _queue_or_withdraw(storage: Storage, settings: Settings, docs: list[dict[str
     try:
         try:
             for doc in docs:
-                storage.make_job_durable(doc["id"])
+                storage.make_job_durable(doc)
         finally:  # the reply is read whatever happened (it frees the broker connection)
             try:
                 q.confirm_sent(sent)

@@ -337,8 +337,8 @@ class TenantStorage:
         doc["tenant"] = self.tenant
         return self.base.create_job(doc, durable=durable)
 
-    def make_job_durable(self, job_id: str) -> None:
-        self.base.make_job_durable(job_id)
+    def make_job_durable(self, doc: dict[str, Any]) -> None:
+        self.base.make_job_durable(doc)
 
     def list_jobs(self) -> list[dict[str, Any]]:
         return [d for d in self.base.list_jobs() if self.principal.sees(d.get("tenant"))]

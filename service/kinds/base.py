@@ -110,9 +110,20 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     return b"".join([*parts, directory, end])
 
 
+def time_grid(t0: float, dt: float, first: int, n: int) -> np.ndarray:
+    """Sample times ``t0 + dt * k`` for ``k = first .. first + n - 1`` (float64), computed as a record's
+    time axis is (``t0 + dt * np.arange(N)``), so a slice of that axis comes back bit for bit."""
+    return t0 + dt * np.arange(first, first + n)
+
+
 @dataclass(frozen=True)
 class Curve:
-    """One named curve of a job: ``x`` and one or more series of the same length."""
+    """One named curve of a job: ``x`` and one or more series of the same length.
+
+    ``x_grid`` ``(t0, dt, first)``: ``x`` is ``time_grid(t0, dt, first, len(x))`` (samples of a record's
+    time axis); it is then stored as those numbers instead of the array, and ``load`` gives the same
+    values back. A grid that does not give ``x`` exactly is ignored (``x`` is stored).
+    """
 
     name: str
     x_label: str
@@ -120,6 +131,7 @@ class Curve:
     series: dict[str, np.ndarray]
     units: dict[str, str] = field(default_factory=dict)
     description: str = ""
+    x_grid: tuple[float, float, int] | None = None
 
     def to_npz_bytes(self) -> bytes:
         """The curve as an ``.npz`` file's bytes (how storage keeps it)."""
@@ -131,13 +143,18 @@ class Curve:
             "units": self.units,
             "description": self.description,
         }
-        arrays = {"meta": np.array(json.dumps(meta)), "x": np.asarray(self.x, dtype=np.float64)}
+        x = np.asarray(self.x, dtype=np.float64)
+        arrays = {"meta": np.array(json.dumps(meta))}
+        grid = self.x_grid
+        if grid is not None and x.ndim == 1 and np.array_equal(time_grid(*grid, x.size), x):
+            # a few bytes instead of 8 per sample (a time axis is a third or more of a job's outputs)
+            arrays["x_grid"] = np.array([grid[0], grid[1], grid[2], x.size], dtype=np.float64)
+        else:
+            arrays["x"] = x
         for i, label in enumerate(labels):
             s = np.asarray(self.series[label], dtype=np.float64)
-            if s.shape != arrays["x"].shape:
-                raise ValueError(
-                    f"curve {self.name!r}: series {label!r} has shape {s.shape}, x has {arrays['x'].shape}"
-                )
+            if s.shape != x.shape:
+                raise ValueError(f"curve {self.name!r}: series {label!r} has shape {s.shape}, x has {x.shape}")
             arrays[f"s{i}"] = s
         return _npz_bytes(arrays)
 
@@ -146,10 +163,15 @@ class Curve:
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(str(z["meta"]))
             series = {label: z[f"s{i}"] for i, label in enumerate(meta["labels"])}
+            if "x_grid" in z.files:
+                t0, dt, first, n = z["x_grid"].tolist()
+                x = time_grid(t0, dt, int(first), int(n))
+            else:
+                x = z["x"]
             return cls(
                 name=meta["name"],
                 x_label=meta["x_label"],
-                x=z["x"],
+                x=x,
                 series=series,
                 units=meta.get("units") or {},
                 description=meta.get("description", ""),

@@ -169,15 +169,18 @@ def _sweep_curves(result: Any) -> list[Curve]:
     lib = m.curves()  # step/impulse responses and the Bode band from the library
     freq = lib["frequency_response"]
     step, imp = lib["step_response"], lib["impulse_response"]
+    t0, dt, n = m.record.t0, m.dt, m.time.size  # m.time: time_grid(t0, dt, 0, n)
     return [
         Curve("residuals", "time", np.asarray(m.residual_time), {"residual": np.asarray(m.residuals)},
-              {"time": "s"}, "One-step prediction residuals of the selected model."),
+              {"time": "s"}, "One-step prediction residuals of the selected model.",
+              x_grid=(t0, dt, n - m.residuals.size)),
         Curve("loss", "order", orders, loss_series, {},
               "Loss and order-selection criteria against model order (validation_loss: one-step loss on "
               "the validation data)."),
         Curve("simulated_output", "time", np.asarray(m.time),
               {"measured": np.asarray(m.measured_output), "simulated": np.asarray(m.simulated_output)},
-              {"time": "s"}, "Measured output and the selected model's free-run simulation."),
+              {"time": "s"}, "Measured output and the selected model's free-run simulation.",
+              x_grid=(t0, dt, 0)),
         Curve("residual_autocorrelation", "lag", lags,
               {"acf": np.asarray(m.residual_acf), "upper": np.full(lags.shape, bound),
                "lower": np.full(lags.shape, -bound)},

@@ -38,3 +38,24 @@ def test_thin_keeps_the_end_points_and_returns_as_many_points_as_asked():
         assert np.all(np.diff(idx) > 0)
     idx = thin({"a": x, "b": -x, "c": x**2}, 4)  # fewer than 2 x series + 2: that many are allowed
     assert idx[0] == 0 and idx[-1] == 1999 and len(idx) <= 8
+
+
+def test_a_curve_on_a_time_grid_is_stored_as_the_grid_and_loads_bit_for_bit():
+    """A slice of a record's time axis (``t0 + dt * arange(N)``) is stored as (t0, dt, first, n); the
+    loaded axis equals the array bit for bit. A grid that does not give ``x`` exactly stores ``x``."""
+    import io
+
+    from service.kinds.base import Curve
+
+    for t0, dt, first in [(0.0, 0.01, 0), (3.7, 1e-3, 41), (1e4 + 0.1, 1 / 3, 7)]:
+        x = (t0 + dt * np.arange(10_000))[first:]
+        series = {"y": np.sin(x)}
+        on_grid = Curve("c", "time", x, series, x_grid=(t0, dt, first))
+        plain = Curve("c", "time", x, series)
+        stored = on_grid.to_npz_bytes()
+        assert len(stored) < len(plain.to_npz_bytes()) - 7 * x.size
+        back = Curve.load(io.BytesIO(stored))
+        assert back.x.dtype == np.float64 and back.x.tobytes() == x.tobytes()
+        assert back.series["y"].tobytes() == series["y"].tobytes()
+        wrong = Curve("c", "time", x, series, x_grid=(t0, dt, first + 1)).to_npz_bytes()
+        assert wrong == plain.to_npz_bytes()

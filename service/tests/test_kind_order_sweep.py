@@ -35,11 +35,14 @@ def test_stored_curves_load_as_numpys_own_npz(tmp_path):
         data = c.to_npz_bytes()
         assert zipfile.ZipFile(io.BytesIO(data)).testzip() is None
         reference = io.BytesIO()  # what np.savez writes for the same arrays
+        # the time curves' axis is the record's: stored as its grid (t0, dt, first sample, samples)
+        on_grid = c.name in {"residuals", "simulated_output"}
+        x = ({"x_grid": np.array([*c.x_grid, len(c.x)], dtype=np.float64)} if on_grid
+             else {"x": np.asarray(c.x, dtype=np.float64)})
         np.savez(reference, meta=np.array(json.dumps({"name": c.name, "x_label": c.x_label,
                                                         "labels": list(c.series), "units": c.units,
                                                         "description": c.description})),
-                 x=np.asarray(c.x, dtype=np.float64),
-                 **{f"s{i}": np.asarray(v, dtype=np.float64) for i, v in enumerate(c.series.values())})
+                 **x, **{f"s{i}": np.asarray(v, dtype=np.float64) for i, v in enumerate(c.series.values())})
         reference.seek(0)
         with np.load(io.BytesIO(data), allow_pickle=False) as got, np.load(reference) as want:
             assert list(got.keys()) == list(want.keys())
@@ -50,7 +53,7 @@ def test_stored_curves_load_as_numpys_own_npz(tmp_path):
         path.write_bytes(data)
         back = Curve.load(path)
         assert back.name == c.name and back.units == c.units and list(back.series) == list(c.series)
-        np.testing.assert_array_equal(back.x, c.x)
+        assert back.x.tobytes() == np.asarray(c.x, dtype=np.float64).tobytes()
         for k, v in c.series.items():
             np.testing.assert_array_equal(back.series[k], v)
 

@@ -157,14 +157,15 @@ def test_a_job_document_write_steps_over_a_temporary_file_a_crash_left(tmp_path,
 
 
 def test_an_outcome_is_indexed_while_its_fsync_runs(tmp_path, monkeypatch):
-    """The bundle's one fsync and the listing-index write overlap; ``stored`` runs once both are done."""
+    """The bundle's one fsync, ``installed`` and the listing-index write overlap; ``stored`` runs once
+    all are done."""
     import threading
 
     from service.storage import JobOutputs
 
     st = Storage(tmp_path)
     st.create_job({"id": "job_1", "status": "running", "attempt": 1})
-    indexed, fsynced = threading.Event(), threading.Event()
+    indexed, installed, fsynced = threading.Event(), threading.Event(), threading.Event()
     index_put = st.index.put_job
 
     def put_job(doc, *args):
@@ -174,16 +175,40 @@ def test_an_outcome_is_indexed_while_its_fsync_runs(tmp_path, monkeypatch):
     real_fsync = os.fsync
 
     def fsync(fd: int) -> None:
+        assert installed.wait(10), "installed waited for the fsync"
         assert indexed.wait(10), "the index write waited for the fsync"
         real_fsync(fd)
         fsynced.set()
+
+    def on_installed(doc):
+        assert st.load_job("job_1")["status"] == "succeeded"  # readers find the bundle
+        installed.set()
 
     monkeypatch.setattr(st.index, "put_job", put_job)
     monkeypatch.setattr(os, "fsync", fsync)
     seen = []
     st.update_job("job_1", lambda d: {**d, "status": "succeeded"}, outputs=JobOutputs(b"{}"),
-                  stored=lambda d: seen.append(fsynced.is_set()))
+                  installed=on_installed, stored=lambda d: seen.append(fsynced.is_set()))
     assert seen == [True] and st.load_job("job_1")["status"] == "succeeded"
+
+
+def test_a_job_created_not_yet_durable_is_listed_by_make_job_durable_without_undoing_a_later_state(
+    tmp_path,
+):
+    """A submission lists its job after queueing it: a worker may have run the job (and listed its
+    state) before the creation's row is written, which must then not bring the job back to queued."""
+    st = Storage(tmp_path)
+    listed = lambda: [(d["id"], d["status"]) for d in st.page_jobs({}, None, 10)[0]]  # noqa: E731
+    first = {"id": "job_1", "status": "queued", "attempt": 1}
+    assert st.create_job(first, durable=False)
+    assert st.load_job("job_1") == first and listed() == []
+    st.make_job_durable(first)
+    assert listed() == [("job_1", "queued")]
+    second = {"id": "job_2", "status": "queued", "attempt": 1}
+    st.create_job(second, durable=False)
+    st.update_job("job_2", lambda d: {**d, "status": "running"}, fsync=False)
+    st.make_job_durable(second)
+    assert dict(listed()) == {"job_1": "queued", "job_2": "running"}
 
 
 def test_two_storage_objects_of_one_process_exclude_each_other(tmp_path):
