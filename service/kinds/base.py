@@ -154,7 +154,9 @@ class Curve:
         for i, label in enumerate(labels):
             s = np.asarray(self.series[label], dtype=np.float64)
             if s.shape != x.shape:
-                raise ValueError(f"curve {self.name!r}: series {label!r} has shape {s.shape}, x has {x.shape}")
+                raise ValueError(
+                    f"curve {self.name!r}: series {label!r} has shape {s.shape}, x has {x.shape}"
+                )
             arrays[f"s{i}"] = s
         return _npz_bytes(arrays)
 
