@@ -199,8 +199,7 @@ class ArxModel:
         """Steady-state gain ``B_i(1) / A(1)`` (``inf`` if ``A(1) == 0``); one per input for several."""
         den = float(np.sum(self.a))
         num = np.sum(self.b_rows, axis=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            g = np.where(den != 0.0, num / (den if den != 0.0 else 1.0), np.where(num != 0, np.inf, np.nan))
+        g = num / den if den != 0.0 else np.where(num != 0, np.inf, np.nan)
         return float(g[0]) if self.b.ndim == 1 else g
 
     @property
@@ -495,6 +494,15 @@ def _finite_or_none(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def _std(x: np.ndarray) -> float:
+    """``float(np.std(x))`` of a 1-D float array: numpy's own operations (the mean as the sum over ``n``, the
+    squared deviations' sum over ``n``, its square root) without the function's dispatch."""
+    n = x.size
+    d = x - np.add.reduce(x, keepdims=True) / n
+    np.square(d, out=d)
+    return math.sqrt(np.add.reduce(d) / n)
+
+
 def _horner(x: np.ndarray, c: np.ndarray) -> np.ndarray:
     """``sum_k c[k] x^k`` by Horner's rule from the highest coefficient (``scipy.signal``'s polyval)."""
     y = np.full(x.shape, c[-1], dtype=complex)
@@ -592,8 +600,9 @@ class FrequencyResponse:
                 "nperseg": int(self.nperseg),
                 "empirical_method": "welch_h1",
                 "model_peak_frequency_hz": float(f[np.argmax(mm)]) if f.size else None,
-                "empirical_peak_frequency_hz": (
-                    float(f[np.nanargmax(me)]) if np.any(np.isfinite(me)) else None
+                "empirical_peak_frequency_hz": (  # np.nanargmax's operations: NaN as -inf, then argmax
+                    float(f[np.argmax(np.where(np.isnan(me), -np.inf, me))]) if np.any(np.isfinite(me))
+                    else None
                 ),
                 "mean_coherence": float(mean_coherence) if f.size else None,
             }
@@ -855,7 +864,7 @@ class ArxFit(ArxModel):
                     "modes": self.modes,
                     "fit_percent": self.fit_percent,
                     "n_residuals": int(self.residuals.size),
-                    "residual_std": float(np.std(self.residuals)) if self.residuals.size else None,
+                    "residual_std": _std(self.residuals) if self.residuals.size else None,
                     "residual_acf": self.residual_acf,
                     "acf_lags": self.acf_lags,
                     "acf_confidence": self.acf_confidence,

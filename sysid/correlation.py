@@ -18,6 +18,11 @@ import scipy.linalg
 import scipy.signal
 import scipy.special
 
+try:  # the Levinson-Durbin solver behind scipy.linalg.solve_toeplitz, without its argument handling
+    from scipy.linalg._solve_toeplitz import levinson as _levinson
+except ImportError:  # pragma: no cover - a scipy that moved it: the public function (the same numbers)
+    _levinson = None
+
 from sysid._validation import integer
 
 __all__ = [
@@ -228,9 +233,9 @@ def _cross_test(n: int, ree: np.ndarray, ruu: np.ndarray, reu: np.ndarray, lags:
     rho_u = ruu / ruu[0]
     try:
         # |rho|, |rho_u| <= 1: a finite sum means finite values (what the finiteness check would refuse)
-        if not math.isfinite(float(np.sum(rho)) + float(np.sum(rho_u))):
+        if not math.isfinite(float(np.add.reduce(rho)) + float(np.add.reduce(rho_u))):
             raise ValueError("non-finite correlations")
-        w = scipy.linalg.solve_toeplitz(rho_u, rho, check_finite=False)
+        w = _solve_symmetric_toeplitz(rho_u, rho)
         stat = float(n * rho @ w)
     except (np.linalg.LinAlgError, ValueError):
         stat = float(n * rho @ np.linalg.lstsq(scipy.linalg.toeplitz(rho_u), rho, rcond=None)[0])
@@ -238,6 +243,30 @@ def _cross_test(n: int, ree: np.ndarray, ruu: np.ndarray, reu: np.ndarray, lags:
     p = _chi2_sf(stat, df)
     return ({"statistic": stat, "p_value": p, "lags": int(lags), "df": int(df), "alpha": float(alpha),
              "passed": bool(p >= alpha), "max_abs_correlation": float(np.max(np.abs(rho)))}, rho)
+
+
+def _solve_symmetric_toeplitz(c: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``scipy.linalg.solve_toeplitz(c, b, check_finite=False)`` for a real 1-D ``c`` and ``b``: its
+    Levinson-Durbin call on the same values (``r = conj(c)``, so ``[r[K:0:-1], c]``), without the
+    function's array-API and batch wrappers (~25 us of a ~35 us call at 26 lags). Raises
+    ``np.linalg.LinAlgError`` for a singular leading minor, as the function does."""
+    if _levinson is None:
+        return scipy.linalg.solve_toeplitz(c, b, check_finite=False)
+    x, _ = _levinson(np.concatenate((c[:0:-1], c)), np.ascontiguousarray(b))
+    return x
+
+
+def _zero_padded(b: np.ndarray, K: int) -> np.ndarray:
+    """``b`` behind ``K`` zeros: the first operand of :func:`lagged_dot`'s ``np.correlate``."""
+    return np.concatenate((np.zeros(K), b))
+
+
+def _lagged_dot_padded(a: np.ndarray, b_padded: np.ndarray, K: int) -> np.ndarray:
+    """:func:`lagged_dot` of ``a`` with ``b`` given as ``_zero_padded(b, K)`` (one padding for several
+    sums with the same ``b``)."""
+    if a.size == 0:
+        return np.zeros(K + 1)
+    return np.correlate(b_padded, a, "valid")[::-1]
 
 
 def lagged_dot(a: np.ndarray, b: np.ndarray, K: int) -> np.ndarray:
@@ -249,7 +278,7 @@ def lagged_dot(a: np.ndarray, b: np.ndarray, K: int) -> np.ndarray:
     """
     if a.size == 0:
         return np.zeros(K + 1)
-    return np.correlate(np.concatenate((np.zeros(K), b)), a, "valid")[::-1]
+    return _lagged_dot_padded(a, _zero_padded(b, K), K)
 
 
 def residual_tests(e: np.ndarray, u: np.ndarray, lags: int, *, alpha: float = 0.01) -> dict:
@@ -302,12 +331,13 @@ def residual_tests_inputs(e: np.ndarray, U: np.ndarray, lags: int, *, alpha: flo
     ec = e - e.mean()
     # the residual's own sums once; per input its autocorrelation and the residual/input sums
     direct = 2 * n <= _DIRECT_MAX_SAMPLES and lags <= _FFT_MIN_LAG
-    ree = lagged_dot(ec, ec, lags) if direct else None
+    ree = _lagged_dot_padded(ec, _zero_padded(ec, lags), lags) if direct else None
     ccs, ccfs = [], []
     for u in U:
         uc = u - u.mean()
         if direct:
-            ruu, reu = lagged_dot(uc, uc, lags), lagged_dot(ec, uc, lags)
+            uc_padded = _zero_padded(uc, lags)  # shared by r_uu and r_eu
+            ruu, reu = _lagged_dot_padded(uc, uc_padded, lags), _lagged_dot_padded(ec, uc_padded, lags)
         else:
             c = lagged_products(np.vstack([ec, uc]), lags)
             ree = c[0, 0] if ree is None else ree

@@ -13,7 +13,7 @@ Conventions (DESIGN.md): frequencies in Hz, damping as a ratio. For a pole pair
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -31,9 +31,10 @@ class Mode:
 
     def to_dict(self) -> dict:
         """JSON-ready mode; the pole as ``{"real", "imag"}``."""
-        d = asdict(self)
-        d["pole"] = {"real": float(self.pole.real), "imag": float(self.pole.imag)}
-        return d
+        # the fields as dataclasses.asdict lists them (without its deep copy of each value)
+        return {"frequency_hz": self.frequency_hz, "natural_frequency_hz": self.natural_frequency_hz,
+                "damping_ratio": self.damping_ratio,
+                "pole": {"real": float(self.pole.real), "imag": float(self.pole.imag)}}
 
 
 def continuous_poles(poles: np.ndarray, dt: float | None) -> np.ndarray:

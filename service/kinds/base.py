@@ -346,8 +346,9 @@ def model_document(models: dict[str, Any], ctx: JobContext) -> dict[str, Any]:
     out = []
     for name, model in models.items():
         entry: dict[str, Any] = {"output": name, "inputs": list(ctx.inputs)}
-        if hasattr(model, "to_ss") and hasattr(model, "arx_model"):
-            model = model.arx_model
+        plain = getattr(model, "arx_model", None) if hasattr(model, "to_ss") else None
+        if plain is not None:  # a fitted model (ArxFit): its plain model, built once (hasattr builds it too)
+            model = plain
         if hasattr(model, "to_ss"):
             A, B, C, D = model.to_ss()
             entry.update({"type": "arx", **model.to_dict(),
