@@ -27,6 +27,11 @@ import numpy as np
 import scipy.signal
 import scipy.special
 
+try:  # the C filter behind scipy.signal.lfilter (see _lfilter)
+    from scipy.signal._sigtools import _linear_filter
+except ImportError:  # pragma: no cover - a scipy that moved it: lfilter itself (the same numbers)
+    _linear_filter = None
+
 from sysid._jsonable import jsonable
 from sysid._validation import integer, number
 from sysid.correlation import residual_tests_inputs, welch_spectra
@@ -160,13 +165,16 @@ class ArxModel:
     def b_delayed(self) -> np.ndarray:
         """Numerator in powers of ``q^-1`` including the delay: ``[0]*delay + b`` (one row per input for
         several inputs, padded with trailing zeros to one length)."""
-        rows = [np.concatenate([np.zeros(d), r]) for d, r in zip(self.delays, self.b_rows, strict=True)]
-        if self.b.ndim == 1:
-            return rows[0]
-        out = np.zeros((len(rows), max(r.size for r in rows)))
-        for i, r in enumerate(rows):
-            out[i, : r.size] = r
-        return out
+        if "b_delayed" not in self._cache:  # formed once (a job reads it ~6 times), handed out as a copy
+            rows = [np.concatenate([np.zeros(d), r]) for d, r in zip(self.delays, self.b_rows, strict=True)]
+            if self.b.ndim == 1:
+                out = rows[0]
+            else:
+                out = np.zeros((len(rows), max(r.size for r in rows)))
+                for i, r in enumerate(rows):
+                    out[i, : r.size] = r
+            self._cache["b_delayed"] = out
+        return self._cache["b_delayed"].copy()
 
     @property
     def initial_samples(self) -> int:
@@ -225,7 +233,8 @@ class ArxModel:
         else:
             raise ValueError(f"u must have shape (N,) or (N, {self.n_inputs}) for a model of "
                              f"{self.n_inputs} input(s); got {u.shape}")
-        return u - np.reshape(self.u_offset, (-1, 1)) if np.any(self.u_offset) else u
+        off = self.u_offset  # a float for one input (np.any's dispatch costs more than the test)
+        return u - np.reshape(off, (-1, 1)) if (bool(off) if isinstance(off, float) else np.any(off)) else u
 
     def _forced(self, du: np.ndarray) -> np.ndarray:
         """``sum_i q^-nk_i B_i(q^-1) du_i(t)`` (past inputs taken as zero deviation)."""
@@ -323,7 +332,7 @@ class ArxModel:
         bd = np.atleast_2d(self.b_delayed)
         N = du.shape[1]
         if y0 is None or np.size(y0) == 0:
-            return sum(scipy.signal.lfilter(bd[i], self.a, du[i]) for i in range(du.shape[0])) + self.y_offset
+            return sum(_lfilter(bd[i], self.a, du[i]) for i in range(du.shape[0])) + self.y_offset
         dy0 = np.atleast_1d(np.asarray(y0, dtype=float)) - self.y_offset
         k = dy0.size
         if k > N:
@@ -339,7 +348,7 @@ class ArxModel:
             for i in range(du.shape[0]):
                 u_past = du[i, :k][::-1][: max(bd.shape[1] - 1, 0)]
                 zi = _initial_state(bd[i], self.a, y_past if i == 0 else np.zeros(0), u_past)
-                sims += scipy.signal.lfilter(bd[i], self.a, du[i, k:], zi=zi)[0]
+                sims += _lfilter(bd[i], self.a, du[i, k:], zi)[0]
             out[k:] = sims
         return out + self.y_offset
 
@@ -379,7 +388,7 @@ class ArxModel:
     def _unit_response(self, n: int, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         bd = np.atleast_2d(self.b_delayed)
         with np.errstate(over="ignore", invalid="ignore"):
-            ys = np.column_stack([scipy.signal.lfilter(r, self.a, u) for r in bd])
+            ys = np.column_stack([_lfilter(r, self.a, u) for r in bd])
         return self.dt * np.arange(n), ys[:, 0] if self.b.ndim == 1 else ys
 
     def frequency_response(self, freq_hz: np.ndarray) -> np.ndarray:
@@ -545,6 +554,21 @@ def _initial_state(b: np.ndarray, a: np.ndarray, y_past: np.ndarray, u_past: np.
     for m in range(N):
         zi[m] -= total(a[m + 1 :] * y[: N - m], axis=0)
     return zi
+
+
+def _lfilter(b: np.ndarray, a: np.ndarray, x: np.ndarray, zi: np.ndarray | None = None):  # noqa: ANN202
+    """``scipy.signal.lfilter(b, a, x, zi=zi)`` of 1-D float arrays: for ``a`` of two or more coefficients the
+    function's own call of its C filter on the same arrays, without its array-API dispatch and argument
+    checks (~30 us of a ~110 us call on 10^4 samples; the step and impulse responses are a few us of work).
+
+    Returns
+    -------
+    ndarray, or (ndarray, ndarray) with ``zi``
+        The filtered ``x`` (and the final state), as ``lfilter`` gives them.
+    """
+    if a.size < 2 or _linear_filter is None:  # lfilter's FIR route (np.convolve), or a scipy that moved it
+        return scipy.signal.lfilter(b, a, x) if zi is None else scipy.signal.lfilter(b, a, x, zi=zi)
+    return _linear_filter(b, a, x, -1) if zi is None else _linear_filter(b, a, x, -1, zi)
 
 
 def _fir(taps: np.ndarray, x: np.ndarray) -> np.ndarray:

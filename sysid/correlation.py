@@ -379,8 +379,8 @@ def welch_spectra(u: np.ndarray, y: np.ndarray, nperseg: int, dt: float) -> tupl
     Puy : ndarray of complex
         Cross-spectral density ``E[conj(U) Y]`` (so ``H1 = Puy / Puu``).
     """
-    u = np.asarray(u, dtype=float)
-    y = np.asarray(y, dtype=float)
+    u = np.ascontiguousarray(u, dtype=float)  # contiguous: the segments below are views of its buffer
+    y = np.ascontiguousarray(y, dtype=float)
     step = nperseg // 2
     nseg = 1 + (u.size - nperseg) // step
     win = _hann(nperseg)  # periodic Hann, scipy's default
@@ -396,8 +396,9 @@ def welch_spectra(u: np.ndarray, y: np.ndarray, nperseg: int, dt: float) -> tupl
         # both records' segments, mean removed and windowed, in one array: one FFT call, one |.|^2 pass
         seg = np.empty((2, s1 - s0, nperseg))
         for x, out in ((u, seg[0]), (y, seg[1])):
-            sx = np.lib.stride_tricks.as_strided(x[idx:], shape=(s1 - s0, nperseg),
-                                                 strides=(step * x.strides[0], x.strides[0]), writeable=False)
+            # the overlapping segments as a view (np.ndarray on the record's buffer: as_strided's wrapping
+            # costs ~7 us a call)
+            sx = np.ndarray((s1 - s0, nperseg), dtype=float, buffer=x, offset=idx * 8, strides=(step * 8, 8))
             np.subtract(sx, np.add.reduce(sx, axis=1, keepdims=True) / nperseg, out=out)  # ndarray.mean's ops
         seg *= win
         F = np.fft.rfft(seg, axis=2)
