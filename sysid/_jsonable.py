@@ -10,6 +10,24 @@ import numpy as np
 _SMALL = 256  # arrays up to this size are checked for non-finite values in Python, larger ones by numpy
 
 
+def real_array(value: np.ndarray) -> Any:
+    """:func:`jsonable` of a real (bool, integer or float) ndarray: nested lists of Python numbers, NaN and
+    infinities as ``None`` (what a caller that knows it holds such an array calls directly)."""
+    # tolist() gives the Python numbers; only non-finite values need the walk
+    if value.dtype.kind != "f":
+        return value.tolist()
+    if value.size <= _SMALL:
+        # a finite sum means every element is finite (a NaN or an infinity makes the sum NaN or
+        # infinite; an overflowing sum of finite values only sends the array down the walk); for
+        # the coefficient-sized arrays of a result this is ~3x cheaper than np.isfinite(...).all()
+        flat = value.ravel().tolist()
+        if math.isfinite(sum(flat)):
+            return flat if value.ndim == 1 else value.tolist()
+    elif np.isfinite(value).all():
+        return value.tolist()
+    return jsonable(value.tolist())
+
+
 def jsonable(value: Any) -> Any:
     """Recursively convert numpy scalars/arrays, complex numbers and dataclass-likes to JSON values.
 
@@ -31,19 +49,7 @@ def jsonable(value: Any) -> Any:
     if kind is list or kind is tuple:
         return [jsonable(v) for v in value]
     if isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
-        # a real array: tolist() gives the Python numbers; only non-finite values need the walk
-        if value.dtype.kind != "f":
-            return value.tolist()
-        if value.size <= _SMALL:
-            # a finite sum means every element is finite (a NaN or an infinity makes the sum NaN or
-            # infinite; an overflowing sum of finite values only sends the array down the walk); for
-            # the coefficient-sized arrays of a result this is ~3x cheaper than np.isfinite(...).all()
-            flat = value.ravel().tolist()
-            if math.isfinite(sum(flat)):
-                return flat if value.ndim == 1 else value.tolist()
-        elif np.isfinite(value).all():
-            return value.tolist()
-        return jsonable(value.tolist())
+        return real_array(value)
     if hasattr(value, "to_dict") and callable(value.to_dict):
         return jsonable(value.to_dict())
     if isinstance(value, dict):

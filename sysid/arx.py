@@ -32,7 +32,7 @@ try:  # the C filter behind scipy.signal.lfilter (see _lfilter)
 except ImportError:  # pragma: no cover - a scipy that moved it: lfilter itself (the same numbers)
     _linear_filter = None
 
-from sysid._jsonable import jsonable
+from sysid._jsonable import jsonable, real_array
 from sysid._validation import integer, number
 from sysid.correlation import residual_tests_inputs, welch_spectra
 from sysid.modes import Mode, modes_from_poles
@@ -462,8 +462,8 @@ class ArxModel:
         # each leaf converted once (the sweep's document holds one of these per order)
         return {
             "order": int(self.order),
-            "a": jsonable(self.a),
-            "b": jsonable(self.b),
+            "a": real_array(self.a),  # float arrays (__post_init__): jsonable's branch for them
+            "b": real_array(self.b),
             "delay": [int(d) for d in self.delay] if isinstance(self.delay, tuple) else int(self.delay),
             "loss": _finite_or_none(self.loss),
             "dt": _finite_or_none(self.dt),
@@ -501,6 +501,15 @@ class ArxModel:
 def _finite_or_none(x: float) -> float | None:
     """A float field as JSON (``jsonable`` of a float): ``None`` for NaN or an infinity."""
     return x if math.isfinite(x) else None
+
+
+def _time_axis(t0: float, dt: float, n: int) -> np.ndarray:
+    """``t0 + dt * np.arange(n)``, bit for bit (the integers are exact in float64, and ``x * dt`` and
+    ``t0 + x`` are the same roundings in either order), in place in one array instead of three."""
+    t = np.arange(n, dtype=np.float64)
+    np.multiply(t, dt, out=t)
+    np.add(t, t0, out=t)
+    return t
 
 
 def _std(x: np.ndarray) -> float:
@@ -713,7 +722,7 @@ class ArxFit(ArxModel):
     @property
     def time(self) -> np.ndarray:
         r = self.record
-        return self._cached("time", lambda: r.t0 + self.dt * np.arange(r.ys.size))
+        return self._cached("time", lambda: _time_axis(r.t0, self.dt, r.ys.size))
 
     @property
     def measured_output(self) -> np.ndarray:
@@ -809,6 +818,9 @@ class ArxFit(ArxModel):
     def arx_model(self) -> ArxModel:
 
         """The plain model (coefficients and operating point only)."""
+        if self.b.ndim == 1:  # the fields are already in ArxModel's form: copies, without the checks again
+            return ArxModel._checked(self.order, self.a.copy(), self.b.copy(), self.delay, self.loss, self.dt,
+                                     self.u_offset, self.y_offset)
         return ArxModel(self.order, self.a, self.b, self.delay, self.loss, self.dt, self.u_offset,
                         self.y_offset)
 
@@ -895,10 +907,10 @@ class ArxFit(ArxModel):
                     "whiteness": self.whiteness,
                     "cross_correlation": self.cross_correlation,
                     "residual_input_ccf": self.residual_input_ccf,
-                    "frequency_response": self.frequency_data,
                 }
             )
         )
+        d["frequency_response"] = self.frequency_data.to_dict()  # JSON values already: not walked again
         return d
 
     def response_length(self) -> int:
@@ -1021,11 +1033,14 @@ def simulation_fit_percent(y: np.ndarray, y_sim: np.ndarray, *, diverged_as_nan:
         100 for a perfect simulation, 0 for one no better than the mean, ``nan`` for a constant ``y``.
     """
     y = np.asarray(y, dtype=float)
-    den = np.linalg.norm(y - y.mean())
+    # the 2-norms as np.linalg.norm forms them for a 1-D real array (sqrt of the dot product)
+    d = y - y.mean()
+    den = math.sqrt(d.dot(d))
     if not den > 0:
         return float("nan")
     with np.errstate(over="ignore", invalid="ignore"):
-        err = np.linalg.norm(y - np.asarray(y_sim, dtype=float))
+        d = y - np.asarray(y_sim, dtype=float)
+        err = np.sqrt(d.dot(d))
     if diverged_as_nan and (not np.isfinite(err) or err > 1e6 * den):
         return float("nan")
     return float(100.0 * (1.0 - err / den))
