@@ -7,7 +7,6 @@ import functools
 import io
 import json
 import struct
-import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +15,11 @@ from typing import Any
 import numpy as np
 from numpy.lib import format as npy_format
 from pydantic import BaseModel, ConfigDict
+
+try:  # ISA-L's CRC-32: the same checksum as zlib's, ~3x as fast (~25 us instead of ~83 for a job's ~300 kB)
+    from isal.isal_zlib import crc32
+except ImportError:  # pragma: no cover - without isal (asammdf brings it too), zlib's
+    from zlib import crc32
 
 COMPUTE_START, COMPUTE_SHARE = 0.05, 0.75  # a kind's 0..1 is the job's 0.05..0.8 (worker/tasks.py)
 
@@ -77,7 +81,7 @@ def _npy_header(dtype: str, shape: tuple[int, ...]) -> tuple[bytes, int]:
     npy_format.write_array_header_1_0(
         buf, {"descr": npy_format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False, "shape": shape})
     header = buf.getvalue()
-    return header, zlib.crc32(header)
+    return header, crc32(header)
 
 
 # zip records of a stored entry: local header (version 2.0, no flags, stored, 1980-01-01 00:00, crc, sizes,
@@ -95,7 +99,7 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
         header, header_crc = _npy_header(a.dtype.str, a.shape)
         data = np.ascontiguousarray(a)  # a 0-d array comes back 1-d: the header keeps its own shape
         name = f"{key}.npy".encode()
-        crc, size = zlib.crc32(data, header_crc), len(header) + data.nbytes
+        crc, size = crc32(data, header_crc), len(header) + data.nbytes
         local = _LOCAL.pack(0x04034B50, 20, 0, 0, 0, 0x21, crc, size, size, len(name), 0)
         central.append(_CENTRAL.pack(0x02014B50, 20, 20, 0, 0, 0, 0x21, crc, size, size, len(name), 0, 0, 0,
                                      0, 0, offset) + name)
