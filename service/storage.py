@@ -54,7 +54,6 @@ import threading
 import time
 import uuid
 import zipfile
-import zlib
 from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -63,6 +62,7 @@ from typing import Any
 
 import numpy as np
 import orjson
+from isal.isal_zlib import crc32  # zlib's CRC-32, ~4x as fast (ISA-L)
 
 from service.index import Key, ListingIndex
 from service.jobs import TERMINAL
@@ -260,7 +260,7 @@ def stored_zip(members: list[tuple[str, bytes]], when: float | None = None) -> l
     for name, data in members:
         raw = name.encode()
         flags = 0 if raw.isascii() else 0x800  # UTF-8 names are flagged
-        size, crc = len(data), zlib.crc32(data)
+        size, crc = len(data), crc32(data)
         if offset + size >= _ZIP64_LIMIT:
             return None
         parts += [_LOCAL.pack(0x04034B50, 20, flags, 0, dos_time, dos_date, crc, size, size, len(raw), 0),
@@ -309,7 +309,7 @@ def _first_member(head: bytes, name: bytes) -> bytes | None:
     ):
         return None
     data = head[start : start + size]
-    return data if zlib.crc32(data) == crc else None
+    return data if crc32(data) == crc else None
 
 
 def _bundle_doc(path: str) -> dict[str, Any] | None:
