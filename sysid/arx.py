@@ -853,14 +853,17 @@ class ArxFit(ArxModel):
         H = self.frequency_response(f) if response is None else np.asarray(response)
         H = H.reshape(f.size, self.n_inputs)
         mag = np.abs(H)
-        ph = _unwrap(np.angle(H))
+        ph = _unwrap(np.arctan2(H.imag, H.real))  # np.angle's own operation
         s_mag = np.full_like(mag, np.nan)
         s_ph = np.full_like(mag, np.nan)
         P = self.covariance
         if P is not None and np.all(np.isfinite(P)):
             na, nb = self.na, self.nb
             zinv = np.exp(-1j * (2.0 * np.pi * self.dt) * f)
-            Aw = np.polyval(self.a[::-1], zinv)  # A(e^{-jw}) = sum a_k z^-k
+            # A(e^{-jw}) = sum a_k z^-k by Horner's rule from zero (np.polyval's loop, without its wrapping)
+            Aw = np.zeros_like(zinv)
+            for ak in self.a[::-1]:
+                Aw = Aw * zinv + ak
             # e^{-jwk} for k = 1..K by repeated products (complex powers cost 2x more)
             K = max(na, max(self.delays) + nb - 1, 1)
             zk = np.cumprod(np.broadcast_to(zinv[:, None], (f.size, K)), axis=1) / Aw[:, None]
@@ -951,7 +954,8 @@ class ArxFit(ArxModel):
                     f"model_phase_deg{s}": ph,
                     f"model_phase_deg_upper{s}": ph + 2 * sp,
                     f"model_phase_deg_lower{s}": ph - 2 * sp,
-                    f"empirical_phase_deg{s}": np.degrees(np.angle(col(fr.empirical))),
+                    f"empirical_phase_deg{s}": np.degrees(np.arctan2(col(fr.empirical).imag,
+                                                                     col(fr.empirical).real)),
                     f"coherence{s}": col(fr.coherence),
                 })
         for k in freq:
