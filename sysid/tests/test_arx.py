@@ -81,6 +81,37 @@ def test_initial_state_is_lfiltic():
             np.testing.assert_array_equal(_initial_state(b, a, y, u), scipy.signal.lfiltic(b, a, y, u))
 
 
+def test_direct_calls_are_the_library_functions_bit_for_bit():
+    """What the diagnostics call without the public wrappers gives those functions' numbers exactly."""
+    import scipy.linalg
+
+    from sysid.arx import _lfilter, _std, _time_axis
+    from sysid.correlation import _solve_symmetric_toeplitz
+
+    rng = np.random.default_rng(19)
+    for na, nb, n in ((0, 3, 50), (1, 1, 1), (2, 3, 1000), (8, 9, 4096)):
+        b, a, x = rng.standard_normal(nb), np.r_[1.0, rng.standard_normal(na)], rng.standard_normal(n)
+        assert _lfilter(b, a, x).tobytes() == scipy.signal.lfilter(b, a, x).tobytes()
+        zi = rng.standard_normal(max(na, nb - 1))
+        for got, ref in zip(_lfilter(b, a, x, zi), scipy.signal.lfilter(b, a, x, zi=zi), strict=True):
+            assert got.tobytes() == ref.tobytes()
+    for x in (rng.standard_normal(10_001) * 1e-3 + 7.0, np.array([2.5]), np.array([1.0, np.nan])):
+        assert np.array_equal(_std(x), float(np.std(x)), equal_nan=True)
+    for t0, dt, n in ((0.0, 0.01, 10_000), (-3.25, 1 / 3, 777), (1e9, 1e-7, 5)):
+        assert _time_axis(t0, dt, n).tobytes() == (t0 + dt * np.arange(n)).tobytes()
+    for k in (1, 26, 101):
+        c = np.r_[1.0, 0.9 ** np.arange(1, k)] * (1 + 0.01 * rng.standard_normal(k))
+        c[0] = 1.0
+        rhs = rng.standard_normal(k)
+        ref = scipy.linalg.solve_toeplitz(c, rhs, check_finite=False)
+        assert _solve_symmetric_toeplitz(c, rhs).tobytes() == ref.tobytes()
+    # the Welch segments of a strided record (one input of several) are those of its contiguous copy
+    U = rng.standard_normal((3000, 2))
+    for got, ref in zip(welch_spectra(U[:, 0], U[:, 1], 256, 0.1),
+                        welch_spectra(U[:, 0].copy(), U[:, 1].copy(), 256, 0.1), strict=True):
+        assert got.tobytes() == ref.tobytes()
+
+
 def test_frequency_response_matches_direct_evaluation():
     m = ArxModel(order=2, a=[1.0, -1.5, 0.7], b=[1.0, 0.5], delay=3, dt=0.5)
     f = np.linspace(0, 1.0, 7)  # up to Nyquist 1 Hz
