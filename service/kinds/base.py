@@ -84,6 +84,17 @@ def _npy_header(dtype: str, shape: tuple[int, ...]) -> tuple[bytes, int]:
     return header, crc32(header)
 
 
+@functools.lru_cache(maxsize=256)
+def _curve_meta(name: str, x_label: str, labels: tuple[str, ...], units: tuple[tuple[str, str], ...],
+                description: str) -> np.ndarray:
+    """A curve's ``meta`` entry: its JSON as a 0-d string array, made once per kind of curve (read-only;
+    every job of a kind stores the same few)."""
+    meta = np.array(json.dumps({"name": name, "x_label": x_label, "labels": list(labels),
+                                "units": dict(units), "description": description}))
+    meta.flags.writeable = False
+    return meta
+
+
 # zip records of a stored entry: local header (version 2.0, no flags, stored, 1980-01-01 00:00, crc, sizes,
 # name length, no extra) and its central directory entry (the same plus the local header's offset)
 _LOCAL = struct.Struct("<IHHHHHIIIHH")
@@ -144,15 +155,9 @@ class Curve:
     def to_npz_bytes(self) -> bytes:
         """The curve as an ``.npz`` file's bytes (how storage keeps it)."""
         labels = list(self.series)
-        meta = {
-            "name": self.name,
-            "x_label": self.x_label,
-            "labels": labels,
-            "units": self.units,
-            "description": self.description,
-        }
         x = np.asarray(self.x, dtype=np.float64)
-        arrays = {"meta": np.array(json.dumps(meta))}
+        arrays = {"meta": _curve_meta(self.name, self.x_label, tuple(labels), tuple(self.units.items()),
+                                      self.description)}
         grid = self.x_grid
         if grid is not None and x.ndim == 1 and np.array_equal(time_grid(*grid, x.size), x):
             # a few bytes instead of 8 per sample (a time axis is a third or more of a job's outputs)
