@@ -126,7 +126,7 @@ def compute(ctx: JobContext) -> dict[str, Any]:
     from sysid.order_sweep import order_sweep
 
     p: OrderSweepParams = ctx.params  # type: ignore[assignment]
-    u = ctx.u[:, 0] if len(ctx.inputs) == 1 else ctx.u
+    u = ctx.channels[ctx.inputs[0]] if len(ctx.inputs) == 1 else ctx.u  # one input: its channel, not a copy
     v = ctx.validation
     u_val = None if v is None else v.matrix(ctx.inputs)
     if u_val is not None and len(ctx.inputs) == 1:
