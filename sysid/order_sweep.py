@@ -312,13 +312,19 @@ class OrderSweepResult:
             )
         lines.append("-" * w)
         lines.append(f"{'':<10}{'coef':>14}{'std err':>14}{'t':>10}")
-        for name, vals, ses in (("a", m.a[1:], m.std_errors["a"]), ("b", m.b, m.std_errors["b"])):
-            first = 1 if name == "a" else 0
+        # a: a1..a_na; b: b0.. of the one input, or b<j>_0.. of input j (a row of b per input)
+        b_rows = np.atleast_2d(m.b)
+        b_ses = np.atleast_2d(np.asarray(m.std_errors["b"], dtype=float))
+        blocks = [("a", 1, m.a[1:], m.std_errors["a"])]
+        blocks += [("b" if b_rows.shape[0] == 1 else f"b{j}_", 0, b_rows[j], b_ses[j])
+                   for j in range(b_rows.shape[0])]
+        for name, first, vals, ses in blocks:
             for i, (v, s) in enumerate(zip(vals, ses, strict=True)):
                 t = v / s if s > 0 else float("nan")
-                lines.append(f"{name}{i + first:<9}{v:14.6g}{s:14.4g}{t:10.3g}")
+                lines.append(f"{name + str(i + first):<10}{v:14.6g}{s:14.4g}{t:10.3g}")
         lines.append("-" * w)
-        lines.append(f"DC gain: {m.dc_gain:.6g}    fit: {m.fit_percent:.2f} %    stable: {m.is_stable}")
+        gains = ", ".join(f"{g:.6g}" for g in np.atleast_1d(m.dc_gain))
+        lines.append(f"DC gain: {gains}    fit: {m.fit_percent:.2f} %    stable: {m.is_stable}")
         for md in m.modes:
             lines.append(
                 f"mode: f = {md.frequency_hz:.6g} Hz (natural {md.natural_frequency_hz:.6g} Hz), "

@@ -13,13 +13,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from isal.isal_zlib import crc32  # zlib's CRC-32, ~3x as fast (ISA-L)
 from numpy.lib import format as npy_format
 from pydantic import BaseModel, ConfigDict
-
-try:  # ISA-L's CRC-32: the same checksum as zlib's, ~3x as fast (~25 us instead of ~83 for a job's ~300 kB)
-    from isal.isal_zlib import crc32
-except ImportError:  # pragma: no cover - without isal (asammdf brings it too), zlib's
-    from zlib import crc32
 
 COMPUTE_START, COMPUTE_SHARE = 0.05, 0.75  # a kind's 0..1 is the job's 0.05..0.8 (worker/tasks.py)
 

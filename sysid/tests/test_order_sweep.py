@@ -596,6 +596,24 @@ def test_result_document_and_summary():
         r.selected_order = 3  # type: ignore[misc]
 
 
+def test_summary_of_a_multi_input_sweep_lists_each_inputs_coefficients():
+    """Two inputs: the b rows of each input (b0_i, b1_i) with their standard errors, one DC gain each."""
+    rng = np.random.default_rng(3)
+    u = rng.standard_normal((3000, 2))
+    y = np.zeros(3000)
+    for t in range(2, 3000):
+        y[t] = 1.2 * y[t - 1] - 0.5 * y[t - 2] + u[t - 1, 0] + 0.5 * u[t - 1, 1]
+    y += 0.01 * rng.standard_normal(3000)
+    r = sysid.order_sweep(u, y, dt=0.1, max_order=3)
+    s = r.summary()
+    m = r.model
+    for j in range(2):
+        for i in range(m.b.shape[1]):
+            assert f"b{j}_{i} " in s
+    assert f"{m.b[1, 0]:14.6g}{m.std_errors['b'][1][0]:14.4g}" in s
+    assert "DC gain: " + ", ".join(f"{g:.6g}" for g in m.dc_gain) in s
+
+
 # --------------------------------------------------------------------------------------------------
 # input errors
 GOOD_U = np.random.default_rng(0).standard_normal(500)
