@@ -23,6 +23,7 @@ in each format, raw (twice; the faster is shown). For each it prints:
 from __future__ import annotations
 
 import argparse
+import http.client
 import io
 import json
 import os
@@ -32,7 +33,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -209,33 +209,41 @@ def service_parse(name: str, body: bytes) -> float:
     return best_of(lambda: parse_record(BY_NAME[name], data, IngestOptions()))
 
 
+def _upload(conn: http.client.HTTPConnection, ctype: str, body: bytes) -> None:
+    """``POST /v1/records`` with ``body`` raw; raises unless the answer is 201."""
+    conn.request("POST", "/v1/records", body=body, headers={"Content-Type": ctype})
+    r = conn.getresponse()
+    answer = r.read()
+    if r.status != 201:
+        raise RuntimeError(f"upload: {r.status} {answer[:300]!r}")
+
+
 def measure_upload(env: dict[str, str], ctype: str, small: bytes, body: bytes) -> tuple[float, float, int]:
     """(best upload seconds of 2, the API's CPU seconds in that upload, peak RSS above the idle RSS in
     KiB) on a fresh API process.
 
     A small upload of the same format first imports the format's libraries, so the peak is the upload's.
+    The client is the standard library's (one ``sendall`` of the body): httpx, on the same cores, made a
+    78 MB upload to a minimal ASGI app on uvicorn take 0.34-0.62 s against 0.15-0.17 s.
     """
     port = free_port()
     api = start_api(env, "127.0.0.1", port)
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=600)
     try:
-        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=600) as c:
-            r = c.post("/v1/records", content=small, headers={"content-type": ctype})
-            if r.status_code != 201:
-                raise RuntimeError(f"warm-up upload: {r.status_code} {r.text[:300]}")
-            before = rss_kib(api.pid, "VmRSS")
-            reset_peak(api.pid)
-            times, peak = [], 0
-            for _ in range(2):
-                t, c0 = time.perf_counter(), cpu_s(api.pid)
-                r = c.post("/v1/records", content=body, headers={"content-type": ctype})
-                times.append((time.perf_counter() - t, cpu_s(api.pid) - c0))
-                if r.status_code != 201:
-                    raise RuntimeError(f"upload: {r.status_code} {r.text[:300]}")
-                if not peak:
-                    peak = rss_kib(api.pid, "VmHWM") - before
+        _upload(conn, ctype, small)
+        before = rss_kib(api.pid, "VmRSS")
+        reset_peak(api.pid)
+        times, peak = [], 0
+        for _ in range(2):
+            t, c0 = time.perf_counter(), cpu_s(api.pid)
+            _upload(conn, ctype, body)
+            times.append((time.perf_counter() - t, cpu_s(api.pid) - c0))
+            if not peak:
+                peak = rss_kib(api.pid, "VmHWM") - before
         best = min(times)
         return best[0], best[1], peak
     finally:
+        conn.close()
         stop(api)
 
 

@@ -226,42 +226,51 @@ def document(result: Any) -> dict[str, Any]:
     return doc
 
 
-def _modes_curve(name: str, t: np.ndarray, values: np.ndarray, unit: str, description: str) -> Curve:
+def _time_axis(result: Any, ctx: JobContext) -> tuple[np.ndarray, tuple[float, float, int]]:
+    """The curves' time axis (the record's: ``t0 + k dt``) and its grid (stored as those numbers)."""
+    return np.asarray(result.time) + ctx.t0, (ctx.t0, ctx.dt, 0)
+
+
+def _modes_curve(name: str, t: np.ndarray, grid: tuple[float, float, int], values: np.ndarray, unit: str,
+                 description: str) -> Curve:
     series = {f"mode_{j + 1}": values[:, j] for j in range(values.shape[1])}
-    return Curve(name, "time", t, series, {"time": "s"} | {k: unit for k in series}, description)
+    return Curve(name, "time", t, series, {"time": "s"} | {k: unit for k in series}, description, x_grid=grid)
 
 
-def _output_curves(result: Any, ctx: JobContext, t: np.ndarray) -> list[Curve]:
+def _output_curves(
+    result: Any, ctx: JobContext, t: np.ndarray, grid: tuple[float, float, int]
+) -> list[Curve]:
     sim = {}
     for j, name in enumerate(ctx.outputs):
         sim[f"{name}_measured"] = result.measured_output[:, j]
         sim[f"{name}_simulated"] = result.simulated_output[:, j]
     return [Curve("simulated_output", "time", t, sim, {"time": "s"},
-                  "Measured output and the identified model's simulation (same reference)."),
+                  "Measured output and the identified model's simulation (same reference).", x_grid=grid),
             Curve("residuals", "time", t,
                   {name: result.residuals[:, j] for j, name in enumerate(ctx.outputs)}, {"time": "s"},
-                  "Measured minus simulated output.")]
+                  "Measured minus simulated output.", x_grid=grid)]
 
 
 def curves(result: Any, ctx: JobContext) -> list[Curve]:
-    t = np.asarray(result.time) + ctx.t0
+    t, grid = _time_axis(result, ctx)
     if _is_batch(result):
         sv = np.asarray(result.singular_values)
-        return _output_curves(result, ctx, t) + [
+        return _output_curves(result, ctx, t, grid) + [
             Curve("singular_values", "index", np.arange(1, len(sv) + 1, dtype=float), {"singular_value": sv},
                   {}, "Singular values of the weighted projection (cva: canonical correlations); a gap "
                       "after the n-th says the order.")]
     out = [
-        _modes_curve("frequency", t, result.frequency_hz, "Hz",
+        _modes_curve("frequency", t, grid, result.frequency_hz, "Hz",
                      "Closed-loop pseudo-modal damped frequencies."),
-        _modes_curve("damping", t, result.damping_ratio, "", "Closed-loop pseudo-modal damping ratios."),
+        _modes_curve("damping", t, grid, result.damping_ratio, "",
+                     "Closed-loop pseudo-modal damping ratios."),
     ]
     if result.open_loop is not None:
-        out.append(_modes_curve("open_loop_frequency", t, result.open_loop["frequency_hz"], "Hz",
+        out.append(_modes_curve("open_loop_frequency", t, grid, result.open_loop["frequency_hz"], "Hz",
                                 "Open-loop (plant) damped frequencies from A = A_cl + B F C."))
-        out.append(_modes_curve("open_loop_damping", t, result.open_loop["damping_ratio"], "",
+        out.append(_modes_curve("open_loop_damping", t, grid, result.open_loop["damping_ratio"], "",
                                 "Open-loop (plant) damping ratios."))
-    return out + _output_curves(result, ctx, t)
+    return out + _output_curves(result, ctx, t, grid)
 
 
 def store_step(n_samples: int, store_every: int | None) -> int:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from service.kinds.base import COMPUTE_SHARE, COMPUTE_START, JobContext, RecordInfo, SubmissionError
+from service.kinds.base import COMPUTE_SHARE, COMPUTE_START, Curve, JobContext, RecordInfo, SubmissionError
 from service.kinds.closed_loop_subspace import KIND, ClosedLoopSubspaceParams, store_step
 from sysid._jsonable import jsonable
 from sysid.subspace.examples import two_link_arm
@@ -87,8 +87,11 @@ def test_compute_document_curves_artifacts():
     assert list(curves["frequency"].series) == ["mode_1", "mode_2"]
     assert curves["frequency"].units["mode_1"] == "Hz"
     assert set(curves["residuals"].series) == {"y0", "y1", "y2", "y3"}
-    for c in curves.values():
-        c.to_npz_bytes()  # shapes consistent
+    for c in curves.values():  # the time axis is the record's: stored as its grid, loaded bit for bit
+        stored = c.to_npz_bytes()
+        with np.load(io.BytesIO(stored)) as z:
+            assert "x_grid" in z.files and "x" not in z.files
+        assert Curve.load(io.BytesIO(stored)).x.tobytes() == np.asarray(c.x, dtype=float).tobytes()
     files = KIND.artifacts(result, ctx)
     with np.load(io.BytesIO(files["state_space.npz"])) as z:
         assert z["A"].shape == (3000, 4, 4) and z["B"].shape == (3000, 4, 2) and z["C"].shape == (3000, 4, 4)
