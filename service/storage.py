@@ -625,9 +625,11 @@ class Storage:
                 final, size = self._install_outcome(job_id, new, outputs)
 
                 def meanwhile() -> None:
-                    if installed is not None:
-                        installed(new)
-                    self.index.put_job(new, size)
+                    try:
+                        if installed is not None:
+                            installed(new)
+                    finally:  # the bundle is in place: it is listed whatever ``installed`` did
+                        self.index.put_job(new, size)
 
                 # ``installed`` and the listing index's row run on the helper thread while this one
                 # waits for the bundle's fsync, which it enters at once and which lets the interpreter
