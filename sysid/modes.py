@@ -13,7 +13,7 @@ Conventions (DESIGN.md): frequencies in Hz, damping as a ratio. For a pole pair
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -32,9 +32,9 @@ class Mode:
     def to_dict(self) -> dict:
         """JSON-ready mode; the pole as ``{"real", "imag"}``."""
         # the fields as dataclasses.asdict lists them (without its deep copy of each value)
-        return {"frequency_hz": self.frequency_hz, "natural_frequency_hz": self.natural_frequency_hz,
-                "damping_ratio": self.damping_ratio,
-                "pole": {"real": float(self.pole.real), "imag": float(self.pole.imag)}}
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d["pole"] = {"real": float(self.pole.real), "imag": float(self.pole.imag)}
+        return d
 
 
 def continuous_poles(poles: np.ndarray, dt: float | None) -> np.ndarray:
