@@ -124,7 +124,8 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
 def time_grid(t0: float, dt: float, first: int, n: int) -> np.ndarray:
     """Sample times ``t0 + dt * k`` for ``k = first .. first + n - 1`` (float64), computed as a record's
     time axis is (``t0 + dt * np.arange(N)``), so a slice of that axis comes back bit for bit (the integers
-    are exact in float64, and ``k * dt`` and ``t0 + x`` round alike in either order: one array, in place)."""
+    are exact in float64, and ``k * dt`` and ``t0 + x`` round alike in either order: one array, in place).
+    The operations of ``sysid.arx``'s time axis, not imported from it: the API does not load ``sysid``."""
     t = np.arange(first, first + n, dtype=np.float64)
     np.multiply(t, dt, out=t)
     np.add(t, t0, out=t)
