@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import importlib.util
 import os
 import statistics
 import sys
@@ -28,9 +29,10 @@ HOOK = ROOT / "bench" / "path_trace"
 sys.path.insert(0, str(ROOT))
 
 
-def timeline(trace_dir: Path) -> list[tuple[str, float, float, float, int]]:
+def timeline(trace_dir: Path) -> list[tuple[str, float, float, float]]:
     """The steps of the jobs traced in ``trace_dir``: (step, p25, median, p75 in ms after the client's
-    ``POST``, jobs it occurred in), by median; a job's window runs from one ``client: POST`` to the next."""
+    ``POST``), by median, for the steps of most jobs; a job's window runs from one ``client: POST`` to the
+    next."""
     stamps = []
     for log in trace_dir.glob("*.log"):
         for line in log.read_text().splitlines():
@@ -51,7 +53,7 @@ def timeline(trace_dir: Path) -> list[tuple[str, float, float, float, int]]:
     for step, values in offsets.items():
         if len(values) >= jobs / 2:  # the steps of most jobs (not the rare ones)
             q1, median, q3 = statistics.quantiles(values, n=4) if len(values) > 1 else values * 3
-            rows.append((step, q1, median, q3, len(values)))
+            rows.append((step, q1, median, q3))
     return sorted(rows, key=lambda row: row[2])
 
 
@@ -60,11 +62,29 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=80)
     ap.add_argument("--pause", type=float, default=0.01, help="seconds between two jobs")
     args = ap.parse_args()
-    trace_dir = Path(tempfile.mkdtemp(prefix="sysid-trace-"))
-    os.environ["SYSID_TRACE_DIR"] = str(trace_dir)
-    os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(HOOK), os.environ.get("PYTHONPATH")]))
-    sys.path.insert(0, str(HOOK))
-    from sitecustomize import mark  # this process's stamps (the client's)
+    with tempfile.TemporaryDirectory(prefix="sysid-trace-") as tmp:
+        trace_dir = Path(tmp)
+        os.environ["SYSID_TRACE_DIR"] = tmp
+        os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(HOOK), os.environ.get("PYTHONPATH")]))
+        ends = one_client(args.jobs, args.pause)
+        rows = timeline(trace_dir)
+    print(f"one client, {args.jobs} order_sweep jobs (10^4 samples, max order 20), {args.pause} s apart; "
+          f"end to end p50 {statistics.median(ends):.1f} ms")
+    print(f"{'step':48s} {'p25':>7s} {'median':>7s} {'p75':>7s}  (ms after the POST was sent)")
+    for step, q1, median, q3 in rows:
+        print(f"{step:48s} {q1:7.2f} {median:7.2f} {q3:7.2f}")
+    return 0
+
+
+def one_client(jobs: int, pause: float) -> list[float]:
+    """``bench/service.py``'s one-client loop on a stack that stamps its steps (warm-up first); ms end to
+    end per job. This process's own stamps come from the hook loaded by its path (a ``sitecustomize``
+    Python loaded at start-up may be another)."""
+    spec = importlib.util.spec_from_file_location("path_trace_hook", HOOK / "sitecustomize.py")
+    assert spec is not None and spec.loader is not None
+    hook = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hook)
+    mark = hook.mark
 
     from bench.service import arx, client, run_job, stack, sweep_spec
 
@@ -76,20 +96,12 @@ def main() -> int:
             for _ in range(20):  # every process warm
                 run_job(c, spec)
             ends = []
-            for _ in range(args.jobs):
+            for _ in range(jobs):
                 mark("POST >")
                 ends.append(run_job(c, spec) * 1e3)
                 mark("answer <")
-                time.sleep(args.pause)
-    print(f"one client, {args.jobs} order_sweep jobs (10^4 samples, max order 20), {args.pause} s apart; "
-          f"end to end p50 {statistics.median(ends):.1f} ms")
-    print(f"{'step':48s} {'p25':>7s} {'median':>7s} {'p75':>7s}  (ms after the POST was sent)")
-    for step, q1, median, q3, _ in timeline(trace_dir):
-        print(f"{step:48s} {q1:7.2f} {median:7.2f} {q3:7.2f}")
-    for log in trace_dir.glob("*.log"):
-        log.unlink()
-    trace_dir.rmdir()
-    return 0
+                time.sleep(pause)
+    return ends
 
 
 if __name__ == "__main__":

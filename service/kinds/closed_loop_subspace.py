@@ -226,7 +226,7 @@ def document(result: Any) -> dict[str, Any]:
     return doc
 
 
-def _time_axis(result: Any, ctx: JobContext) -> tuple[np.ndarray, tuple[float, float, int]]:
+def _curve_time(result: Any, ctx: JobContext) -> tuple[np.ndarray, tuple[float, float, int]]:
     """The curves' time axis (the record's: ``t0 + k dt``) and its grid (stored as those numbers)."""
     return np.asarray(result.time) + ctx.t0, (ctx.t0, ctx.dt, 0)
 
@@ -252,7 +252,7 @@ def _output_curves(
 
 
 def curves(result: Any, ctx: JobContext) -> list[Curve]:
-    t, grid = _time_axis(result, ctx)
+    t, grid = _curve_time(result, ctx)
     if _is_batch(result):
         sv = np.asarray(result.singular_values)
         return _output_curves(result, ctx, t, grid) + [

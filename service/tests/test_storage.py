@@ -165,7 +165,7 @@ def test_an_outcome_is_indexed_while_its_fsync_runs(tmp_path, monkeypatch):
 
     st = Storage(tmp_path)
     st.create_job({"id": "job_1", "status": "running", "attempt": 1})
-    indexed, installed, fsynced = threading.Event(), threading.Event(), threading.Event()
+    entered, indexed, installed, fsynced = (threading.Event() for _ in range(4))
     index_put = st.index.put_job
 
     def put_job(doc, *args):
@@ -175,6 +175,7 @@ def test_an_outcome_is_indexed_while_its_fsync_runs(tmp_path, monkeypatch):
     real_fsync = os.fsync
 
     def fsync(fd: int) -> None:
+        entered.set()
         assert installed.wait(10), "installed waited for the fsync"
         assert indexed.wait(10), "the index write waited for the fsync"
         real_fsync(fd)
@@ -182,6 +183,7 @@ def test_an_outcome_is_indexed_while_its_fsync_runs(tmp_path, monkeypatch):
 
     def on_installed(doc):
         assert st.load_job("job_1")["status"] == "succeeded"  # readers find the bundle
+        assert entered.wait(10), "the fsync waited for installed"
         installed.set()
 
     monkeypatch.setattr(st.index, "put_job", put_job)
