@@ -19,6 +19,9 @@ import csv
 import io
 import re
 import tempfile
+from collections import deque
+from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, BinaryIO
 
@@ -34,6 +37,8 @@ _COMMENTS = ("#", "%")
 _SNIFF_BYTES = 64 * 1024
 _SNIFF_LINES = 50
 _BLOCK_ROWS = 1 << 17
+_CHUNK_BYTES = 4 << 20  # the pieces of a table the fast path parses at once
+_PARSE_THREADS = 2
 _LINE_END = re.compile(r"\r\n|\r|\n")
 _LINE_END_BYTES = re.compile(rb"\r\n|\r|\n")
 _DECIMAL_COMMA = re.compile(r"^\s*[-+]?(\d+,\d*|,\d+)([eE][-+]?\d+)?\s*$")
@@ -251,10 +256,8 @@ class _Source:
         """Whether ``head`` is the whole body."""
         return len(self._body) <= _SNIFF_BYTES
 
-    def stream_from(self, offset: int) -> Any:
-        import pyarrow as pa
-
-        return pa.BufferReader(pa.py_buffer(memoryview(self._body)[offset:]))
+    def stream_from(self, offset: int) -> io.RawIOBase:
+        return _Chain(memoryview(self._body)[offset:], None)
 
     def whole(self) -> bytes | bytearray:
         return self._body
@@ -276,8 +279,8 @@ class _StreamedSource(_Source):
     def complete(self) -> bool:
         return len(self._head) < _SNIFF_BYTES
 
-    def stream_from(self, offset: int) -> Any:
-        return io.BufferedReader(_Chain(memoryview(self._head)[offset:], self._tee), 1 << 20)
+    def stream_from(self, offset: int) -> io.RawIOBase:
+        return _Chain(memoryview(self._head)[offset:], self._tee)
 
     def whole(self) -> bytearray:
         if self._whole is None:
@@ -291,9 +294,9 @@ class _StreamedSource(_Source):
 
 
 class _Chain(io.RawIOBase):
-    """``first`` and then ``rest`` as one stream (the rest of the body after the sniffed head)."""
+    """``first`` and then ``rest`` (if any) as one stream: the rest of the body after the sniffed head."""
 
-    def __init__(self, first: memoryview, rest: TeeReader) -> None:
+    def __init__(self, first: memoryview, rest: TeeReader | None) -> None:
         super().__init__()
         self._first = first
         self._rest = rest
@@ -308,7 +311,7 @@ class _Chain(io.RawIOBase):
             view[:k] = self._first[:k]
             self._first = self._first[k:]
             return k
-        return self._rest.readinto(view)
+        return self._rest.readinto(view) if self._rest is not None else 0
 
 
 def _data_offset(head: bytes | bytearray | memoryview, skip: int) -> int | None:
@@ -325,18 +328,84 @@ def _data_offset(head: bytes | bytearray | memoryview, skip: int) -> int | None:
     return None
 
 
+class _ChunkParser:
+    """pyarrow's CSV reader on one piece of a table that holds whole lines (one thread each, no GIL)."""
+
+    def __init__(self, layout: Layout) -> None:
+        import pyarrow as pa
+        import pyarrow.csv as pc
+
+        self._pa, self._pc = pa, pc
+        self.n_columns = layout.n_columns
+        self._names = [str(i) for i in range(layout.n_columns)]
+        self._parse = pc.ParseOptions(delimiter=layout.delimiter, quote_char='"', ignore_empty_lines=True)
+        self._convert = pc.ConvertOptions(
+            column_types=dict.fromkeys(self._names, pa.float64()),
+            null_values=[""],
+            strings_can_be_null=False,
+            decimal_point=layout.decimal,
+        )
+
+    def __call__(self, chunk: memoryview) -> list[np.ndarray] | None:
+        """The piece's columns (empty cells NaN); None if pyarrow refuses it or a cell is a NaN literal."""
+        pa, pc = self._pa, self._pc
+        read = pc.ReadOptions(column_names=self._names, use_threads=False, block_size=len(chunk) + 1)
+        try:
+            table = pc.read_csv(
+                pa.BufferReader(pa.py_buffer(chunk)),
+                read_options=read,
+                parse_options=self._parse,
+                convert_options=self._convert,
+            )
+        except pa.ArrowInvalid:
+            return None
+        out = []
+        for column in table.columns:
+            values = column.to_numpy()
+            if np.count_nonzero(np.isnan(values)) != column.null_count:
+                return None  # a NaN literal: the general path says what it is
+            out.append(values)
+        return out
+
+
+def _line_chunks(stream: Any, size: int, spare: list[bytearray]) -> Iterator[memoryview]:
+    """The bytes of ``stream`` (``readinto``) in pieces of about ``size`` bytes that end at a line end.
+
+    Each piece is a view of its own buffer, taken from ``spare`` when one is there (the caller puts a
+    buffer back, ``piece.obj``, once it is done with the piece: fresh memory costs a page fault per
+    4 KiB); the last piece is what follows the last line end. A piece grows past ``size`` only for a
+    line longer than that.
+    """
+    carry = b""
+    while True:
+        need = len(carry) + size
+        buf = spare.pop() if spare and len(spare[-1]) >= need else bytearray(need)
+        buf[: len(carry)] = carry
+        n = len(carry) + stream.readinto(memoryview(buf)[len(carry) : need])
+        if n == len(carry):
+            if carry:
+                yield memoryview(buf)[:n]
+            return
+        newline = buf.rfind(b"\n", 0, n)
+        cut = max(newline, buf.rfind(b"\r", newline + 1, n)) + 1  # LF, CRLF or CR
+        if cut == 0:  # no line end yet: read on
+            carry = bytes(buf[:n])
+            spare.append(buf)
+            continue
+        carry = bytes(buf[cut:n])
+        yield memoryview(buf)[:cut]
+
+
 def _arrow_numbers(source: _Source, head_text: str, layout: Layout) -> np.ndarray | None:
     """All data cells as ``_read_numbers`` gives them, read by pyarrow's CSV reader; None if it cannot.
 
-    The fast path for a table with a one-character delimiter: pyarrow's streaming reader (block by block,
-    so a streamed body is parsed while it arrives) into one array sized from the body's length and the
-    head's line lengths (grown if short). It does no comment lines, whitespace runs or NaN literals and
-    refuses rows of another width: for any of these (an ``ArrowInvalid``, or a NaN that is not an empty
-    cell) the caller takes the general path, which gives the same numbers and the precise messages.
+    The fast path for a table with a one-character delimiter. The data rows are cut into pieces of whole
+    lines as they arrive (``_line_chunks``, so a streamed body is parsed while it comes in) and the pieces
+    are parsed by ``_PARSE_THREADS`` threads at once (``_ChunkParser``), each into its rows of one array
+    sized from the body's length and the head's line lengths (grown if short). The reader does no comment
+    lines, whitespace runs or NaN literals and refuses rows of another width: for any of these the caller
+    takes the general path, which gives the same numbers and the precise messages.
     """
-    import pyarrow as pa
-    import pyarrow.csv as pc
-
     if layout.delimiter is None or layout.n_columns == 0:
         return None
     head = source.head()
@@ -346,38 +415,46 @@ def _arrow_numbers(source: _Source, head_text: str, layout: Layout) -> np.ndarra
     data_lines = _LINE_END.split(head_text)[layout.skip : -1]
     per_row = max(1.0, sum(len(x) + 1 for x in data_lines) / max(1, len(data_lines)))
     total = (source.size_hint or len(head)) - offset
-    capacity = int(total / per_row * 1.02) + 1024
-    names = [str(i) for i in range(layout.n_columns)]
-    try:
-        reader = pc.open_csv(
-            source.stream_from(offset),
-            read_options=pc.ReadOptions(column_names=names, use_threads=True, block_size=1 << 20),
-            parse_options=pc.ParseOptions(
-                delimiter=layout.delimiter, quote_char='"', ignore_empty_lines=True
-            ),
-            convert_options=pc.ConvertOptions(
-                column_types=dict.fromkeys(names, pa.float64()),
-                null_values=[""],
-                strings_can_be_null=False,
-                decimal_point=layout.decimal,
-            ),
-        )
-        out = np.empty((layout.n_columns, capacity))
-        rows = 0
-        for batch in reader:
-            k = batch.num_rows
-            if rows + k > out.shape[1]:
-                grown = np.empty((layout.n_columns, max(rows + k, int(out.shape[1] * 1.25))))
-                grown[:, :rows] = out[:, :rows]
-                out = grown
-            for j, column in enumerate(batch.columns):
-                target = out[j, rows : rows + k]
-                target[...] = column.to_numpy(zero_copy_only=False)
-                if np.count_nonzero(np.isnan(target)) != column.null_count:
-                    return None  # a NaN literal: the general path says what it is
-            rows += k
-    except pa.ArrowInvalid:
-        return None
+    out = np.empty((layout.n_columns, int(total / per_row * 1.02) + 1024))
+    rows = 0
+
+    def place(columns: list[np.ndarray] | None) -> bool:
+        nonlocal out, rows
+        if columns is None:
+            return False
+        k = len(columns[0]) if columns else 0
+        if rows + k > out.shape[1]:
+            grown = np.empty((layout.n_columns, max(rows + k, int(out.shape[1] * 1.25))))
+            grown[:, :rows] = out[:, :rows]
+            out = grown
+        for j, values in enumerate(columns):
+            out[j, rows : rows + k] = values
+        rows += k
+        return True
+
+    parse = _ChunkParser(layout)
+    spare: list[bytearray] = []
+    pending: deque[tuple[memoryview, Future[list[np.ndarray] | None]]] = deque()
+
+    def place_first() -> bool:
+        chunk, future = pending.popleft()
+        placed = place(future.result())
+        spare.append(chunk.obj)  # type: ignore[arg-type]
+        return placed
+
+    with ThreadPoolExecutor(_PARSE_THREADS, thread_name_prefix="sysid-csv") as pool:
+        try:
+            for chunk in _line_chunks(source.stream_from(offset), _CHUNK_BYTES, spare):
+                pending.append((chunk, pool.submit(parse, chunk)))
+                while pending and (len(pending) > _PARSE_THREADS or pending[0][1].done()):
+                    if not place_first():
+                        return None
+            while pending:
+                if not place_first():
+                    return None
+        finally:
+            for _, future in pending:
+                future.cancel()
     return out[:, :rows]
 
 
