@@ -54,7 +54,7 @@ import threading
 import time
 import uuid
 import zipfile
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,6 +68,7 @@ from service.index import Key, ListingIndex
 from service.jobs import TERMINAL
 
 OUTCOME = "outcome.zip"
+Buffer = bytes | bytearray | memoryview
 _ZIP_HEAD = 16384  # what load_job reads of a bundle to find its first member, the job document
 # temporary names in a job's directory: unique per process (pid), host (token) and write (counter)
 _TMP_TOKEN = uuid.uuid4().hex[:8]
@@ -140,20 +141,36 @@ def atomic_write_json(path: Path, value: Any, *, fsync: bool = True) -> None:
     atomic_write_bytes(path, json.dumps(value, allow_nan=False, separators=(",", ":")).encode(), fsync=fsync)
 
 
-def write_npz(f: Any, arrays: Mapping[str, np.ndarray]) -> None:
-    """Write ``arrays`` as float64 to the binary file ``f`` as ``np.savez`` does (an uncompressed zip of
-    ``.npy`` members that ``np.load`` reads), from each array's own memory.
+def npz_members(arrays: Mapping[str, np.ndarray]) -> list[tuple[str, list[Buffer]]]:
+    """The members of ``np.savez``'s file of ``arrays`` as float64: ``<key>.npy``, each its ``.npy``
+    header and the array's own memory (no copy of a contiguous float64 array)."""
+    members: list[tuple[str, list[Buffer]]] = []
+    for key, a in arrays.items():
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        head = io.BytesIO()
+        np.lib.format.write_array_header_1_0(head, np.lib.format.header_data_from_array_1_0(a))
+        members.append((key + ".npy", [head.getvalue(), memoryview(a).cast("B")]))
+    return members
 
-    ``np.savez`` writes through ``tobytes()`` copies of 16 MiB blocks (plus the iterator's buffer): for a
-    large record that is a transient copy as big as a channel; here each member is written from the
-    array's buffer.
+
+def write_npz(fd: int, arrays: Mapping[str, np.ndarray]) -> None:
+    """Write ``arrays`` as float64 to the file descriptor ``fd`` as ``np.savez`` does (an uncompressed
+    zip of ``.npy`` members that ``np.load`` reads), from each array's own memory.
+
+    ``np.savez`` writes through ``tobytes()`` copies of 16 MiB blocks and ``zipfile``'s CRC-32; here the
+    zip is :func:`stored_zip`'s (ISA-L's CRC-32) written with ``writev`` from the arrays' buffers, and
+    by ``zipfile`` beyond the plain zip format's 4 GiB.
     """
-    with zipfile.ZipFile(f, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
-        for key, a in arrays.items():
-            a = np.ascontiguousarray(a, dtype=np.float64)
-            with zf.open(key + ".npy", mode="w", force_zip64=True) as member:
-                np.lib.format.write_array_header_1_0(member, np.lib.format.header_data_from_array_1_0(a))
-                member.write(memoryview(a).cast("B"))
+    members = npz_members(arrays)
+    buffers = stored_zip(members)
+    if buffers is not None:
+        _write_all(fd, buffers)
+        return
+    with open(fd, "wb", closefd=False) as f, zipfile.ZipFile(f, "w", allowZip64=True) as z:
+        for name, parts in members:
+            with z.open(name, mode="w", force_zip64=True) as member:
+                for part in parts:
+                    member.write(part)
 
 
 def read_json(path: Path) -> Any:
@@ -245,26 +262,33 @@ def _dos_time(t: float) -> tuple[int, int]:
     return (sec // 2) | (mi << 5) | (h << 11), d | (mo << 5) | ((max(y, 1980) - 1980) << 9)
 
 
-def stored_zip(members: list[tuple[str, bytes]], when: float | None = None) -> list[bytes] | None:
-    """An uncompressed zip of ``members`` ((name, bytes) pairs, in order) as a list of buffers whose
-    concatenation is the file (the data buffers themselves, not copies); ``None`` if it would need the
-    zip64 records (about 4 GiB and more: write it with ``zipfile``).
+def stored_zip(
+    members: Sequence[tuple[str, Buffer | list[Buffer]]], when: float | None = None
+) -> list[Buffer] | None:
+    """An uncompressed zip of ``members`` ((name, data) pairs, in order; a member's data is one buffer or
+    a list of buffers that follow each other) as a list of buffers whose concatenation is the file (the
+    data buffers themselves, not copies); ``None`` if it would need the zip64 records (about 4 GiB and
+    more: write it with ``zipfile``).
 
     The same format ``zipfile`` writes with ``ZIP_STORED`` (sizes and CRC-32 in the local headers, no
     data descriptors), without its per-member file writes.
     """
     dos_time, dos_date = _dos_time(time.time() if when is None else when)
-    parts: list[bytes] = []
+    parts: list[Buffer] = []
     central: list[bytes] = []
     offset = 0
     for name, data in members:
         raw = name.encode()
         flags = 0 if raw.isascii() else 0x800  # UTF-8 names are flagged
-        size, crc = len(data), crc32(data)
+        pieces = data if isinstance(data, list) else [data]
+        size, crc = 0, 0
+        for piece in pieces:
+            size += memoryview(piece).nbytes
+            crc = crc32(piece, crc)
         if offset + size >= _ZIP64_LIMIT:
             return None
         parts += [_LOCAL.pack(0x04034B50, 20, flags, 0, dos_time, dos_date, crc, size, size, len(raw), 0),
-                  raw, data]
+                  raw, *pieces]
         central.append(_CENTRAL.pack(0x02014B50, 20, 20, flags, 0, dos_time, dos_date, crc, size, size,
                                      len(raw), 0, 0, 0, 0, 0o600 << 16, offset) + raw)
         offset += _LOCAL.size + len(raw) + size
@@ -275,11 +299,11 @@ def stored_zip(members: list[tuple[str, bytes]], when: float | None = None) -> l
                                          offset, 0)]
 
 
-def _write_all(fd: int, buffers: list[bytes]) -> int:
+def _write_all(fd: int, buffers: list[Buffer]) -> int:
     """Write ``buffers`` to ``fd`` in order with as few ``writev`` calls as the system allows; returns
     the bytes written."""
     total = 0
-    views = [memoryview(b) for b in buffers if len(b)]
+    views = [memoryview(b).cast("B") for b in buffers if memoryview(b).nbytes]
     limit = os.sysconf("SC_IOV_MAX") if hasattr(os, "sysconf") else 1024
     while views:
         n = os.writev(fd, views[:limit])
@@ -386,10 +410,12 @@ class Storage:
             raise FileExistsError(record_id)
         tmp = Path(self._new_scratch_dir())
         try:
-            with open(tmp / "data.npz", "wb") as f:
-                write_npz(f, {f"c{i}": a for i, a in enumerate(arrays)})
-                f.flush()
-                os.fsync(f.fileno())
+            fd = os.open(tmp / "data.npz", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            try:
+                write_npz(fd, {f"c{i}": a for i, a in enumerate(arrays)})
+                os.fsync(fd)
+            finally:
+                os.close(fd)
             atomic_write_json(tmp / "summary.json", summary)
             os.rename(tmp, final)  # fails if final appeared meanwhile: ids are never reused
             _fsync_dir(final.parent)

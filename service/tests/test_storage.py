@@ -231,3 +231,30 @@ def test_two_storage_objects_of_one_process_exclude_each_other(tmp_path):
     for t in threads:
         t.join()
     assert a.load_job("job_1")["count"] == 400
+
+
+@pytest.mark.parametrize("by_zipfile", [False, True])
+def test_a_record_npz_reads_back_with_np_load_bit_for_bit(tmp_path, monkeypatch, by_zipfile):
+    """``write_npz`` from the arrays' memory (``stored_zip``), and by ``zipfile`` where the plain zip
+    format would overflow, gives what ``np.load`` reads: float64 members in order, strided and integer
+    input included."""
+    import zipfile
+
+    from service import storage
+
+    if by_zipfile:
+        monkeypatch.setattr(storage, "stored_zip", lambda members, when=None: None)
+    rng = np.random.default_rng(3)
+    arrays = {"c0": rng.standard_normal(70_001), "c1": np.arange(9)[::2], "c2": np.empty(0)}
+    fd = os.open(tmp_path / "data.npz", os.O_WRONLY | os.O_CREAT | os.O_EXCL)
+    try:
+        storage.write_npz(fd, arrays)
+    finally:
+        os.close(fd)
+    with zipfile.ZipFile(tmp_path / "data.npz") as z:
+        assert z.testzip() is None
+    with np.load(tmp_path / "data.npz", allow_pickle=False) as z:
+        assert list(z.keys()) == list(arrays)
+        for key, a in arrays.items():
+            assert z[key].dtype == np.float64
+            np.testing.assert_array_equal(z[key], a)
