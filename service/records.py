@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from service.ingest import Record, channel_stats
+from service.ingest import RawRecord, Record, channel_stats
 from service.jobs import now_iso
-from service.storage import Storage
+from service.storage import RecordData, Storage
 
 
 def new_record_id() -> str:
@@ -39,18 +39,23 @@ def new_summary(record_id: str, rec: Record) -> dict[str, Any]:
     }
 
 
-def save_new_record(storage: Storage, rec: Record) -> dict[str, Any]:
+def stored_arrays(rec: Record | RawRecord) -> list[np.ndarray]:
+    """The arrays a record's ``data.npz`` holds: the channels in order, then the uploaded time vector
+    when there is one (``time_stored``), so a download gives back those times and not ``t0 + k dt``
+    with new rounding."""
+    return [*rec.channels.values(), *([] if rec.time is None else [rec.time])]
+
+
+def save_new_record(storage: Storage, rec: Record, data: RecordData | None = None) -> dict[str, Any]:
     """Store ``rec`` under a new id; returns its summary.
 
-    The uploaded time vector, when there was one, is stored after the channels (``time_stored``), so
-    a download gives back those times and not ``t0 + k dt`` with new rounding.
+    ``data`` is its data already being written (``Storage.write_record_data`` on the parsed arrays
+    before the checks), used if the checks left those arrays as they were.
     """
     summary = new_summary(new_record_id(), rec)
-    arrays = list(rec.channels.values())
     if rec.time is not None:
         summary["time_stored"] = True
-        arrays.append(rec.time)
-    storage.save_record(summary["id"], summary, arrays)
+    storage.save_record(summary["id"], summary, stored_arrays(rec), data)
     return summary
 
 

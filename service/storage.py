@@ -372,6 +372,49 @@ class JobOutputs:
     artifacts: Mapping[str, bytes] = field(default_factory=dict)
 
 
+
+def _on_new_thread(fn: Callable[..., Any], *args: Any) -> Future:
+    """``fn(*args)`` on a new thread of its own; its outcome in the returned future."""
+    future: Future = Future()
+
+    def run() -> None:
+        try:
+            future.set_result(fn(*args))
+        except BaseException as exc:  # noqa: BLE001 - handed to whoever waits on the future
+            future.set_exception(exc)
+
+    threading.Thread(target=run, name="sysid-record-data", daemon=True).start()
+    return future
+
+
+def _write_record_data(scratch: Path, arrays: list[np.ndarray]) -> None:
+    """``scratch/data.npz`` with ``arrays`` as ``c0, c1, ...``, fsynced."""
+    fd = os.open(scratch / "data.npz", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        write_npz(fd, {f"c{i}": a for i, a in enumerate(arrays)})
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@dataclass(frozen=True)
+class RecordData:
+    """A new record's ``data.npz`` being written in a scratch directory (``Storage.write_record_data``)."""
+
+    arrays: list[np.ndarray]
+    scratch: Path
+    written: Future
+
+    def holds(self, arrays: list[np.ndarray]) -> bool:
+        """Whether this is the data of exactly ``arrays`` (the same array objects, in order)."""
+        same = len(arrays) == len(self.arrays)
+        return same and all(a is b for a, b in zip(arrays, self.arrays, strict=True))
+
+    def discard(self) -> None:
+        """Remove the scratch directory once the write is over (now, or on the writing thread); nothing
+        if the record was installed from it."""
+        self.written.add_done_callback(lambda _: shutil.rmtree(self.scratch, ignore_errors=True))
+
 class Storage:
     """Records, jobs and job outputs in a directory tree (see the module docstring)."""
 
@@ -403,19 +446,41 @@ class Storage:
     def record_dir(self, record_id: str) -> Path:
         return self.root / "records" / record_id
 
-    def save_record(self, record_id: str, summary: dict[str, Any], arrays: list[np.ndarray]) -> None:
-        """Store a record: summary JSON + one float64 array per channel, installed in one rename."""
+    def write_record_data(self, arrays: list[np.ndarray]) -> RecordData:
+        """Start writing a new record's ``data.npz`` (and its fsync) on another thread, in a scratch
+        directory, while the caller finishes the record; :meth:`save_record` with the same arrays
+        installs it.
+
+        An upload calls this as soon as its arrays are parsed: the write and the fsync (tens of ms for
+        a large record) then run while the checks and the summary's statistics are computed.
+        """
+        scratch = Path(self._new_scratch_dir())
+        return RecordData(arrays, scratch, _on_new_thread(_write_record_data, scratch, arrays))
+
+    def save_record(
+        self,
+        record_id: str,
+        summary: dict[str, Any],
+        arrays: list[np.ndarray],
+        data: RecordData | None = None,
+    ) -> None:
+        """Store a record: summary JSON + one float64 array per channel, installed in one rename.
+
+        ``data`` is the record's data already being written (:meth:`write_record_data`); it is used if
+        it holds these very arrays, else discarded.
+        """
         final = self.record_dir(record_id)
         if final.exists():
             raise FileExistsError(record_id)
-        tmp = Path(self._new_scratch_dir())
+        if data is not None and not data.holds(arrays):
+            data.discard()
+            data = None
+        tmp = Path(self._new_scratch_dir()) if data is None else data.scratch
         try:
-            fd = os.open(tmp / "data.npz", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-            try:
-                write_npz(fd, {f"c{i}": a for i, a in enumerate(arrays)})
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+            if data is None:
+                _write_record_data(tmp, arrays)
+            else:
+                data.written.result()
             atomic_write_json(tmp / "summary.json", summary)
             os.rename(tmp, final)  # fails if final appeared meanwhile: ids are never reused
             _fsync_dir(final.parent)

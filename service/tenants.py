@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from service.storage import NotFound, Storage, atomic_write_json, read_json
+from service.storage import NotFound, RecordData, Storage, atomic_write_json, read_json
 
 log = logging.getLogger("sysid.tenants")
 
@@ -316,8 +316,17 @@ class TenantStorage:
         self.record_summary(record_id)
         return self.base.record_arrays(record_id)
 
-    def save_record(self, record_id: str, summary: dict[str, Any], arrays: list[np.ndarray]) -> None:
-        self.base.save_record(record_id, {**summary, "tenant": self.tenant}, arrays)
+    def write_record_data(self, arrays: list[np.ndarray]) -> RecordData:
+        return self.base.write_record_data(arrays)
+
+    def save_record(
+        self,
+        record_id: str,
+        summary: dict[str, Any],
+        arrays: list[np.ndarray],
+        data: RecordData | None = None,
+    ) -> None:
+        self.base.save_record(record_id, {**summary, "tenant": self.tenant}, arrays, data)
 
     def list_records(self) -> list[dict[str, Any]]:
         return [s for s in self.base.list_records() if self.principal.sees(s.get("tenant"))]

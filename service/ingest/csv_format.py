@@ -19,6 +19,7 @@ import csv
 import io
 import re
 import tempfile
+import threading
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -511,8 +512,11 @@ def parse_csv_stream(feed: BodyFeed, spool_dir: str | None = None, **options: An
     body is never held whole in memory (only spooled to a temporary file in ``spool_dir``, read back if
     the general path must run: other dialects, other encodings, error messages that name a line).
     """
-    with tempfile.TemporaryFile(dir=spool_dir) as spool:
+    spool = tempfile.TemporaryFile(dir=spool_dir)  # noqa: SIM115 - closed below
+    try:
         return _parse_table(_StreamedSource(TeeReader(feed, spool), spool, feed.size), **options)
+    finally:  # freeing a large spool's pages takes milliseconds: not on the upload's path
+        threading.Thread(target=spool.close, name="sysid-spool-close", daemon=True).start()
 
 
 def _parse_table(

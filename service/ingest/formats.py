@@ -204,13 +204,15 @@ def parse_stream(
     options: IngestOptions,
     limits: Limits | None = None,
     spool_dir: str | None = None,
+    on_parsed: Callable[[RawRecord], object] | None = None,
 ) -> Record:
     """``parse_record`` on a body that is still arriving through ``feed`` (run in a thread).
 
     The format is found from the content type and the first bytes. Tables are parsed while the body
     arrives (``parse_csv_stream``); JSON is spooled to a file and read from there in passes that never
     hold the whole text (``parse_json_file``); MCAP is spooled too and read from the file record by record
-    (``parse_mcap``); the other formats read it whole first.
+    (``parse_mcap``); the other formats read it whole first. ``on_parsed`` is called with a table's or
+    JSON record's parsed arrays before the checks (``finalize``): the upload starts storing them then.
 
     Raises
     ------
@@ -243,6 +245,8 @@ def parse_stream(
             return parse_record(fmt, feed.read_all(), options, limits)
         if options.resample not in (None, "linear"):
             raise IngestError(f"resample={options.resample!r}: the only method is 'linear'")
+        if on_parsed is not None:
+            on_parsed(raw)
         return finalize(raw, resample=options.resample, limits=limits)
     finally:
         feed.reader_done()

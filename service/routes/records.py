@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Annotated, Any, Literal
 
@@ -15,7 +16,7 @@ from fastapi.responses import JSONResponse, StreamingResponse
 from service import pagination
 from service.csv_export import csv_chunks, csv_header
 from service.dependencies import SettingsDep, StorageDep
-from service.ingest import IngestError, Limits, Record
+from service.ingest import IngestError, Limits, RawRecord, Record
 from service.ingest.formats import (
     IngestOptions,
     RecordFormat,
@@ -27,10 +28,10 @@ from service.ingest.formats import (
 )
 from service.ingest.stream import BodyFeed
 from service.problems import TYPE_BASE, ProblemError
-from service.records import public_summary, record_time, save_new_record
+from service.records import public_summary, record_time, save_new_record, stored_arrays
 from service.routes.body import JSONBodyRoute, read_body_into, replayed, stream_body_to, upload_slot
 from service.schemas import RecordPage, RecordSummary
-from service.storage import NotFound
+from service.storage import NotFound, RecordData
 
 router = APIRouter(prefix="/v1/records", tags=["records"], route_class=JSONBodyRoute)
 
@@ -132,18 +133,25 @@ def _unsupported(what: str) -> ProblemError:
     )
 
 
-async def _stream_upload(request: Request, ctype: str, options: IngestOptions, limits: Limits) -> Record:
+async def _stream_upload(
+    request: Request,
+    ctype: str,
+    options: IngestOptions,
+    limits: Limits,
+    on_parsed: Callable[[RawRecord], object] | None = None,
+) -> Record:
     """Parse a raw upload in a thread while its body arrives (413 past ``SYSID_MAX_UPLOAD_BYTES``).
 
     The parser reads what the event loop receives through a ``BodyFeed`` (tables are parsed as the bytes
     come in); a body the parser refuses early is still read to its end, so the client gets the answer.
+    ``on_parsed`` gets the parsed arrays before the checks (``parse_stream``).
     """
     settings = request.app.state.settings
     declared = request.headers.get("content-length")
     feed = BodyFeed(int(declared) if declared and declared.isdigit() else None)
     spool_dir = str(request.app.state.storage.root / "tmp")
     work = asyncio.get_running_loop().run_in_executor(
-        None, parse_stream, ctype, feed, options, limits, spool_dir
+        None, parse_stream, ctype, feed, options, limits, spool_dir, on_parsed
     )
     try:
         await stream_body_to(request, feed, settings.max_upload_bytes, "SYSID_MAX_UPLOAD_BYTES")
@@ -254,6 +262,11 @@ async def upload_record(
             settings.max_metadata_bytes,
             settings.max_metadata_depth,
         )
+        written: list[RecordData] = []  # the data.npz begun as soon as the arrays are parsed
+
+        def write_early(raw: RawRecord) -> None:
+            written.append(storage.write_record_data(stored_arrays(raw)))
+
         try:
             if ctype == "multipart/form-data":
                 up = await _read_upload(request, settings.max_upload_bytes)
@@ -261,7 +274,8 @@ async def upload_record(
                 rec = await run_in_threadpool(parse_record, up.format, up.data, options, limits)
                 del up
             else:
-                rec = await _stream_upload(request, ctype, options, limits)
+                rec = await _stream_upload(request, ctype, options, limits, write_early)
+            summary = await run_in_threadpool(save_new_record, storage, rec, *written)
         except IngestError as exc:
             raise ProblemError(
                 exc.status,
@@ -270,7 +284,9 @@ async def upload_record(
                 type_=TYPE_BASE + "invalid-record",
                 errors=exc.errors or None,
             ) from None
-        summary = await run_in_threadpool(save_new_record, storage, rec)
+        finally:
+            for data in written:
+                data.discard()
     return JSONResponse(
         public_summary(summary), status_code=201, headers={"Location": f"/v1/records/{summary['id']}"}
     )
