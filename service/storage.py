@@ -62,7 +62,7 @@ from typing import Any
 
 import numpy as np
 import orjson
-from isal.isal_zlib import crc32  # zlib's CRC-32, ~4x as fast (ISA-L)
+from isal.isal_zlib import crc32, crc32_combine  # zlib's CRC-32, ~4x as fast (ISA-L)
 
 from service.index import Key, ListingIndex
 from service.jobs import TERMINAL
@@ -415,6 +415,113 @@ class RecordData:
         if the record was installed from it."""
         self.written.add_done_callback(lambda _: shutil.rmtree(self.scratch, ignore_errors=True))
 
+
+class ColumnFile:
+    """A new record's ``data.npz`` written column by column while a table is parsed.
+
+    Column ``j``'s samples go to a region of their own at ``j * stride`` (room for ``capacity`` samples
+    after 256 bytes for its zip and ``.npy`` headers) as the parser appends rows, and a thread
+    ``fdatasync``s what was written every few MiB, so the disk takes the data while the parse runs.
+    :meth:`finish` then writes the headers of the columns in the record's order (``c0``, ``c1``, ...),
+    the zip's central directory after the last region, and fsyncs the rest: the file is the ``np.savez``
+    layout, with unwritten gaps (holes) between the members where a region was not filled.
+    """
+
+    HEAD = 256  # bytes before a region's samples: its zip local header (128) and .npy header (128)
+    SYNC_BYTES = 8 << 20  # written bytes between background fdatasyncs
+
+    def __init__(self, scratch: Path, n_columns: int, capacity: int) -> None:
+        self.scratch = scratch
+        self.n_columns = n_columns
+        self.capacity = capacity
+        self.stride = -(-(self.HEAD + 8 * capacity) // 4096) * 4096
+        self.rows = 0
+        self.broken = False  # more rows than capacity, or rows that are not float64: not used
+        self._crc = [0] * n_columns
+        self._unsynced = 0
+        self._sync: Future | None = None
+        self._fd: int | None = os.open(scratch / "data.npz", os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+
+    def append(self, columns: list[np.ndarray]) -> None:
+        """Add the next rows: one float64 array per column, all of one length."""
+        k = len(columns[0]) if columns else 0
+        if self.broken or self._fd is None or self.rows + k > self.capacity or len(columns) != self.n_columns:
+            self.broken = True
+            return
+        for j, values in enumerate(columns):
+            if values.dtype != np.float64 or not values.flags.c_contiguous:
+                self.broken = True
+                return
+            data = memoryview(values).cast("B")
+            os.pwrite(self._fd, data, j * self.stride + self.HEAD + 8 * self.rows)
+            self._crc[j] = crc32(data, self._crc[j])
+        self.rows += k
+        self._unsynced += 8 * k * self.n_columns
+        if self._unsynced >= self.SYNC_BYTES and (self._sync is None or self._sync.done()):
+            self._sync = _on_new_thread(os.fdatasync, self._fd)
+            self._unsynced = 0
+
+    def fits(self, order: list[int], n_rows: int) -> bool:
+        """Whether the file can hold the record whose arrays are columns ``order`` of ``n_rows`` rows: it
+        has them all, and every column is one of the record's (no region left without a member)."""
+        complete = not self.broken and self._fd is not None and self.rows == n_rows
+        return complete and sorted(order) == list(range(self.n_columns))
+
+    def finish(self, order: list[int]) -> None:
+        """Make the file the ``.npz`` of columns ``order`` as ``c0, c1, ...`` and fsync it (then closed)."""
+        assert self._fd is not None and self.fits(order, self.rows)
+        fd, self._fd = self._fd, None
+        try:
+            if self._sync is not None:
+                self._sync.result()
+            dos_time, dos_date = _dos_time(time.time())
+            n = 8 * self.rows
+            central = []
+            for i, j in enumerate(order):
+                name = f"c{i}.npy".encode()
+                head = io.BytesIO()
+                np.lib.format.write_array_header_1_0(
+                    head, {"descr": "<f8", "fortran_order": False, "shape": (self.rows,)}
+                )
+                npy = head.getvalue()
+                pad = 128 - _LOCAL.size - len(name) - 4
+                if len(npy) != 128 or pad < 0:
+                    raise ValueError("a column's headers do not fit their room")
+                size = 128 + n
+                crc = crc32_combine(crc32(npy), self._crc[j], n)
+                local = _LOCAL.pack(
+                    0x04034B50, 20, 0, 0, dos_time, dos_date, crc, size, size, len(name), pad + 4
+                )
+                extra = struct.pack("<HH", 0x7061, pad) + bytes(pad)  # an unknown id: readers skip it
+                os.pwrite(fd, local + name + extra + npy, j * self.stride)
+                central.append(
+                    _CENTRAL.pack(0x02014B50, 20, 20, 0, 0, dos_time, dos_date, crc, size, size, len(name),
+                                  pad + 4, 0, 0, 0, 0o600 << 16, j * self.stride)
+                    + name + extra
+                )
+            directory = b"".join(central)
+            at = (self.n_columns - 1) * self.stride + self.HEAD + n
+            end = _END.pack(0x06054B50, 0, 0, len(order), len(order), len(directory), at, 0)
+            os.pwrite(fd, directory + end, at)
+            os.ftruncate(fd, at + len(directory) + len(end))
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+    def discard(self) -> None:
+        """Close and remove the file (once a background fdatasync is over); nothing after :meth:`finish`."""
+        fd, self._fd = self._fd, None
+
+        def remove(_: object = None) -> None:
+            if fd is not None:
+                os.close(fd)
+            shutil.rmtree(self.scratch, ignore_errors=True)
+
+        if self._sync is not None and not self._sync.done():
+            self._sync.add_done_callback(remove)
+        elif fd is not None:
+            remove()
+
 class Storage:
     """Records, jobs and job outputs in a directory tree (see the module docstring)."""
 
@@ -456,6 +563,23 @@ class Storage:
         """
         scratch = Path(self._new_scratch_dir())
         return RecordData(arrays, scratch, _on_new_thread(_write_record_data, scratch, arrays))
+
+    def new_column_file(self, n_columns: int, capacity: int) -> ColumnFile | None:
+        """A :class:`ColumnFile` for a table of ``n_columns`` columns and up to ``capacity`` rows in a new
+        scratch directory; None if it would need the zip64 records (about 4 GiB and more)."""
+        if n_columns * (ColumnFile.HEAD + 8 * capacity + 4096) >= _ZIP64_LIMIT:
+            return None
+        return ColumnFile(Path(self._new_scratch_dir()), n_columns, capacity)
+
+    def column_record_data(
+        self, columns: ColumnFile, order: list[int], arrays: list[np.ndarray]
+    ) -> RecordData | None:
+        """The record data of ``arrays`` (columns ``order`` of the table written to ``columns``), its
+        headers and fsync begun on another thread; None if the file cannot hold them
+        (:meth:`ColumnFile.fits`)."""
+        if not columns.fits(order, len(arrays[0]) if arrays else -1):
+            return None
+        return RecordData(arrays, columns.scratch, _on_new_thread(columns.finish, order))
 
     def save_record(
         self,

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from service.storage import NotFound, RecordData, Storage, atomic_write_json, read_json
+from service.storage import ColumnFile, NotFound, RecordData, Storage, atomic_write_json, read_json
 
 log = logging.getLogger("sysid.tenants")
 
@@ -318,6 +318,14 @@ class TenantStorage:
 
     def write_record_data(self, arrays: list[np.ndarray]) -> RecordData:
         return self.base.write_record_data(arrays)
+
+    def new_column_file(self, n_columns: int, capacity: int) -> ColumnFile | None:
+        return self.base.new_column_file(n_columns, capacity)
+
+    def column_record_data(
+        self, columns: ColumnFile, order: list[int], arrays: list[np.ndarray]
+    ) -> RecordData | None:
+        return self.base.column_record_data(columns, order, arrays)
 
     def save_record(
         self,

@@ -82,6 +82,8 @@ class RawRecord:
     source_format: str = "json"
     resampled: bool = False  # the parser already put the channels on a uniform grid (resample=linear)
     first_data_line: int = 2  # tables: the file line of the first data row (for messages)
+    # tables read by the fast path: the table column of each channel, then of the time column if any
+    table_columns: list[int] | None = None
 
 
 @dataclass

@@ -21,10 +21,10 @@ import re
 import tempfile
 import threading
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Protocol
 
 import numpy as np
 
@@ -166,6 +166,15 @@ def sniff(sample: str) -> Layout:
     short = next(((line, w) for line, w in rows if w < widest), None)
     n_columns = max(len(cells), widest)
     return Layout(delimiter, decimal, comment or "#", skip, header, n_columns, short)
+
+
+class ColumnSink(Protocol):
+    """Where the fast path also writes a table's rows as it parses them (``ColumnFile`` of the storage)."""
+
+    def append(self, columns: list[np.ndarray]) -> None: ...
+
+
+ColumnSinks = Callable[[int, int], ColumnSink | None]  # (columns, capacity in rows) -> a sink or None
 
 
 def _columns_error(lineno: int, what: str) -> IngestError:
@@ -397,7 +406,9 @@ def _line_chunks(stream: Any, size: int, spare: list[bytearray]) -> Iterator[mem
         yield memoryview(buf)[:cut]
 
 
-def _arrow_numbers(source: _Source, head_text: str, layout: Layout) -> np.ndarray | None:
+def _arrow_numbers(
+    source: _Source, head_text: str, layout: Layout, sinks: ColumnSinks | None = None
+) -> np.ndarray | None:
     """All data cells as ``_read_numbers`` gives them, read by pyarrow's CSV reader; None if it cannot.
 
     The fast path for a table with a one-character delimiter. The data rows are cut into pieces of whole
@@ -405,7 +416,8 @@ def _arrow_numbers(source: _Source, head_text: str, layout: Layout) -> np.ndarra
     are parsed by ``_PARSE_THREADS`` threads at once (``_ChunkParser``), each into its rows of one array
     sized from the body's length and the head's line lengths (grown if short). The reader does no comment
     lines, whitespace runs or NaN literals and refuses rows of another width: for any of these the caller
-    takes the general path, which gives the same numbers and the precise messages.
+    takes the general path, which gives the same numbers and the precise messages. The rows placed are
+    also appended to the sink that ``sinks`` gives for the array's shape, if any.
     """
     if layout.delimiter is None or layout.n_columns == 0:
         return None
@@ -417,6 +429,7 @@ def _arrow_numbers(source: _Source, head_text: str, layout: Layout) -> np.ndarra
     per_row = max(1.0, sum(len(x) + 1 for x in data_lines) / max(1, len(data_lines)))
     total = (source.size_hint or len(head)) - offset
     out = np.empty((layout.n_columns, int(total / per_row * 1.02) + 1024))
+    sink = sinks(*out.shape) if sinks is not None else None
     rows = 0
 
     def place(columns: list[np.ndarray] | None) -> bool:
@@ -430,6 +443,8 @@ def _arrow_numbers(source: _Source, head_text: str, layout: Layout) -> np.ndarra
             out = grown
         for j, values in enumerate(columns):
             out[j, rows : rows + k] = values
+        if sink is not None:
+            sink.append(columns)
         rows += k
         return True
 
@@ -505,22 +520,27 @@ def parse_csv(
     )
 
 
-def parse_csv_stream(feed: BodyFeed, spool_dir: str | None = None, **options: Any) -> RawRecord:
+def parse_csv_stream(
+    feed: BodyFeed, spool_dir: str | None = None, sinks: ColumnSinks | None = None, **options: Any
+) -> RawRecord:
     """Parse a table while its body arrives through ``feed`` (the options of ``parse_csv``).
 
     A UTF-8 table with a one-character delimiter is parsed block by block as the bytes come in, and the
     body is never held whole in memory (only spooled to a temporary file in ``spool_dir``, read back if
-    the general path must run: other dialects, other encodings, error messages that name a line).
+    the general path must run: other dialects, other encodings, error messages that name a line). The
+    rows it parses are also appended to the sink ``sinks`` gives (``_arrow_numbers``); the record then
+    says which table column each of its arrays is (``RawRecord.table_columns``).
     """
     spool = tempfile.TemporaryFile(dir=spool_dir)  # noqa: SIM115 - closed below
     try:
-        return _parse_table(_StreamedSource(TeeReader(feed, spool), spool, feed.size), **options)
+        return _parse_table(_StreamedSource(TeeReader(feed, spool), spool, feed.size), sinks, **options)
     finally:  # freeing a large spool's pages takes milliseconds: not on the upload's path
         threading.Thread(target=spool.close, name="sysid-spool-close", daemon=True).start()
 
 
 def _parse_table(
     source: _Source,
+    sinks: ColumnSinks | None = None,
     *,
     dt: float | None = None,
     t0: float | None = None,
@@ -551,7 +571,8 @@ def _parse_table(
     layout = sniff(sample.lstrip("\ufeff"))
     header = layout.header
     raw_names = header + [""] * (layout.n_columns - len(header)) if header else None
-    data = _arrow_numbers(source, sample, layout) if text is None else None
+    data = _arrow_numbers(source, sample, layout, sinks) if text is None else None
+    fast = data is not None
 
     def full_text() -> str:
         return text if text is not None else source.whole().decode("utf-8-sig", errors="replace")
@@ -636,6 +657,8 @@ def _parse_table(
                 f"the table has a time column ({time_name!r}) and ?dt= was given; give one of them"
             )
         time = np.ascontiguousarray(cols[time_name])
+    column_of = dict(zip(col_names, keep, strict=True))
+    stored = [*channels, *([time_name] if time is not None else [])]
     return RawRecord(
         channels=channels,
         dt=dt if dt is not None else (dt_from_file if time is None else None),
@@ -646,6 +669,7 @@ def _parse_table(
         metadata=metadata,
         source_format="csv",
         first_data_line=layout.skip + 1,
+        table_columns=[column_of[c] for c in stored] if fast else None,
     )
 
 

@@ -5,10 +5,13 @@ from __future__ import annotations
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from service.ingest import IngestError, Limits, RawRecord, Record, finalize
 from service.ingest.stream import BodyFeed
+
+if TYPE_CHECKING:
+    from service.ingest.csv_format import ColumnSinks
 
 
 @dataclass(frozen=True)
@@ -205,6 +208,7 @@ def parse_stream(
     limits: Limits | None = None,
     spool_dir: str | None = None,
     on_parsed: Callable[[RawRecord], object] | None = None,
+    column_sinks: ColumnSinks | None = None,
 ) -> Record:
     """``parse_record`` on a body that is still arriving through ``feed`` (run in a thread).
 
@@ -213,6 +217,7 @@ def parse_stream(
     hold the whole text (``parse_json_file``); MCAP is spooled too and read from the file record by record
     (``parse_mcap``); the other formats read it whole first. ``on_parsed`` is called with a table's or
     JSON record's parsed arrays before the checks (``finalize``): the upload starts storing them then.
+    ``column_sinks`` gives where a table's fast path also writes its rows (``parse_csv_stream``).
 
     Raises
     ------
@@ -230,7 +235,7 @@ def parse_stream(
         if fmt.name == "csv":
             from service.ingest.csv_format import parse_csv_stream
 
-            raw = parse_csv_stream(feed, spool_dir, **_table_options(options))
+            raw = parse_csv_stream(feed, spool_dir, column_sinks, **_table_options(options))
         elif fmt.name == "json":
             from service.ingest.json_format import parse_json_file
 

@@ -7,7 +7,7 @@ import contextlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -31,7 +31,10 @@ from service.problems import TYPE_BASE, ProblemError
 from service.records import public_summary, record_time, save_new_record, stored_arrays
 from service.routes.body import JSONBodyRoute, read_body_into, replayed, stream_body_to, upload_slot
 from service.schemas import RecordPage, RecordSummary
-from service.storage import NotFound, RecordData
+from service.storage import ColumnFile, NotFound, RecordData
+
+if TYPE_CHECKING:
+    from service.ingest.csv_format import ColumnSinks
 
 router = APIRouter(prefix="/v1/records", tags=["records"], route_class=JSONBodyRoute)
 
@@ -139,19 +142,21 @@ async def _stream_upload(
     options: IngestOptions,
     limits: Limits,
     on_parsed: Callable[[RawRecord], object] | None = None,
+    column_sinks: ColumnSinks | None = None,
 ) -> Record:
     """Parse a raw upload in a thread while its body arrives (413 past ``SYSID_MAX_UPLOAD_BYTES``).
 
     The parser reads what the event loop receives through a ``BodyFeed`` (tables are parsed as the bytes
     come in); a body the parser refuses early is still read to its end, so the client gets the answer.
-    ``on_parsed`` gets the parsed arrays before the checks (``parse_stream``).
+    ``on_parsed`` gets the parsed arrays before the checks, and a table's rows are also written where
+    ``column_sinks`` says (``parse_stream``).
     """
     settings = request.app.state.settings
     declared = request.headers.get("content-length")
     feed = BodyFeed(int(declared) if declared and declared.isdigit() else None)
     spool_dir = str(request.app.state.storage.root / "tmp")
     work = asyncio.get_running_loop().run_in_executor(
-        None, parse_stream, ctype, feed, options, limits, spool_dir, on_parsed
+        None, parse_stream, ctype, feed, options, limits, spool_dir, on_parsed, column_sinks
     )
     try:
         await stream_body_to(request, feed, settings.max_upload_bytes, "SYSID_MAX_UPLOAD_BYTES")
@@ -262,10 +267,21 @@ async def upload_record(
             settings.max_metadata_bytes,
             settings.max_metadata_depth,
         )
-        written: list[RecordData] = []  # the data.npz begun as soon as the arrays are parsed
+        # the record's data.npz: written while a table is parsed (a ColumnFile), or begun as soon as
+        # the arrays are parsed, so its write and fsync overlap the parse or the checks
+        column_files: list[ColumnFile] = []
+        written: list[RecordData] = []
+
+        def column_file(n_columns: int, capacity: int) -> ColumnFile | None:
+            column_files.extend(filter(None, [storage.new_column_file(n_columns, capacity)]))
+            return column_files[-1] if column_files else None
 
         def write_early(raw: RawRecord) -> None:
-            written.append(storage.write_record_data(stored_arrays(raw)))
+            arrays = stored_arrays(raw)
+            data = None
+            if column_files and raw.table_columns is not None:
+                data = storage.column_record_data(column_files[-1], raw.table_columns, arrays)
+            written.append(data or storage.write_record_data(arrays))
 
         try:
             if ctype == "multipart/form-data":
@@ -274,7 +290,7 @@ async def upload_record(
                 rec = await run_in_threadpool(parse_record, up.format, up.data, options, limits)
                 del up
             else:
-                rec = await _stream_upload(request, ctype, options, limits, write_early)
+                rec = await _stream_upload(request, ctype, options, limits, write_early, column_file)
             summary = await run_in_threadpool(save_new_record, storage, rec, *written)
         except IngestError as exc:
             raise ProblemError(
@@ -287,6 +303,8 @@ async def upload_record(
         finally:
             for data in written:
                 data.discard()
+            for columns in column_files:
+                columns.discard()
     return JSONResponse(
         public_summary(summary), status_code=201, headers={"Location": f"/v1/records/{summary['id']}"}
     )
