@@ -117,7 +117,10 @@ def test_mcap_time_source_publish_time(api):
     np.testing.assert_array_equal(_channels(api, s)["/rig/u"], u)
 
 
-def test_a_large_table_streamed_in_small_pieces_keeps_every_value(api):
+@pytest.mark.parametrize("declared", [False, True])
+def test_a_large_table_streamed_in_small_pieces_keeps_every_value(api, declared):
+    """Without a Content-Length (the array and the record's file grow past their first estimate) and
+    with one (the rows are written to the record's file as they are parsed, ``ColumnFile``)."""
     rng = np.random.default_rng(11)
     n = 120_000  # about 5 MB, under the stack's 8 MiB SYSID_MAX_UPLOAD_BYTES
     cols = {"time": np.arange(n) * 1e-3, "u": rng.standard_normal(n), "y": rng.standard_normal(n) * 1e-7}
@@ -129,7 +132,7 @@ def test_a_large_table_streamed_in_small_pieces_keeps_every_value(api):
         for i in range(0, len(body), 10_007):
             yield body[i : i + 10_007]
 
-    r = api.post("/v1/records", content=pieces(), headers={"content-type": "text/csv"})
+    r = api.post("/v1/records", content=body if declared else pieces(), headers={"content-type": "text/csv"})
     assert r.status_code == 201, r.text
     s = r.json()
     assert s["n_samples"] == n and s["dt"] == 0.001

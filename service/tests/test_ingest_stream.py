@@ -73,9 +73,59 @@ def _general(monkeypatch, body: bytes, **kw):
 
 
 @pytest.mark.parametrize("case", sorted(BODIES))
-def test_fast_path_gives_what_the_general_path_gives(monkeypatch, case):
+@pytest.mark.parametrize("piece", [None, 97, 1000])
+def test_fast_path_gives_what_the_general_path_gives(monkeypatch, case, piece):
+    """Whole, and cut into pieces of about ``piece`` bytes (ends of lines, CRLF and CR split between
+    pieces, pieces parsed on two threads)."""
     body = BODIES[case].encode()
-    assert _outcome(lambda: cf.parse_csv(body)) == _general(monkeypatch, body)
+    want = _general(monkeypatch, body)
+    if piece is not None:
+        monkeypatch.setattr(cf, "_CHUNK_BYTES", piece)
+    assert _outcome(lambda: cf.parse_csv(body)) == want
+
+
+class _Rows:
+    """A sink that keeps what the fast path appends."""
+
+    def __init__(self, n_columns: int, capacity: int) -> None:
+        self.shape = (n_columns, capacity)
+        self.pieces: list[list[np.ndarray]] = []
+
+    def append(self, columns: list[np.ndarray]) -> None:
+        self.pieces.append([c.copy() for c in columns])
+
+
+@pytest.mark.parametrize(
+    "case", ["header", "crlf_semicolon", "trailing_separator", "long", "long_comment_late"]
+)
+def test_a_streamed_table_appends_its_rows_to_the_sink_and_names_its_columns(monkeypatch, case):
+    monkeypatch.setattr(cf, "_CHUNK_BYTES", 4096)
+    sinks: list[_Rows] = []
+
+    def sink(n_columns: int, capacity: int) -> _Rows:
+        sinks.append(_Rows(n_columns, capacity))
+        return sinks[-1]
+
+    body = BODIES[case].encode()
+
+    async def run():
+        feed = BodyFeed(len(body))
+        loop = asyncio.get_running_loop()
+        work = loop.run_in_executor(None, lambda: cf.parse_csv_stream(feed, None, sink))
+        for i in range(0, len(body), 1000):
+            await feed.put(body[i : i + 1000])
+        feed.finish()
+        return await work
+
+    if case == "long_comment_late":  # the general path reads it: the sink's rows are not the record's
+        assert asyncio.run(run()).table_columns is None
+        return
+    raw = asyncio.run(run())
+    table = np.concatenate([np.vstack(p) for p in sinks[0].pieces if len(p[0])], axis=1)
+    stored = [*raw.channels.values(), *([] if raw.time is None else [raw.time])]
+    assert raw.table_columns is not None and len(raw.table_columns) == len(stored)
+    for j, array in zip(raw.table_columns, stored, strict=True):
+        np.testing.assert_array_equal(table[j], array)
 
 
 def test_the_fast_path_is_taken_for_plain_tables_and_not_for_the_others(monkeypatch):

@@ -258,3 +258,74 @@ def test_a_record_npz_reads_back_with_np_load_bit_for_bit(tmp_path, monkeypatch,
         for key, a in arrays.items():
             assert z[key].dtype == np.float64
             np.testing.assert_array_equal(z[key], a)
+
+
+def _table(n: int, n_columns: int = 4) -> np.ndarray:
+    return np.random.default_rng(n).standard_normal((n_columns, n))
+
+
+def test_a_column_file_written_as_rows_arrive_is_the_npz_of_the_records_columns(tmp_path, monkeypatch):
+    """Rows appended in uneven pieces (background fdatasyncs on the way), the members named in another
+    order than the table's, read back by ``np.load`` and ``zipfile``'s CRC check, installed as a record."""
+    import zipfile
+
+    from service.storage import ColumnFile
+
+    monkeypatch.setattr(ColumnFile, "SYNC_BYTES", 4096)
+    st = Storage(tmp_path)
+    table = _table(5000)
+    columns = st.new_column_file(4, 5200)
+    assert columns is not None
+    for a, b in [(0, 1), (1, 1700), (1700, 1700), (1700, 5000)]:
+        columns.append([np.ascontiguousarray(c[a:b]) for c in table])
+    order = [1, 2, 3, 0]  # the channels, then the time column (the table's first)
+    arrays = [table[j] for j in order]
+    data = st.column_record_data(columns, order, arrays)
+    assert data is not None and st.column_record_data(columns, order[:3], arrays[:3]) is None
+    st.save_record("rec_1", {"id": "rec_1", "channels": [{"name": k} for k in "uyw"]}, arrays, data)
+    path = st.record_dir("rec_1") / "data.npz"
+    with zipfile.ZipFile(path) as z:
+        assert z.testzip() is None and z.namelist() == ["c0.npy", "c1.npy", "c2.npy", "c3.npy"]
+    with np.load(path, allow_pickle=False) as z:
+        for i, j in enumerate(order):
+            np.testing.assert_array_equal(z[f"c{i}"], table[j])
+    assert list(st.record_arrays("rec_1")) == ["u", "y", "w"]
+    columns.discard()  # after the install: nothing to remove
+    assert path.exists() and not list((tmp_path / "tmp").iterdir())
+
+
+def test_a_column_file_that_cannot_hold_the_record_is_not_used_and_is_removed(tmp_path):
+    from service.storage import ColumnFile
+
+    st = Storage(tmp_path)
+    table = _table(300, 2)
+    over = st.new_column_file(2, 200)
+    over.append([table[0][:150].copy(), table[1][:150].copy()])
+    over.append([table[0][150:].copy(), table[1][150:].copy()])  # past the capacity
+    short = st.new_column_file(2, 400)
+    short.append([table[0][:100].copy(), table[1][:100].copy()])
+    ints = st.new_column_file(2, 400)
+    ints.append([np.arange(300), np.arange(300)])
+    cases = [(over, [0, 1], 300), (short, [0, 1], 300), (ints, [0, 1], 300), (short, [1], 100)]
+    for columns, order, n_rows in cases:  # past its capacity, fewer rows, not float64, a column left out
+        assert isinstance(columns, ColumnFile) and not columns.fits(order, n_rows)
+    assert short.fits([1, 0], 100)
+    for columns in (over, short, ints):
+        columns.discard()
+    assert not list((tmp_path / "tmp").iterdir())
+    assert st.new_column_file(4, 1 << 30) is None  # beyond the plain zip format's 4 GiB
+
+
+def test_record_data_begun_early_is_used_only_for_the_same_arrays(tmp_path):
+    st = Storage(tmp_path)
+    arrays = [np.arange(5.0), np.linspace(0, 1, 5)]
+    early = st.write_record_data(arrays)
+    changed = [arrays[0], arrays[1] * 2]  # the checks gave other arrays: the early write is dropped
+    st.save_record("rec_1", {"id": "rec_1", "channels": [{"name": "u"}, {"name": "y"}]}, changed, early)
+    np.testing.assert_array_equal(st.record_arrays("rec_1")["y"], changed[1])
+    same = st.write_record_data(arrays)
+    st.save_record("rec_2", {"id": "rec_2", "channels": [{"name": "u"}, {"name": "y"}]}, arrays, same)
+    np.testing.assert_array_equal(st.record_arrays("rec_2")["y"], arrays[1])
+    early.written.result()
+    time.sleep(0.05)  # the discarded scratch directory goes when its write is over
+    assert not list((tmp_path / "tmp").iterdir())
