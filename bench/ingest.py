@@ -2,7 +2,8 @@
 
 Starts its own broker (free port) and, per format, a fresh uvicorn on a temporary data directory, then
 uploads a record of ``--samples`` samples x 4 columns (10^6 by default; a time column and three channels)
-in each format, raw (twice; the faster is shown). For each it prints:
+in each format, raw (``--repeat`` times, 3 by default; the fastest is shown, and the baselines below are
+timed the same way). For each it prints:
 
 - the upload's wall time (request to 201: parse, checks, store);
 - the baseline measured in this process on the same bytes: ``pandas.read_csv`` and ``numpy.loadtxt`` for
@@ -18,6 +19,7 @@ in each format, raw (twice; the faster is shown). For each it prints:
   peak as a multiple of D, the decoded samples' bytes (samples x 4 x 8).
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/ingest.py [--samples 1000000] [--formats csv,json]
+        [--repeat 3]
 """
 
 from __future__ import annotations
@@ -170,11 +172,11 @@ FORMATS: dict[str, tuple[str, Callable[[dict[str, np.ndarray]], bytes], Baseline
 }
 
 
-def best_of(f: Callable[[], object], repeat: int = 2) -> float:
+def best_of(f: Callable[[], object], repeat: int) -> float:
     return timed(f, repeat)[0]
 
 
-def timed(f: Callable[[], object], repeat: int = 2) -> tuple[float, float]:
+def timed(f: Callable[[], object], repeat: int) -> tuple[float, float]:
     """(best wall seconds, CPU seconds of this process in that run) of ``repeat`` calls of ``f``."""
     best = (float("inf"), 0.0)
     for _ in range(repeat):
@@ -201,12 +203,12 @@ def reset_peak(pid: int) -> None:
     Path(f"/proc/{pid}/clear_refs").write_text("5")  # resets VmHWM to the current RSS (Linux >= 4.0)
 
 
-def service_parse(name: str, body: bytes) -> float:
+def service_parse(name: str, body: bytes, repeat: int) -> float:
     """Seconds the service's own parser and checks take on ``body`` in this process (no HTTP, no storage)."""
     from service.ingest.formats import BY_NAME, IngestOptions, parse_record
 
     data = bytearray(body)  # what the upload route hands the parser
-    return best_of(lambda: parse_record(BY_NAME[name], data, IngestOptions()))
+    return best_of(lambda: parse_record(BY_NAME[name], data, IngestOptions()), repeat)
 
 
 def _upload(conn: http.client.HTTPConnection, ctype: str, body: bytes) -> None:
@@ -218,9 +220,11 @@ def _upload(conn: http.client.HTTPConnection, ctype: str, body: bytes) -> None:
         raise RuntimeError(f"upload: {r.status} {answer[:300]!r}")
 
 
-def measure_upload(env: dict[str, str], ctype: str, small: bytes, body: bytes) -> tuple[float, float, int]:
-    """(best upload seconds of 2, the API's CPU seconds in that upload, peak RSS above the idle RSS in
-    KiB) on a fresh API process.
+def measure_upload(
+    env: dict[str, str], ctype: str, small: bytes, body: bytes, repeat: int
+) -> tuple[float, float, int]:
+    """(best upload seconds of ``repeat``, the API's CPU seconds in that upload, peak RSS above the idle
+    RSS in KiB during the first) on a fresh API process.
 
     A small upload of the same format first imports the format's libraries, so the peak is the upload's.
     The client is the standard library's (one ``sendall`` of the body): httpx, on the same cores, made a
@@ -234,7 +238,7 @@ def measure_upload(env: dict[str, str], ctype: str, small: bytes, body: bytes) -
         before = rss_kib(api.pid, "VmRSS")
         reset_peak(api.pid)
         times, peak = [], 0
-        for _ in range(2):
+        for _ in range(repeat):
             t, c0 = time.perf_counter(), cpu_s(api.pid)
             _upload(conn, ctype, body)
             times.append((time.perf_counter() - t, cpu_s(api.pid) - c0))
@@ -251,6 +255,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--samples", type=int, default=1_000_000)
     ap.add_argument("--formats", default=",".join(FORMATS))
+    ap.add_argument("--repeat", type=int, default=3, help="uploads and baseline runs per format (best shown)")
     args = ap.parse_args()
     cols = columns(args.samples)
     small_cols = columns(100)
@@ -269,9 +274,9 @@ def main() -> int:
             for name in args.formats.split(","):
                 ctype, build, baselines = FORMATS[name]
                 body = build(cols)
-                base = {k: timed(lambda f=f, b=body: f(b)) for k, f in baselines.items()}
-                parse = service_parse(name, body)
-                upload, api_cpu, peak = measure_upload(env, ctype, build(small_cols), body)
+                base = {k: timed(lambda f=f, b=body: f(b), args.repeat) for k, f in baselines.items()}
+                parse = service_parse(name, body, args.repeat)
+                upload, api_cpu, peak = measure_upload(env, ctype, build(small_cols), body, args.repeat)
                 mib, per_d = peak / 1024, peak * 1024 / decoded
                 for k, (v, v_cpu) in base.items():
                     print(
