@@ -18,18 +18,16 @@ import codecs
 import csv
 import io
 import re
-import tempfile
-import threading
 from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
-from typing import Any, BinaryIO, Protocol
+from dataclasses import dataclass, replace
+from typing import Any, Protocol
 
 import numpy as np
 
 from service.ingest import IngestError, RawRecord, open_bytes
-from service.ingest.stream import BodyFeed, TeeReader
+from service.ingest.stream import BodyFeed
 
 TIME_NAMES = ("time", "t")
 RATE_NAMES = ("fs", "f_s", "samplerate", "sample_rate", "sampling_rate")  # dt = 1 / value
@@ -184,9 +182,12 @@ def _columns_error(lineno: int, what: str) -> IngestError:
     )
 
 
-def _locate_bad_cell(text_lines: list[str], layout: Layout, names: list[str]) -> IngestError:
-    """The first cell that is not a number (or the first row with too many cells)."""
-    for lineno, line in enumerate(text_lines[layout.skip :], start=layout.skip + 1):
+def _locate_bad_cell(
+    text_lines: list[str], layout: Layout, names: list[str], first_line: int = 0
+) -> IngestError:
+    """The first cell that is not a number (or the first row with too many cells) in the lines of a table
+    that follow its first ``first_line`` lines."""
+    for lineno, line in enumerate(text_lines[layout.skip :], start=first_line + layout.skip + 1):
         line = line.split(layout.comment, 1)[0] if layout.comment else line
         if not line.strip():
             continue
@@ -274,39 +275,44 @@ class _Source:
 
 
 class _StreamedSource(_Source):
-    """A body read as it arrives (``TeeReader`` over a ``BodyFeed``); its bytes are spooled to a file."""
+    """A body read from a ``BodyFeed`` as it arrives; ``whole`` reads the rest of it into memory."""
 
-    def __init__(self, tee: TeeReader, spool: BinaryIO, size_hint: int | None) -> None:
-        self._tee = tee
-        self._spool = spool
-        self.size_hint = size_hint
-        self._head = tee.read(_SNIFF_BYTES)
+    def __init__(self, feed: BodyFeed) -> None:
+        self._feed = feed
+        self.size_hint = feed.size
+        self._head = bytearray(_SNIFF_BYTES)
+        del self._head[_read_full(feed, self._head) :]
         self._whole: bytearray | None = None
 
-    def head(self) -> bytes:
+    def head(self) -> bytearray:
         return self._head
 
     def complete(self) -> bool:
         return len(self._head) < _SNIFF_BYTES
 
     def stream_from(self, offset: int) -> io.RawIOBase:
-        return _Chain(memoryview(self._head)[offset:], self._tee)
+        return _Chain(memoryview(self._head)[offset:], self._feed)
 
     def whole(self) -> bytearray:
+        """The whole body (only while ``stream_from`` has not been read from)."""
         if self._whole is None:
-            self._tee.drain()
-            self._spool.seek(0, io.SEEK_END)
-            out = bytearray(self._spool.tell())
-            self._spool.seek(0)
-            self._spool.readinto(out)
-            self._whole = out
+            self._whole = self._head + self._feed.read_all()
         return self._whole
+
+
+def _read_full(stream: Any, buffer: bytearray | memoryview) -> int:
+    """Fill ``buffer`` from ``stream`` (``readinto``) unless it ends first; the bytes read."""
+    view = memoryview(buffer)
+    got = 0
+    while got < len(view) and (k := stream.readinto(view[got:])):
+        got += k
+    return got
 
 
 class _Chain(io.RawIOBase):
     """``first`` and then ``rest`` (if any) as one stream: the rest of the body after the sniffed head."""
 
-    def __init__(self, first: memoryview, rest: TeeReader | None) -> None:
+    def __init__(self, first: memoryview, rest: BodyFeed | None) -> None:
         super().__init__()
         self._first = first
         self._rest = rest
@@ -356,7 +362,7 @@ class _ChunkParser:
             decimal_point=layout.decimal,
         )
 
-    def __call__(self, chunk: memoryview) -> list[np.ndarray] | None:
+    def __call__(self, chunk: memoryview) -> _Piece | None:
         """The piece's columns (empty cells NaN); None if pyarrow refuses it or a cell is a NaN literal."""
         pa, pc = self._pa, self._pc
         read = pc.ReadOptions(column_names=self._names, use_threads=False, block_size=len(chunk) + 1)
@@ -369,13 +375,40 @@ class _ChunkParser:
             )
         except pa.ArrowInvalid:
             return None
-        out = []
-        for column in table.columns:
+        columns, empty = [], {}
+        for j, column in enumerate(table.columns):
             values = column.to_numpy()
-            if np.count_nonzero(np.isnan(values)) != column.null_count:
+            nan = np.isnan(values)
+            if np.count_nonzero(nan) != column.null_count:
                 return None  # a NaN literal: the general path says what it is
-            out.append(values)
-        return out
+            if column.null_count:
+                empty[j] = int(np.argmax(nan))
+            columns.append(values)
+        lines = chunk.obj.count(b"\n", 0, len(chunk))  # type: ignore[union-attr]
+        if chunk.obj.find(b"\r", 0, len(chunk)) >= 0:  # type: ignore[union-attr]
+            lines = len(_LINE_END_BYTES.findall(chunk))
+        return _Piece(columns, table.num_rows, lines, empty)
+
+
+@dataclass(frozen=True)
+class _Piece:
+    """A parsed piece of a table: its columns, rows, lines (line ends) and first empty cell per column."""
+
+    columns: list[np.ndarray]
+    rows: int
+    lines: int
+    empty: dict[int, int]  # column -> the piece's row of its first empty cell (columns that have one)
+
+
+def _line_of_row(chunk: memoryview, row: int) -> int:
+    """The 0-based line of ``chunk`` that holds its data row ``row`` (empty lines hold none)."""
+    seen, start, line = -1, 0, 0
+    for line, end in enumerate(_LINE_END_BYTES.finditer(chunk)):
+        seen += end.start() > start
+        if seen == row:
+            return line
+        start = end.end()
+    return line + 1  # the last line, which has no line end
 
 
 def _line_chunks(stream: Any, size: int, spare: list[bytearray]) -> Iterator[memoryview]:
@@ -391,13 +424,14 @@ def _line_chunks(stream: Any, size: int, spare: list[bytearray]) -> Iterator[mem
         need = len(carry) + size
         buf = spare.pop() if spare and len(spare[-1]) >= need else bytearray(need)
         buf[: len(carry)] = carry
-        n = len(carry) + stream.readinto(memoryview(buf)[len(carry) : need])
+        n = len(carry) + _read_full(stream, memoryview(buf)[len(carry) : need])
         if n == len(carry):
             if carry:
                 yield memoryview(buf)[:n]
             return
         newline = buf.rfind(b"\n", 0, n)
-        cut = max(newline, buf.rfind(b"\r", newline + 1, n)) + 1  # LF, CRLF or CR
+        # LF, CRLF or CR; not a CR in the last place, which may be half of a CRLF (a line counted twice)
+        cut = max(newline, buf.rfind(b"\r", newline + 1, n - 1)) + 1
         if cut == 0:  # no line end yet: read on
             carry = bytes(buf[:n])
             spare.append(buf)
@@ -406,18 +440,31 @@ def _line_chunks(stream: Any, size: int, spare: list[bytearray]) -> Iterator[mem
         yield memoryview(buf)[:cut]
 
 
+@dataclass(frozen=True)
+class _FastRows:
+    """What the fast path read: the rows it parsed, the file line of each column's first empty cell, and,
+    if it stopped at a piece it could not read, the body from that piece on for the general path."""
+
+    data: np.ndarray  # (n_columns, rows)
+    empty_lines: dict[int, int]  # column -> file line (1-based) of its first empty cell, if it has one
+    rest: bytearray | None = None  # the body from the first line the fast path did not read
+    rest_line: int = 0  # the file lines before ``rest``
+
+
 def _arrow_numbers(
     source: _Source, head_text: str, layout: Layout, sinks: ColumnSinks | None = None
-) -> np.ndarray | None:
-    """All data cells as ``_read_numbers`` gives them, read by pyarrow's CSV reader; None if it cannot.
+) -> _FastRows | None:
+    """The data cells as ``_read_numbers`` gives them, read by pyarrow's CSV reader; None if it cannot
+    start (then the general path reads the whole body).
 
     The fast path for a table with a one-character delimiter. The data rows are cut into pieces of whole
     lines as they arrive (``_line_chunks``, so a streamed body is parsed while it comes in) and the pieces
     are parsed by ``_PARSE_THREADS`` threads at once (``_ChunkParser``), each into its rows of one array
-    sized from the body's length and the head's line lengths (grown if short). The reader does no comment
-    lines, whitespace runs or NaN literals and refuses rows of another width: for any of these the caller
-    takes the general path, which gives the same numbers and the precise messages. The rows placed are
-    also appended to the sink that ``sinks`` gives for the array's shape, if any.
+    sized from the body's length and the head's line lengths (grown if short). The rows placed are also
+    appended to the sink that ``sinks`` gives for the array's shape, if any. The reader does no comment
+    lines, whitespace runs or NaN literals and refuses rows of another width: at the first piece with any
+    of these it stops, and hands the rest of the body (that piece on) to the general path, which gives
+    the same numbers and the precise messages. The body is never kept whole.
     """
     if layout.delimiter is None or layout.n_columns == 0:
         return None
@@ -430,48 +477,57 @@ def _arrow_numbers(
     total = (source.size_hint or len(head)) - offset
     out = np.empty((layout.n_columns, int(total / per_row * 1.02) + 1024))
     sink = sinks(*out.shape) if sinks is not None else None
-    rows = 0
+    rows, line = 0, layout.skip  # rows placed; file lines before the next piece
+    empty_lines: dict[int, int] = {}
 
-    def place(columns: list[np.ndarray] | None) -> bool:
-        nonlocal out, rows
-        if columns is None:
-            return False
-        k = len(columns[0]) if columns else 0
+    def place(chunk: memoryview, piece: _Piece) -> None:
+        nonlocal out, rows, line
+        k = piece.rows
         if rows + k > out.shape[1]:
             grown = np.empty((layout.n_columns, max(rows + k, int(out.shape[1] * 1.25))))
             grown[:, :rows] = out[:, :rows]
             out = grown
-        for j, values in enumerate(columns):
+        for j, values in enumerate(piece.columns):
             out[j, rows : rows + k] = values
         if sink is not None:
-            sink.append(columns)
+            sink.append(piece.columns)
+        for j, row in piece.empty.items():
+            empty_lines.setdefault(j, line + _line_of_row(chunk, row) + 1)
         rows += k
-        return True
+        line += piece.lines
 
     parse = _ChunkParser(layout)
     spare: list[bytearray] = []
-    pending: deque[tuple[memoryview, Future[list[np.ndarray] | None]]] = deque()
+    pieces = _line_chunks(source.stream_from(offset), _CHUNK_BYTES, spare)
+    pending: deque[tuple[memoryview, Future[_Piece | None]]] = deque()
 
-    def place_first() -> bool:
-        chunk, future = pending.popleft()
-        placed = place(future.result())
-        spare.append(chunk.obj)  # type: ignore[arg-type]
-        return placed
+    def stopped(chunk: memoryview) -> _FastRows:
+        rest = bytearray(chunk)
+        for later, _ in pending:
+            rest += later
+        for later in pieces:
+            rest += later
+        return _FastRows(out[:, :rows], empty_lines, rest, line)
 
     with ThreadPoolExecutor(_PARSE_THREADS, thread_name_prefix="sysid-csv") as pool:
         try:
-            for chunk in _line_chunks(source.stream_from(offset), _CHUNK_BYTES, spare):
+            for chunk in pieces:
                 pending.append((chunk, pool.submit(parse, chunk)))
                 while pending and (len(pending) > _PARSE_THREADS or pending[0][1].done()):
-                    if not place_first():
-                        return None
+                    first, future = pending.popleft()
+                    if (piece := future.result()) is None:
+                        return stopped(first)
+                    place(first, piece)
+                    spare.append(first.obj)  # type: ignore[arg-type]
             while pending:
-                if not place_first():
-                    return None
+                first, future = pending.popleft()
+                if (piece := future.result()) is None:
+                    return stopped(first)
+                place(first, piece)
         finally:
             for _, future in pending:
                 future.cancel()
-    return out[:, :rows]
+    return _FastRows(out[:, :rows], empty_lines)
 
 
 def parse_csv(
@@ -520,22 +576,16 @@ def parse_csv(
     )
 
 
-def parse_csv_stream(
-    feed: BodyFeed, spool_dir: str | None = None, sinks: ColumnSinks | None = None, **options: Any
-) -> RawRecord:
+def parse_csv_stream(feed: BodyFeed, sinks: ColumnSinks | None = None, **options: Any) -> RawRecord:
     """Parse a table while its body arrives through ``feed`` (the options of ``parse_csv``).
 
-    A UTF-8 table with a one-character delimiter is parsed block by block as the bytes come in, and the
-    body is never held whole in memory (only spooled to a temporary file in ``spool_dir``, read back if
-    the general path must run: other dialects, other encodings, error messages that name a line). The
-    rows it parses are also appended to the sink ``sinks`` gives (``_arrow_numbers``); the record then
-    says which table column each of its arrays is (``RawRecord.table_columns``).
+    A UTF-8 table with a one-character delimiter is parsed piece by piece as the bytes come in, and the
+    body is never held whole in memory: the general path (other dialects, other encodings, a comment
+    line further on, error messages that name a line) reads only what follows the rows the fast path
+    read (``_arrow_numbers``). The rows the fast path parses are also appended to the sink ``sinks``
+    gives; the record then says which table column each of its arrays is (``RawRecord.table_columns``).
     """
-    spool = tempfile.TemporaryFile(dir=spool_dir)  # noqa: SIM115 - closed below
-    try:
-        return _parse_table(_StreamedSource(TeeReader(feed, spool), spool, feed.size), sinks, **options)
-    finally:  # freeing a large spool's pages takes milliseconds: not on the upload's path
-        threading.Thread(target=spool.close, name="sysid-spool-close", daemon=True).start()
+    return _parse_table(_StreamedSource(feed), sinks, **options)
 
 
 def _parse_table(
@@ -571,15 +621,27 @@ def _parse_table(
     layout = sniff(sample.lstrip("\ufeff"))
     header = layout.header
     raw_names = header + [""] * (layout.n_columns - len(header)) if header else None
-    data = _arrow_numbers(source, sample, layout, sinks) if text is None else None
-    fast = data is not None
+    fast = _arrow_numbers(source, sample, layout, sinks) if text is None else None
+    # what the general path reads: the whole body, or what follows the rows the fast path read
+    if fast is None:
+        general: tuple[bytes | bytearray, int, Layout] | None = (source.whole(), 0, layout)
+    elif fast.rest is not None:
+        general = (fast.rest, fast.rest_line, replace(layout, skip=0))
+    else:
+        general = None
+    n_fast = 0 if fast is None else fast.data.shape[1]
 
-    def full_text() -> str:
-        return text if text is not None else source.whole().decode("utf-8-sig", errors="replace")
+    def general_text() -> str:
+        assert general is not None
+        return text if text is not None else general[0].decode("utf-8-sig", errors="replace")
 
-    if data is None:
+    if general is None:
+        assert fast is not None
+        data = fast.data
+    else:
+        rest, first_line, rest_layout = general
         try:
-            data = _read_numbers(source.whole(), codec, text, layout)
+            data = _read_numbers(rest, codec, text, rest_layout)
         except UnicodeDecodeError as exc:
             raise IngestError(
                 f"the CSV body is not UTF-8 text: {exc}; declare another one, e.g. content-type: text/csv; "
@@ -587,7 +649,17 @@ def _parse_table(
             ) from None
         except (ValueError, IndexError):  # a cell that is not a number, or a row with too many cells
             shown = raw_names or [f"c{i}" for i in range(layout.n_columns)]
-            raise _locate_bad_cell(_LINE_END.split(full_text()), layout, shown) from None
+            raise _locate_bad_cell(_LINE_END.split(general_text()), rest_layout, shown, first_line) from None
+        if fast is not None:
+            data = np.concatenate([fast.data, data], axis=1)
+
+    def empty_cell(col: str, row: int) -> IngestError:
+        if row < n_fast:
+            assert fast is not None
+            return _gap_error(fast.empty_lines[column_of[col]], col)
+        assert general is not None
+        return _empty_cell(general_text(), general[2], col, row - n_fast, general[1])
+
     if data.shape[1] == 0:
         raise IngestError("the table is empty: a header but no data rows")
     if layout.short_row is not None:
@@ -615,6 +687,7 @@ def _parse_table(
             errors=[{"loc": ["header", c], "msg": "duplicate", "type": "duplicate"} for c in dupes],
         )
     cols = dict(zip(col_names, (data[i] for i in keep), strict=True))
+    column_of = dict(zip(col_names, keep, strict=True))
 
     lower = [c.lower() for c in col_names]
     if time_column is not None:
@@ -648,7 +721,7 @@ def _parse_table(
         if selected is not None and col not in selected:
             continue
         if empty.any():
-            raise _empty_cell(full_text(), layout, col, int(np.argmax(empty)))
+            raise empty_cell(col, int(np.argmax(empty)))
         channels[col] = np.ascontiguousarray(values)
     time = None
     if time_name is not None:
@@ -657,7 +730,6 @@ def _parse_table(
                 f"the table has a time column ({time_name!r}) and ?dt= was given; give one of them"
             )
         time = np.ascontiguousarray(cols[time_name])
-    column_of = dict(zip(col_names, keep, strict=True))
     stored = [*channels, *([time_name] if time is not None else [])]
     return RawRecord(
         channels=channels,
@@ -669,14 +741,23 @@ def _parse_table(
         metadata=metadata,
         source_format="csv",
         first_data_line=layout.skip + 1,
-        table_columns=[column_of[c] for c in stored] if fast else None,
+        table_columns=[column_of[c] for c in stored] if general is None else None,
     )
 
 
-def _empty_cell(full: str, layout: Layout, col: str, row: int) -> IngestError:
-    """The error for an empty cell of column ``col`` in data row ``row`` (0-based): short row or gap."""
+def _gap_error(lineno: int, col: str) -> IngestError:
+    return IngestError(
+        f"line {lineno}, column {col!r}: the cell is empty (or NaN); select the other columns with "
+        "?columns= to leave this one out",
+        errors=[{"loc": ["line", lineno, col], "msg": "empty cell", "type": "missing"}],
+    )
+
+
+def _empty_cell(full: str, layout: Layout, col: str, row: int, first_line: int = 0) -> IngestError:
+    """The error for an empty cell of column ``col`` in data row ``row`` (0-based) of the text ``full``
+    (the table after its first ``first_line`` lines): a short row or a gap."""
     seen = -1
-    for lineno, line in enumerate(_LINE_END.split(full)[layout.skip :], start=layout.skip + 1):
+    for lineno, line in enumerate(_LINE_END.split(full)[layout.skip :], start=first_line + layout.skip + 1):
         content = line.split(layout.comment, 1)[0] if layout.comment else line
         if not content.strip():
             continue
@@ -685,11 +766,7 @@ def _empty_cell(full: str, layout: Layout, col: str, row: int) -> IngestError:
             cells = layout.split(content)
             if len(cells) < layout.n_columns:
                 return _columns_error(lineno, f"{len(cells)} columns; the first rows have {layout.n_columns}")
-            return IngestError(
-                f"line {lineno}, column {col!r}: the cell is empty (or NaN); select the other columns with "
-                "?columns= to leave this one out",
-                errors=[{"loc": ["line", lineno, col], "msg": "empty cell", "type": "missing"}],
-            )
+            return _gap_error(lineno, col)
     return IngestError(f"column {col!r} has an empty cell in data row {row + 1}")
 
 

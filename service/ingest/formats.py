@@ -235,7 +235,7 @@ def parse_stream(
         if fmt.name == "csv":
             from service.ingest.csv_format import parse_csv_stream
 
-            raw = parse_csv_stream(feed, spool_dir, column_sinks, **_table_options(options))
+            raw = parse_csv_stream(feed, column_sinks, **_table_options(options))
         elif fmt.name == "json":
             from service.ingest.json_format import parse_json_file
 

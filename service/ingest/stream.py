@@ -4,8 +4,6 @@ The upload route reads the body chunk by chunk on the event loop and ``put``s ea
 ``BodyFeed``; a parser thread reads the same bytes as a file (``read``/``readinto``) at the same time, so
 the parse overlaps the transfer and the body is never held whole for the formats that parse as a stream
 (tables). At most ``max_buffered`` bytes wait between the two: past that, ``put`` waits for the reader.
-``TeeReader`` copies what a parser reads into a spool file, for the parsers that may have to start over
-on the whole body (a table dialect the fast reader cannot do, or an error to locate by line).
 """
 
 from __future__ import annotations
@@ -14,7 +12,7 @@ import asyncio
 import io
 import threading
 from collections import deque
-from typing import Any, BinaryIO
+from typing import Any
 
 
 class BodyAbortedError(Exception):
@@ -155,40 +153,3 @@ class BodyFeed(io.RawIOBase):
 def _resolve(fut: asyncio.Future[None]) -> None:
     if not fut.done():
         fut.set_result(None)
-
-
-class TeeReader(io.RawIOBase):
-    """Reads ``source`` exactly (full reads but at the end) and writes each byte read to ``spool``."""
-
-    def __init__(self, source: BinaryIO | BodyFeed, spool: BinaryIO) -> None:
-        super().__init__()
-        self._source = source
-        self._spool = spool
-
-    def readable(self) -> bool:
-        return True
-
-    def readinto(self, buffer: Any) -> int:
-        view = memoryview(buffer).cast("B")
-        got = 0
-        while got < len(view):
-            k = self._source.readinto(view[got:])
-            if not k:
-                break
-            got += k
-        self._spool.write(view[:got])
-        return got
-
-    def read(self, size: int = -1) -> bytes:  # pyarrow calls read(n): fill n bytes, not one chunk
-        if size is None or size < 0:
-            return self.readall()
-        out = bytearray(size)
-        n = self.readinto(out)
-        del out[n:]
-        return bytes(out)
-
-    def drain(self) -> None:
-        """Read (and spool) the rest of the source."""
-        buf = bytearray(1 << 20)
-        while self.readinto(buf):
-            pass

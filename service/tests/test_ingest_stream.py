@@ -16,6 +16,14 @@ from service.ingest.stream import BodyAbortedError, BodyFeed
 rng = np.random.default_rng(7)
 LONG = "time,u,y\n" + "".join(f"{k * 0.01!r},{rng.standard_normal()!r},{k}\n" for k in range(20000))
 
+
+def _with_blank_lines_and_a_gap(table: str, end: str) -> str:
+    """``table`` with an empty line after every 97th line and an empty cell (u) in data row 15000."""
+    lines = table.split(end)
+    lines[15001] = lines[15001].replace(",", ",,", 1).split(",,")[0] + ",," + lines[15001].rsplit(",", 1)[1]
+    return end.join(line + (end if k % 97 == 96 else "") for k, line in enumerate(lines))
+
+
 # every table dialect the api_tests upload, and the cases the fast reader must hand to the general path
 BODIES = {
     "header": "time,u,y\n0,1.5,2\n0.5,2.5,3\n1,3.5,4\n",
@@ -46,6 +54,11 @@ BODIES = {
     "long": LONG,
     "long_comment_late": LONG + "# end of run\n",
     "long_bad_late": LONG + "201,x,3\n",
+    "long_crlf_gap_late": LONG.replace("\n", "\r\n") + "\r\n201,,3\r\n",
+    "long_comment_mid": LONG.replace("\n100.0,", "\n# pause\n100.0,"),
+    "long_blank_lines_gap": _with_blank_lines_and_a_gap(LONG, "\n"),
+    "long_cr_blank_lines_gap": _with_blank_lines_and_a_gap(LONG.replace("\n", "\r"), "\r"),
+    "long_crlf_blank_lines_gap": _with_blank_lines_and_a_gap(LONG.replace("\n", "\r\n"), "\r\n"),
 }
 
 
@@ -66,6 +79,21 @@ def _outcome(fn):
     )
 
 
+def _streamed_outcome(body: bytes, piece: int = 1000) -> tuple:
+    """``_outcome`` of ``parse_csv_stream`` on ``body`` put in pieces of ``piece`` bytes."""
+
+    async def run():
+        feed = BodyFeed(len(body), max_buffered=64 * 1024)
+        parse = lambda: _outcome(lambda: cf.parse_csv_stream(feed))  # noqa: E731
+        work = asyncio.get_running_loop().run_in_executor(None, parse)
+        for i in range(0, len(body), piece):
+            await feed.put(body[i : i + piece])
+        feed.finish()
+        return await work
+
+    return asyncio.run(run())
+
+
 def _general(monkeypatch, body: bytes, **kw):
     with monkeypatch.context() as m:
         m.setattr(cf, "_arrow_numbers", lambda *a: None)
@@ -82,6 +110,16 @@ def test_fast_path_gives_what_the_general_path_gives(monkeypatch, case, piece):
     if piece is not None:
         monkeypatch.setattr(cf, "_CHUNK_BYTES", piece)
     assert _outcome(lambda: cf.parse_csv(body)) == want
+
+
+@pytest.mark.parametrize("case", sorted(BODIES))
+def test_a_streamed_table_cut_into_small_pieces_gives_what_the_general_path_gives(monkeypatch, case):
+    """The fast path stops at the first piece it cannot read (a comment line, a bad cell, a NaN) and the
+    general path reads only the rest of the body: the same numbers and the same lines named."""
+    body = BODIES[case].encode()
+    want = _general(monkeypatch, body)
+    monkeypatch.setattr(cf, "_CHUNK_BYTES", 997)
+    assert _streamed_outcome(body) == want
 
 
 class _Rows:
@@ -111,7 +149,7 @@ def test_a_streamed_table_appends_its_rows_to_the_sink_and_names_its_columns(mon
     async def run():
         feed = BodyFeed(len(body))
         loop = asyncio.get_running_loop()
-        work = loop.run_in_executor(None, lambda: cf.parse_csv_stream(feed, None, sink))
+        work = loop.run_in_executor(None, lambda: cf.parse_csv_stream(feed, sink))
         for i in range(0, len(body), 1000):
             await feed.put(body[i : i + 1000])
         feed.finish()
