@@ -345,7 +345,11 @@ def _data_offset(head: bytes | bytearray | memoryview, skip: int) -> int | None:
 
 
 class _ChunkParser:
-    """pyarrow's CSV reader on one piece of a table that holds whole lines (one thread each, no GIL)."""
+    """pyarrow's CSV reader on one piece of a table that holds whole lines (one thread each, no GIL).
+
+    Every line of a piece must be a row: an empty line (which pyarrow reads as a row of empty cells)
+    makes the piece one the fast path does not read, so a piece's lines are its rows.
+    """
 
     def __init__(self, layout: Layout) -> None:
         import pyarrow as pa
@@ -354,7 +358,7 @@ class _ChunkParser:
         self._pa, self._pc = pa, pc
         self.n_columns = layout.n_columns
         self._names = [str(i) for i in range(layout.n_columns)]
-        self._parse = pc.ParseOptions(delimiter=layout.delimiter, quote_char='"', ignore_empty_lines=True)
+        self._parse = pc.ParseOptions(delimiter=layout.delimiter, quote_char='"', ignore_empty_lines=False)
         self._convert = pc.ConvertOptions(
             column_types=dict.fromkeys(self._names, pa.float64()),
             null_values=[""],
@@ -375,7 +379,7 @@ class _ChunkParser:
             )
         except pa.ArrowInvalid:
             return None
-        columns, empty = [], {}
+        columns, empty, all_empty = [], {}, None
         for j, column in enumerate(table.columns):
             values = column.to_numpy()
             nan = np.isnan(values)
@@ -383,32 +387,21 @@ class _ChunkParser:
                 return None  # a NaN literal: the general path says what it is
             if column.null_count:
                 empty[j] = int(np.argmax(nan))
+                all_empty = nan if all_empty is None else all_empty & nan
             columns.append(values)
-        lines = chunk.obj.count(b"\n", 0, len(chunk))  # type: ignore[union-attr]
-        if chunk.obj.find(b"\r", 0, len(chunk)) >= 0:  # type: ignore[union-attr]
-            lines = len(_LINE_END_BYTES.findall(chunk))
-        return _Piece(columns, table.num_rows, lines, empty)
+        if len(empty) == len(columns) and all_empty is not None and all_empty.any():
+            return None  # a row of empty cells, or an empty line (pyarrow reads it as one), the general
+            # path's to tell apart
+        return _Piece(columns, table.num_rows, empty)
 
 
 @dataclass(frozen=True)
 class _Piece:
-    """A parsed piece of a table: its columns, rows, lines (line ends) and first empty cell per column."""
+    """A parsed piece of a table: its columns, rows (one per line) and first empty cell per column."""
 
     columns: list[np.ndarray]
     rows: int
-    lines: int
     empty: dict[int, int]  # column -> the piece's row of its first empty cell (columns that have one)
-
-
-def _line_of_row(chunk: memoryview, row: int) -> int:
-    """The 0-based line of ``chunk`` that holds its data row ``row`` (empty lines hold none)."""
-    seen, start, line = -1, 0, 0
-    for line, end in enumerate(_LINE_END_BYTES.finditer(chunk)):
-        seen += end.start() > start
-        if seen == row:
-            return line
-        start = end.end()
-    return line + 1  # the last line, which has no line end
 
 
 def _line_chunks(stream: Any, size: int, spare: list[bytearray]) -> Iterator[memoryview]:
@@ -430,7 +423,7 @@ def _line_chunks(stream: Any, size: int, spare: list[bytearray]) -> Iterator[mem
                 yield memoryview(buf)[:n]
             return
         newline = buf.rfind(b"\n", 0, n)
-        # LF, CRLF or CR; not a CR in the last place, which may be half of a CRLF (a line counted twice)
+        # LF, CRLF or CR; not a CR in the last place, which may be half of a CRLF (an empty line after it)
         cut = max(newline, buf.rfind(b"\r", newline + 1, n - 1)) + 1
         if cut == 0:  # no line end yet: read on
             carry = bytes(buf[:n])
@@ -477,11 +470,11 @@ def _arrow_numbers(
     total = (source.size_hint or len(head)) - offset
     out = np.empty((layout.n_columns, int(total / per_row * 1.02) + 1024))
     sink = sinks(*out.shape) if sinks is not None else None
-    rows, line = 0, layout.skip  # rows placed; file lines before the next piece
+    rows = 0  # rows placed, one per line after the first layout.skip lines
     empty_lines: dict[int, int] = {}
 
-    def place(chunk: memoryview, piece: _Piece) -> None:
-        nonlocal out, rows, line
+    def place(piece: _Piece) -> None:
+        nonlocal out, rows
         k = piece.rows
         if rows + k > out.shape[1]:
             grown = np.empty((layout.n_columns, max(rows + k, int(out.shape[1] * 1.25))))
@@ -492,9 +485,8 @@ def _arrow_numbers(
         if sink is not None:
             sink.append(piece.columns)
         for j, row in piece.empty.items():
-            empty_lines.setdefault(j, line + _line_of_row(chunk, row) + 1)
+            empty_lines.setdefault(j, layout.skip + rows + row + 1)
         rows += k
-        line += piece.lines
 
     parse = _ChunkParser(layout)
     spare: list[bytearray] = []
@@ -507,7 +499,7 @@ def _arrow_numbers(
             rest += later
         for later in pieces:
             rest += later
-        return _FastRows(out[:, :rows], empty_lines, rest, line)
+        return _FastRows(out[:, :rows], empty_lines, rest, layout.skip + rows)
 
     with ThreadPoolExecutor(_PARSE_THREADS, thread_name_prefix="sysid-csv") as pool:
         try:
@@ -517,13 +509,13 @@ def _arrow_numbers(
                     first, future = pending.popleft()
                     if (piece := future.result()) is None:
                         return stopped(first)
-                    place(first, piece)
+                    place(piece)
                     spare.append(first.obj)  # type: ignore[arg-type]
             while pending:
                 first, future = pending.popleft()
                 if (piece := future.result()) is None:
                     return stopped(first)
-                place(first, piece)
+                place(piece)
         finally:
             for _, future in pending:
                 future.cancel()
