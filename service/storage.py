@@ -463,9 +463,13 @@ class ColumnFile:
 
     def fits(self, order: list[int], n_rows: int) -> bool:
         """Whether the file can hold the record whose arrays are columns ``order`` of ``n_rows`` rows: it
-        has them all, and every column is one of the record's (no region left without a member)."""
+        has them all, every column is one of the record's (no region left without a member), and the
+        gaps left by an estimate of the rows that was too high are small (the file's size counts them:
+        at most 5 % of the data, or 64 KiB)."""
         complete = not self.broken and self._fd is not None and self.rows == n_rows
-        return complete and sorted(order) == list(range(self.n_columns))
+        gaps = (self.n_columns - 1) * (self.stride - self.HEAD - 8 * self.rows)
+        small = gaps <= max(64 << 10, 0.05 * 8 * self.rows * self.n_columns)
+        return complete and small and sorted(order) == list(range(self.n_columns))
 
     def finish(self, order: list[int]) -> None:
         """Make the file the ``.npz`` of columns ``order`` as ``c0, c1, ...`` and fsync it (then closed)."""

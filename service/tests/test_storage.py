@@ -329,3 +329,18 @@ def test_record_data_begun_early_is_used_only_for_the_same_arrays(tmp_path):
     early.written.result()
     time.sleep(0.05)  # the discarded scratch directory goes when its write is over
     assert not list((tmp_path / "tmp").iterdir())
+
+
+def test_a_column_file_whose_row_estimate_was_far_too_high_is_not_used(tmp_path):
+    """Its gaps would count in the record's size (a table whose first lines are much longer than the
+    rest): the record is written as usual instead."""
+    st = Storage(tmp_path)
+    table = _table(50_000, 2)
+    columns = st.new_column_file(2, 200_000)
+    columns.append([table[0].copy(), table[1].copy()])
+    assert not columns.fits([0, 1], 50_000)
+    near = st.new_column_file(2, 51_000)
+    near.append([table[0].copy(), table[1].copy()])
+    assert near.fits([0, 1], 50_000)
+    columns.discard()
+    near.discard()
