@@ -10,7 +10,7 @@ import numpy as np
 
 from service.ingest import RawRecord, Record, channel_stats
 from service.jobs import now_iso
-from service.storage import RecordData, Storage
+from service.storage import ColumnFile, RecordData, Storage
 
 
 def new_record_id() -> str:
@@ -44,6 +44,39 @@ def stored_arrays(rec: Record | RawRecord) -> list[np.ndarray]:
     when there is one (``time_stored``), so a download gives back those times and not ``t0 + k dt``
     with new rounding."""
     return [*rec.channels.values(), *([] if rec.time is None else [rec.time])]
+
+
+class UploadData:
+    """An upload's ``data.npz``, begun before the record is complete so its write and fsync overlap the
+    parse or the checks: written while a table is parsed (``column_file``, a ``ColumnFile``), or from
+    the parsed arrays while the checks run (``parsed``, ``Storage.write_record_data``).
+
+    ``written`` goes to :func:`save_new_record`; ``discard`` removes what was not installed.
+    """
+
+    def __init__(self, storage: Storage) -> None:
+        self._storage = storage
+        self._columns: ColumnFile | None = None
+        self.written: RecordData | None = None
+
+    def column_file(self, n_columns: int, capacity: int) -> ColumnFile | None:
+        """A file for a table's rows as they are parsed (the fast path's sink)."""
+        self._columns = self._storage.new_column_file(n_columns, capacity)
+        return self._columns
+
+    def parsed(self, raw: RawRecord) -> None:
+        """The parser's arrays, before the checks: finish the column file if it holds them, else write."""
+        arrays = stored_arrays(raw)
+        if self._columns is not None and raw.table_columns is not None:
+            self.written = self._storage.column_record_data(self._columns, raw.table_columns, arrays)
+        if self.written is None:
+            self.written = self._storage.write_record_data(arrays)
+
+    def discard(self) -> None:
+        if self.written is not None:
+            self.written.discard()
+        if self._columns is not None:
+            self._columns.discard()
 
 
 def save_new_record(storage: Storage, rec: Record, data: RecordData | None = None) -> dict[str, Any]:

@@ -28,10 +28,10 @@ from service.ingest.formats import (
 )
 from service.ingest.stream import BodyFeed
 from service.problems import TYPE_BASE, ProblemError
-from service.records import public_summary, record_time, save_new_record, stored_arrays
+from service.records import UploadData, public_summary, record_time, save_new_record
 from service.routes.body import JSONBodyRoute, read_body_into, replayed, stream_body_to, upload_slot
 from service.schemas import RecordPage, RecordSummary
-from service.storage import ColumnFile, NotFound, RecordData
+from service.storage import NotFound
 
 if TYPE_CHECKING:
     from service.ingest.csv_format import ColumnSinks
@@ -267,22 +267,7 @@ async def upload_record(
             settings.max_metadata_bytes,
             settings.max_metadata_depth,
         )
-        # the record's data.npz: written while a table is parsed (a ColumnFile), or begun as soon as
-        # the arrays are parsed, so its write and fsync overlap the parse or the checks
-        column_files: list[ColumnFile] = []
-        written: list[RecordData] = []
-
-        def column_file(n_columns: int, capacity: int) -> ColumnFile | None:
-            column_files.extend(filter(None, [storage.new_column_file(n_columns, capacity)]))
-            return column_files[-1] if column_files else None
-
-        def write_early(raw: RawRecord) -> None:
-            arrays = stored_arrays(raw)
-            data = None
-            if column_files and raw.table_columns is not None:
-                data = storage.column_record_data(column_files[-1], raw.table_columns, arrays)
-            written.append(data or storage.write_record_data(arrays))
-
+        data = UploadData(storage)  # the record's data.npz, begun while the upload is parsed
         try:
             if ctype == "multipart/form-data":
                 up = await _read_upload(request, settings.max_upload_bytes)
@@ -290,8 +275,8 @@ async def upload_record(
                 rec = await run_in_threadpool(parse_record, up.format, up.data, options, limits)
                 del up
             else:
-                rec = await _stream_upload(request, ctype, options, limits, write_early, column_file)
-            summary = await run_in_threadpool(save_new_record, storage, rec, *written)
+                rec = await _stream_upload(request, ctype, options, limits, data.parsed, data.column_file)
+            summary = await run_in_threadpool(save_new_record, storage, rec, data.written)
         except IngestError as exc:
             raise ProblemError(
                 exc.status,
@@ -301,10 +286,7 @@ async def upload_record(
                 errors=exc.errors or None,
             ) from None
         finally:
-            for data in written:
-                data.discard()
-            for columns in column_files:
-                columns.discard()
+            data.discard()
     return JSONResponse(
         public_summary(summary), status_code=201, headers={"Location": f"/v1/records/{summary['id']}"}
     )
