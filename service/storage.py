@@ -15,6 +15,12 @@ Every write is atomic: files are written to a temporary name and ``os.replace``-
 record is assembled in a temporary directory that is renamed into place in one step, so a reader never
 sees half an object and a crash leaves nothing half-written.
 
+A record's ``data.npz`` is begun before the upload is complete, in that temporary directory: a table's
+rows are written as they are parsed (:class:`ColumnFile`, one region per column with the zip and
+``.npy`` headers written last, so the members may have unwritten gaps between them), or the parsed
+arrays are written and fsynced on another thread while the checks run (:meth:`Storage.write_record_data`).
+Either way :meth:`Storage.save_record` installs it only when it holds the very arrays the checks kept.
+
 A new job is one durable write: its directory is assembled under ``tmp/`` and renamed into ``jobs/``, then
 its ``job.json`` is fsynced once (:func:`make_durable`). A job's outcome is one durable write too: the ending
 job document and all outputs go into ``outcome.zip`` (built in memory, written with one ``writev``),

@@ -501,21 +501,26 @@ def _arrow_numbers(
             rest += later
         return _FastRows(out[:, :rows], empty_lines, rest, layout.skip + rows)
 
+    def place_first() -> _FastRows | None:
+        """Place the first pending piece (its buffer back to ``spare``); if it could not be read, what
+        the fast path read and the rest of the body."""
+        chunk, future = pending.popleft()
+        if (piece := future.result()) is None:
+            return stopped(chunk)
+        place(piece)
+        spare.append(chunk.obj)  # type: ignore[arg-type]
+        return None
+
     with ThreadPoolExecutor(_PARSE_THREADS, thread_name_prefix="sysid-csv") as pool:
         try:
             for chunk in pieces:
                 pending.append((chunk, pool.submit(parse, chunk)))
                 while pending and (len(pending) > _PARSE_THREADS or pending[0][1].done()):
-                    first, future = pending.popleft()
-                    if (piece := future.result()) is None:
-                        return stopped(first)
-                    place(piece)
-                    spare.append(first.obj)  # type: ignore[arg-type]
+                    if (stop := place_first()) is not None:
+                        return stop
             while pending:
-                first, future = pending.popleft()
-                if (piece := future.result()) is None:
-                    return stopped(first)
-                place(piece)
+                if (stop := place_first()) is not None:
+                    return stop
         finally:
             for _, future in pending:
                 future.cancel()
@@ -614,24 +619,24 @@ def _parse_table(
     header = layout.header
     raw_names = header + [""] * (layout.n_columns - len(header)) if header else None
     fast = _arrow_numbers(source, sample, layout, sinks) if text is None else None
-    # what the general path reads: the whole body, or what follows the rows the fast path read
-    if fast is None:
-        general: tuple[bytes | bytearray, int, Layout] | None = (source.whole(), 0, layout)
-    elif fast.rest is not None:
-        general = (fast.rest, fast.rest_line, replace(layout, skip=0))
-    else:
-        general = None
     n_fast = 0 if fast is None else fast.data.shape[1]
+    # what the general path reads (if it runs): the whole body, or what follows the rows the fast path
+    # read; the file lines before it; its layout
+    rest: bytes | bytearray | None = None
+    rest_line, rest_layout = 0, layout
+    if fast is None:
+        rest = source.whole()
+    elif fast.rest is not None:
+        rest, rest_line, rest_layout = fast.rest, fast.rest_line, replace(layout, skip=0)
 
-    def general_text() -> str:
-        assert general is not None
-        return text if text is not None else general[0].decode("utf-8-sig", errors="replace")
+    def rest_text() -> str:
+        assert rest is not None
+        return text if text is not None else rest.decode("utf-8-sig", errors="replace")
 
-    if general is None:
+    if rest is None:
         assert fast is not None
         data = fast.data
     else:
-        rest, first_line, rest_layout = general
         try:
             data = _read_numbers(rest, codec, text, rest_layout)
         except UnicodeDecodeError as exc:
@@ -641,17 +646,9 @@ def _parse_table(
             ) from None
         except (ValueError, IndexError):  # a cell that is not a number, or a row with too many cells
             shown = raw_names or [f"c{i}" for i in range(layout.n_columns)]
-            raise _locate_bad_cell(_LINE_END.split(general_text()), rest_layout, shown, first_line) from None
+            raise _locate_bad_cell(_LINE_END.split(rest_text()), rest_layout, shown, rest_line) from None
         if fast is not None:
             data = np.concatenate([fast.data, data], axis=1)
-
-    def empty_cell(col: str, row: int) -> IngestError:
-        if row < n_fast:
-            assert fast is not None
-            return _gap_error(fast.empty_lines[column_of[col]], col)
-        assert general is not None
-        return _empty_cell(general_text(), general[2], col, row - n_fast, general[1])
-
     if data.shape[1] == 0:
         raise IngestError("the table is empty: a header but no data rows")
     if layout.short_row is not None:
@@ -680,6 +677,12 @@ def _parse_table(
         )
     cols = dict(zip(col_names, (data[i] for i in keep), strict=True))
     column_of = dict(zip(col_names, keep, strict=True))
+
+    def empty_cell(col: str, row: int) -> IngestError:
+        if row < n_fast:  # the fast path knows the line
+            assert fast is not None
+            return _gap_error(fast.empty_lines[column_of[col]], col)
+        return _empty_cell(rest_text(), rest_layout, col, row - n_fast, rest_line)
 
     lower = [c.lower() for c in col_names]
     if time_column is not None:
@@ -733,7 +736,7 @@ def _parse_table(
         metadata=metadata,
         source_format="csv",
         first_data_line=layout.skip + 1,
-        table_columns=[column_of[c] for c in stored] if general is None else None,
+        table_columns=[column_of[c] for c in stored] if rest is None else None,
     )
 
 
