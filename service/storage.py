@@ -378,7 +378,6 @@ class JobOutputs:
     artifacts: Mapping[str, bytes] = field(default_factory=dict)
 
 
-
 def _on_new_thread(fn: Callable[..., Any], *args: Any) -> Future:
     """``fn(*args)`` on a new thread of its own; its outcome in the returned future."""
     future: Future = Future()
@@ -531,6 +530,7 @@ class ColumnFile:
             self._sync.add_done_callback(remove)
         elif fd is not None:
             remove()
+
 
 class Storage:
     """Records, jobs and job outputs in a directory tree (see the module docstring)."""
