@@ -147,15 +147,20 @@ def atomic_write_json(path: Path, value: Any, *, fsync: bool = True) -> None:
     atomic_write_bytes(path, json.dumps(value, allow_nan=False, separators=(",", ":")).encode(), fsync=fsync)
 
 
+def _npy_header(shape: tuple[int, ...]) -> bytes:
+    """The ``.npy`` (version 1.0) header of a C-ordered float64 array of ``shape``."""
+    head = io.BytesIO()
+    np.lib.format.write_array_header_1_0(head, {"descr": "<f8", "fortran_order": False, "shape": shape})
+    return head.getvalue()
+
+
 def npz_members(arrays: Mapping[str, np.ndarray]) -> list[tuple[str, list[Buffer]]]:
     """The members of ``np.savez``'s file of ``arrays`` as float64: ``<key>.npy``, each its ``.npy``
     header and the array's own memory (no copy of a contiguous float64 array)."""
     members: list[tuple[str, list[Buffer]]] = []
     for key, a in arrays.items():
         a = np.ascontiguousarray(a, dtype=np.float64)
-        head = io.BytesIO()
-        np.lib.format.write_array_header_1_0(head, np.lib.format.header_data_from_array_1_0(a))
-        members.append((key + ".npy", [head.getvalue(), memoryview(a).cast("B")]))
+        members.append((key + ".npy", [_npy_header(a.shape), memoryview(a).cast("B")]))
     return members
 
 
@@ -268,6 +273,23 @@ def _dos_time(t: float) -> tuple[int, int]:
     return (sec // 2) | (mi << 5) | (h << 11), d | (mo << 5) | ((max(y, 1980) - 1980) << 9)
 
 
+def _zip_entry(
+    name: bytes, crc: int, size: int, offset: int, dos: tuple[int, int], extra: bytes = b""
+) -> tuple[bytes, bytes]:
+    """A stored (uncompressed) member's local header (its name and ``extra`` included) and its central
+    directory entry, for a member at ``offset`` in the file."""
+    flags = 0 if name.isascii() else 0x800  # UTF-8 names are flagged
+    sizes = (crc, size, size, len(name), len(extra))
+    local = _LOCAL.pack(0x04034B50, 20, flags, 0, *dos, *sizes) + name + extra
+    central = _CENTRAL.pack(0x02014B50, 20, 20, flags, 0, *dos, *sizes, 0, 0, 0, 0o600 << 16, offset)
+    return local, central + name + extra
+
+
+def _zip_end(entries: int, directory_size: int, directory_offset: int) -> bytes:
+    """The end of central directory record."""
+    return _END.pack(0x06054B50, 0, 0, entries, entries, directory_size, directory_offset, 0)
+
+
 def stored_zip(
     members: Sequence[tuple[str, Buffer | list[Buffer]]], when: float | None = None
 ) -> list[Buffer] | None:
@@ -279,13 +301,11 @@ def stored_zip(
     The same format ``zipfile`` writes with ``ZIP_STORED`` (sizes and CRC-32 in the local headers, no
     data descriptors), without its per-member file writes.
     """
-    dos_time, dos_date = _dos_time(time.time() if when is None else when)
+    dos = _dos_time(time.time() if when is None else when)
     parts: list[Buffer] = []
     central: list[bytes] = []
     offset = 0
     for name, data in members:
-        raw = name.encode()
-        flags = 0 if raw.isascii() else 0x800  # UTF-8 names are flagged
         pieces = data if isinstance(data, list) else [data]
         size, crc = 0, 0
         for piece in pieces:
@@ -293,23 +313,21 @@ def stored_zip(
             crc = crc32(piece, crc)
         if offset + size >= _ZIP64_LIMIT:
             return None
-        parts += [_LOCAL.pack(0x04034B50, 20, flags, 0, dos_time, dos_date, crc, size, size, len(raw), 0),
-                  raw, *pieces]
-        central.append(_CENTRAL.pack(0x02014B50, 20, 20, flags, 0, dos_time, dos_date, crc, size, size,
-                                     len(raw), 0, 0, 0, 0, 0o600 << 16, offset) + raw)
-        offset += _LOCAL.size + len(raw) + size
+        local, entry = _zip_entry(name.encode(), crc, size, offset, dos)
+        parts += [local, *pieces]
+        central.append(entry)
+        offset += len(local) + size
     directory = b"".join(central)
     if len(members) >= 0xFFFF:
         return None
-    return [*parts, directory, _END.pack(0x06054B50, 0, 0, len(members), len(members), len(directory),
-                                         offset, 0)]
+    return [*parts, directory, _zip_end(len(members), len(directory), offset)]
 
 
 def _write_all(fd: int, buffers: list[Buffer]) -> int:
     """Write ``buffers`` to ``fd`` in order with as few ``writev`` calls as the system allows; returns
     the bytes written."""
     total = 0
-    views = [memoryview(b).cast("B") for b in buffers if memoryview(b).nbytes]
+    views = [v for v in (memoryview(b).cast("B") for b in buffers) if len(v)]
     limit = os.sysconf("SC_IOV_MAX") if hasattr(os, "sysconf") else 1024
     while views:
         n = os.writev(fd, views[:limit])
@@ -483,34 +501,23 @@ class ColumnFile:
         try:
             if self._sync is not None:
                 self._sync.result()
-            dos_time, dos_date = _dos_time(time.time())
+            dos = _dos_time(time.time())
             n = 8 * self.rows
+            npy = _npy_header((self.rows,))
             central = []
             for i, j in enumerate(order):
                 name = f"c{i}.npy".encode()
-                head = io.BytesIO()
-                np.lib.format.write_array_header_1_0(
-                    head, {"descr": "<f8", "fortran_order": False, "shape": (self.rows,)}
-                )
-                npy = head.getvalue()
                 pad = 128 - _LOCAL.size - len(name) - 4
                 if len(npy) != 128 or pad < 0:
                     raise ValueError("a column's headers do not fit their room")
-                size = 128 + n
-                crc = crc32_combine(crc32(npy), self._crc[j], n)
-                local = _LOCAL.pack(
-                    0x04034B50, 20, 0, 0, dos_time, dos_date, crc, size, size, len(name), pad + 4
-                )
                 extra = struct.pack("<HH", 0x7061, pad) + bytes(pad)  # an unknown id: readers skip it
-                os.pwrite(fd, local + name + extra + npy, j * self.stride)
-                central.append(
-                    _CENTRAL.pack(0x02014B50, 20, 20, 0, 0, dos_time, dos_date, crc, size, size, len(name),
-                                  pad + 4, 0, 0, 0, 0o600 << 16, j * self.stride)
-                    + name + extra
-                )
+                crc = crc32_combine(crc32(npy), self._crc[j], n)
+                local, entry = _zip_entry(name, crc, 128 + n, j * self.stride, dos, extra)
+                os.pwrite(fd, local + npy, j * self.stride)
+                central.append(entry)
             directory = b"".join(central)
             at = (self.n_columns - 1) * self.stride + self.HEAD + n
-            end = _END.pack(0x06054B50, 0, 0, len(order), len(order), len(directory), at, 0)
+            end = _zip_end(len(order), len(directory), at)
             os.pwrite(fd, directory + end, at)
             os.ftruncate(fd, at + len(directory) + len(end))
             os.fsync(fd)

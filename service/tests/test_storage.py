@@ -327,7 +327,9 @@ def test_record_data_begun_early_is_used_only_for_the_same_arrays(tmp_path):
     st.save_record("rec_2", {"id": "rec_2", "channels": [{"name": "u"}, {"name": "y"}]}, arrays, same)
     np.testing.assert_array_equal(st.record_arrays("rec_2")["y"], arrays[1])
     early.written.result()
-    time.sleep(0.05)  # the discarded scratch directory goes when its write is over
+    deadline = time.monotonic() + 5  # the discarded scratch directory goes when its write is over
+    while list((tmp_path / "tmp").iterdir()) and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert not list((tmp_path / "tmp").iterdir())
 
 
