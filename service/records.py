@@ -51,7 +51,8 @@ class UploadData:
     parse or the checks: written while a table is parsed (``column_file``, a ``ColumnFile``), or from
     the parsed arrays while the checks run (``parsed``, ``Storage.write_record_data``).
 
-    ``written`` goes to :func:`save_new_record`; ``discard`` removes what was not installed.
+    ``written`` goes to :func:`save_new_record`; ``discard`` removes what was not installed (it waits
+    for a write still running).
     """
 
     def __init__(self, storage: Storage) -> None:

@@ -434,9 +434,11 @@ class RecordData:
         return same and all(a is b for a, b in zip(arrays, self.arrays, strict=True))
 
     def discard(self) -> None:
-        """Remove the scratch directory once the write is over (now, or on the writing thread); nothing
-        if the record was installed from it."""
-        self.written.add_done_callback(lambda _: shutil.rmtree(self.scratch, ignore_errors=True))
+        """Remove the scratch directory once the write is over (waits for it); nothing if the record was
+        installed from it."""
+        with contextlib.suppress(Exception):
+            self.written.result()
+        shutil.rmtree(self.scratch, ignore_errors=True)
 
 
 class ColumnFile:
@@ -525,18 +527,15 @@ class ColumnFile:
             os.close(fd)
 
     def discard(self) -> None:
-        """Close and remove the file (once a background fdatasync is over); nothing after :meth:`finish`."""
+        """Close and remove the file, once a background fdatasync is over (waits for it); nothing if the
+        record was installed from it."""
         fd, self._fd = self._fd, None
-
-        def remove(_: object = None) -> None:
-            if fd is not None:
-                os.close(fd)
-            shutil.rmtree(self.scratch, ignore_errors=True)
-
-        if self._sync is not None and not self._sync.done():
-            self._sync.add_done_callback(remove)
-        elif fd is not None:
-            remove()
+        if self._sync is not None:
+            with contextlib.suppress(Exception):
+                self._sync.result()
+        if fd is not None:
+            os.close(fd)
+        shutil.rmtree(self.scratch, ignore_errors=True)
 
 
 class Storage:

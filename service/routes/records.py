@@ -285,8 +285,8 @@ async def upload_record(
                 type_=TYPE_BASE + "invalid-record",
                 errors=exc.errors or None,
             ) from None
-        finally:
-            data.discard()
+        finally:  # what was not installed is removed before the answer (it waits for its write)
+            await run_in_threadpool(data.discard)
     return JSONResponse(
         public_summary(summary), status_code=201, headers={"Location": f"/v1/records/{summary['id']}"}
     )

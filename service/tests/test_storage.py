@@ -326,11 +326,7 @@ def test_record_data_begun_early_is_used_only_for_the_same_arrays(tmp_path):
     same = st.write_record_data(arrays)
     st.save_record("rec_2", {"id": "rec_2", "channels": [{"name": "u"}, {"name": "y"}]}, arrays, same)
     np.testing.assert_array_equal(st.record_arrays("rec_2")["y"], arrays[1])
-    early.written.result()
-    deadline = time.monotonic() + 5  # the discarded scratch directory goes when its write is over
-    while list((tmp_path / "tmp").iterdir()) and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert not list((tmp_path / "tmp").iterdir())
+    assert not list((tmp_path / "tmp").iterdir())  # the discarded early write is gone
 
 
 def test_a_column_file_whose_row_estimate_was_far_too_high_is_not_used(tmp_path):
